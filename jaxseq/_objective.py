@@ -2,42 +2,81 @@
 
 A newcomer swaps the metric here and nowhere else: every stage calls
 ``objective.pair_cost(prob)`` and sums what it returns over moves.
+
+Two optional terms change what the searches see, never what is reported:
+
+* ``cspace_weight`` w: every move costs ``metric + w * cspace``, a tie-breaker for
+  ``time`` (a move's time is its slowest joint's, so most probes leave it unchanged);
+* ``temperature`` T > 0 (``time`` only): the max over joints becomes the smooth
+  log-sum-exp ``T log sum_j exp(t_j / T)`` (s), an upper bound within ``T log 6`` of the
+  exact time.  The gradient polish (:mod:`jaxseq._polish`) needs it; the rubber band
+  may use it for its inner searches.
+
+The reported metrics (:func:`tour_metrics`) are always the exact, unweighted ones, and
+:meth:`Objective.exact` is the objective with the surrogate switched off, the one that
+decides whether a change is accepted.
 """
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
-from . import _metrics
-
-
-import functools
-
+import jax
+import jax.numpy as jnp
 import numpy as np
+
+from . import _metrics
 
 
 class Objective(NamedTuple):
     """Static (hashable) description of the minimised cost.
 
-    ``metric`` is one of ``tspace`` (m), ``cspace`` (rad) or ``time`` (s).
-    ``cspace_weight`` adds ``w * cspace`` to every move: a tie-breaker for ``time``,
-    whose max-over-joints leaves most pattern-search probes with an unchanged cost.
-    The reported metrics are always the exact, unweighted ones.
+    ``metric`` is one of ``tspace`` (m), ``cspace`` (rad) or ``time`` (s);
+    ``cspace_weight`` (s/rad for time) and ``temperature`` (s) as in the module docstring.
     """
 
     metric: str = "time"
     cspace_weight: float = 0.0
+    temperature: float = 0.0
+
+    def exact(self) -> "Objective":
+        """The same objective without the smooth surrogate."""
+        return self._replace(temperature=0.0)
+
+    def smooth(self, temperature: float) -> "Objective":
+        """The same objective with the log-sum-exp surrogate at ``temperature`` (s)."""
+        return self._replace(temperature=float(temperature))
+
+    def describe(self) -> str:
+        """``'time + 0.01 x cspace (lse T=0.005 s)'``: the printed name of the objective."""
+        s = self.metric
+        if self.cspace_weight:
+            s += f" + {self.cspace_weight:g} x cspace"
+        if self.temperature and self.metric == "time":
+            s += f" (log-sum-exp, T = {self.temperature:g} s)"
+        return s
 
     def pair_cost(self, prob):
         """``f(q_from, q_to, p_from, p_to) -> (*b)`` with the problem's speed limits."""
-        metric, w = self.metric, self.cspace_weight
+        metric, w, temp = self.metric, self.cspace_weight, self.temperature
         if metric not in _metrics.METRICS:
             raise ValueError(f"metric: expected one of {_metrics.METRICS}, got {metric!r}")
+        if not (temp >= 0 and w >= 0):
+            raise ValueError(f"objective: cspace_weight and temperature must be >= 0, got {w!r}, {temp!r}")
+        smooth = temp > 0
 
         def f(q_from, q_to, p_from, p_to):
-            c = _metrics.pair_cost(metric, q_from, q_to, p_from, p_to, prob.v_max, prob.a_max)
+            if smooth and metric == "time":
+                c = smooth_move_time(q_from, q_to, prob.v_max, prob.a_max, temp)
+            elif smooth:
+                c = _smooth_norm(p_to - p_from if metric == "tspace" else q_to - q_from)
+            else:
+                c = _metrics.pair_cost(metric, q_from, q_to, p_from, p_to, prob.v_max, prob.a_max)
             if w:
-                c = c + w * _metrics.pair_cost("cspace", q_from, q_to, p_from, p_to, prob.v_max, prob.a_max)
+                dc = (_smooth_norm(q_to - q_from) if smooth else
+                      _metrics.pair_cost("cspace", q_from, q_to, p_from, p_to, prob.v_max, prob.a_max))
+                c = c + w * dc
             return c
 
         return f
@@ -49,6 +88,25 @@ class Objective(NamedTuple):
         v = tuple(float(x) for x in np.asarray(v_max).ravel())
         a = tuple(float(x) for x in np.asarray(a_max).ravel())
         return _static_pair_cost(self, v, a)
+
+
+# a norm whose gradient stays finite at 0 (coincident nodes); 1e-9 rad/m is far below
+# every tolerance, so the value differs from the exact norm by < 1e-9
+_NORM_EPS = 1e-9
+
+
+def _smooth_norm(x):
+    return jnp.sqrt(jnp.sum(x * x, axis=-1) + _NORM_EPS**2) - _NORM_EPS
+
+
+def smooth_move_time(q_from, q_to, v_max, a_max, temperature: float):
+    """Log-sum-exp surrogate ``(*b)`` s of :func:`jaxseq._metrics.move_time`.
+
+    ``T log sum_j exp(t_j / T)`` over the six per-joint times ``t_j`` (s): smooth in the
+    joint angles wherever the joints move, ``>= max_j t_j`` and ``<= max_j t_j + T log 6``.
+    """
+    t = _metrics.joint_move_time(q_to - q_from, v_max, a_max)
+    return temperature * jax.nn.logsumexp(t / temperature, axis=-1)
 
 
 def tour_metrics(prob, eps):

@@ -5,10 +5,14 @@ points by CIH + 2-opt on T-space over contour points, orientations at the window
 middles, configurations by the exact closed layered DP over every IK solution, then
 Alg. 1-4 on the pure metric.
 
-Pipeline ``jaxseq`` (issue 8, in progress): the same order, then the exact best closed
-tour over a grid of entry points (:mod:`jaxseq._global`) as the starting point of the
-rubber band; set ``cspace_weight`` (e.g. 0.01) and ``orientation_start = "current"`` in
-``[optimizer]`` for the tie-broken time objective that measured best.
+Pipeline ``jaxseq`` (issue 8): the same order, then the exact best closed tour over a
+grid of entry points (:mod:`jaxseq._global`), the rubber band on the time objective with
+a C-space tie-breaker (``cspace_weight``, default 0.01 s/rad in this pipeline) and the
+orientation search started at the current orientation, then the joint gradient polish
+with batched restarts (:mod:`jaxseq._polish`), alternated with one rubber-band sweep
+(Stage 3 may find a better branch at the polished entry points) while either gains, at
+most ``polish_rounds`` times.  Keys not set in ``[optimizer]`` take the pipeline's
+defaults (:data:`PIPELINE_DEFAULTS`).
 """
 
 from __future__ import annotations
@@ -39,10 +43,20 @@ from ._rubber_band import RBAState, RubberBand, Status
 
 PIPELINES = ("paper", "jaxseq")
 
+# keys whose default depends on the pipeline (the dataclass defaults are the paper's)
+PIPELINE_DEFAULTS = {
+    "paper": {},
+    "jaxseq": {"cspace_weight": 0.01, "orientation_start": "current", "polish": True},
+}
+
 
 @dataclasses.dataclass(frozen=True)
 class OptimizerSettings:
-    """The ``[optimizer]`` table of a config file (all keys optional)."""
+    """The ``[optimizer]`` table of a config file (all keys optional).
+
+    Build from a table with :meth:`from_table` (or :meth:`for_pipeline`): keys it does
+    not set take the pipeline's defaults (:data:`PIPELINE_DEFAULTS`).
+    """
 
     pipeline: str = "paper"
     samples_per_contour: int = 64  # candidate entry points per contour for CIH
@@ -52,12 +66,25 @@ class OptimizerSettings:
     orientation_tol_deg: float = OrientationSettings().tol_deg
     orientation_max_iters: int = OrientationSettings().max_iters
     orientation_start: str = OrientationSettings().start
-    cspace_weight: float = 0.0
+    cspace_weight: float = 0.0  # s/rad (time) tie-breaker: objective + w * cspace
+    surrogate_temperature: float = 0.0  # s: > 0 puts the log-sum-exp time into the rubber band's searches
     grid_n_k: int = 24  # jaxseq pipeline: k values per task of the global grid
     grid_n_a: int = 3
     grid_n_b: int = 3
     grid_n_c: int = 2
     grid_coarse_to_fine: int = 0  # extra refinement rounds of the grid DP
+    polish: bool = False  # gradient polish after the rubber band (jaxseq default: on)
+    polish_rounds: int = 3  # polish / rubber-band-sweep alternations at most
+    polish_restarts: int = 8  # R starts polished as one batch (restart 0 = the tour itself)
+    polish_max_steps: int = 300
+    polish_learning_rate: float = 0.003
+    polish_temperature: float = 0.005  # s: log-sum-exp temperature of the polish objective
+    polish_seed: int = 0
+
+    @classmethod
+    def for_pipeline(cls, pipeline: str, **overrides) -> "OptimizerSettings":
+        """Settings of ``pipeline`` with its defaults, plus ``overrides`` (checked)."""
+        return cls.from_table({"pipeline": pipeline, **overrides}, "<settings>")
 
     @classmethod
     def from_table(cls, table: Mapping[str, Any], where: str) -> "OptimizerSettings":
@@ -67,7 +94,9 @@ class OptimizerSettings:
             if key not in fields:
                 raise ConfigError(f"{where}: optimizer.{key}: unknown key (expected {', '.join(fields)})")
             default = fields[key].default
-            if isinstance(default, str):
+            if isinstance(default, bool):
+                ok = isinstance(val, bool)
+            elif isinstance(default, str):
                 ok = isinstance(val, str)
             elif isinstance(default, int) and not isinstance(default, bool):
                 ok = isinstance(val, int) and not isinstance(val, bool)
@@ -76,6 +105,9 @@ class OptimizerSettings:
             if not ok:
                 raise ConfigError(f"{where}: optimizer.{key}: expected {type(default).__name__}, got {val!r}")
             kw[key] = type(default)(val)
+        pipeline = kw.get("pipeline", cls.pipeline)
+        for key, val in PIPELINE_DEFAULTS.get(pipeline, {}).items():
+            kw.setdefault(key, val)
         s = cls(**kw)
         checks = [
             (s.pipeline in PIPELINES, "pipeline", f"one of {PIPELINES}"),
@@ -89,6 +121,12 @@ class OptimizerSettings:
             (s.cspace_weight >= 0, "cspace_weight", ">= 0"),
             (min(s.grid_n_k, s.grid_n_a, s.grid_n_b, s.grid_n_c) >= 1, "grid_n_k/a/b/c", ">= 1"),
             (s.grid_coarse_to_fine >= 0, "grid_coarse_to_fine", ">= 0"),
+            (s.surrogate_temperature >= 0, "surrogate_temperature", ">= 0"),
+            (s.polish_rounds >= 1, "polish_rounds", ">= 1"),
+            (s.polish_restarts >= 1, "polish_restarts", ">= 1"),
+            (s.polish_max_steps >= 1, "polish_max_steps", ">= 1"),
+            (s.polish_learning_rate > 0, "polish_learning_rate", "> 0"),
+            (s.polish_temperature > 0, "polish_temperature", "> 0"),
         ]
         for ok, key, want in checks:
             if not ok:
@@ -101,9 +139,16 @@ class OptimizerSettings:
         return GridSettings(n_k=self.grid_n_k, n_a=self.grid_n_a, n_b=self.grid_n_b, n_c=self.grid_n_c,
                             coarse_to_fine=self.grid_coarse_to_fine).check()
 
+    def polish_settings(self):
+        from ._polish import PolishSettings
+
+        return PolishSettings(temperature=self.polish_temperature, learning_rate=self.polish_learning_rate,
+                              max_steps=self.polish_max_steps, restarts=self.polish_restarts,
+                              seed=self.polish_seed).check()
+
     def rubber_band(self, metric: str, ik_config, stop) -> RubberBand:
         return RubberBand(
-            objective=Objective(metric, self.cspace_weight),
+            objective=Objective(metric, self.cspace_weight, self.surrogate_temperature),
             ik=ik_config,
             orientation=OrientationSettings(self.orientation_tol_deg, self.orientation_max_iters,
                                             self.orientation_start),
@@ -133,6 +178,9 @@ class Result:
     compile_time_s: float  # the Stage-1 step's XLA compilation
     init_time_s: float  # CIH + IK + DP of the initial solution, compile included
     evaluations: int  # Stage-3 probes evaluated
+    pipeline: str = "paper"
+    polish: tuple = ()  # jaxseq._polish.PolishInfo of every polish round
+    polish_time_s: float = 0.0  # wall of the polish rounds, compile excluded (also in wall_time_s)
 
     @property
     def task_names(self) -> list:
@@ -248,12 +296,41 @@ def optimize(problem: Problem, config: Optional[Config] = None, *, robot=None, r
     rba.init(prob, eps0)  # compiles the metric evaluation outside the timed loop
 
     run_state = rba.run(robot, prob, eps0, callback=callback, step_fn=compiled)
-    hist = run_state.history
+    hist, status, iterations = run_state.history, run_state.status, run_state.iteration
+    evaluations, eps = run_state.evaluations, run_state.eps
+    polish_infos, polish_s = [], 0.0
+    if settings.polish and rba.max_iterations > 0 and status is not Status.INTERRUPTED:
+        from ._polish import polish
+
+        n = int(eps.k.shape[0])
+        sweep = dataclasses.replace(rba, max_iterations=n, max_time_s=math.inf, rel_tol=0.0)
+        for _ in range(settings.polish_rounds):
+            eps_p, info = polish(robot, prob, eps, rba.objective, rba.ik, settings.polish_settings(),
+                                 return_info=True)
+            polish_infos.append(info)
+            polish_s += info.wall_s
+            compile_time += info.compile_s
+            if not info.improved:
+                break
+            # the polished tour, then one sweep: Stage 3 may switch branches where polish cannot
+            sw = sweep.run(robot, prob, eps_p, step_fn=compiled)
+            offset = hist[-1].wall_s + info.wall_s
+            rows = [r._replace(iteration=r.iteration + iterations, wall_s=r.wall_s + offset) for r in sw.history]
+            hist = hist + (rows[0]._replace(task=-2, improved=True),) + tuple(rows[1:])
+            iterations += sw.iteration
+            evaluations += sw.evaluations
+            gained = sw.cost < sw.history[0].objective
+            eps = sw.eps
+            if sw.status is Status.INTERRUPTED:
+                status = sw.status
+                break
+            if not gained:
+                break
     return Result(
         problem=problem, objective=rba.objective, order=order, prob=prob,
-        initial_eps=eps0, final_eps=run_state.eps,
+        initial_eps=eps0, final_eps=eps,
         initial=_metrics_dict(hist[0]), final=_metrics_dict(hist[-1]), history=hist,
-        status=run_state.status, iterations=run_state.iteration,
+        status=status, iterations=iterations,
         wall_time_s=hist[-1].wall_s, compile_time_s=compile_time, init_time_s=init_time,
-        evaluations=run_state.evaluations,
+        evaluations=evaluations, pipeline=settings.pipeline, polish=tuple(polish_infos), polish_time_s=polish_s,
     )

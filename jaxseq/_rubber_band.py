@@ -38,7 +38,7 @@ class Status(enum.Enum):
 
 class HistoryRow(NamedTuple):
     iteration: int  # 0 = the initial solution
-    task: int  # tour position optimised in this iteration (-1 for the initial row)
+    task: int  # tour position optimised in this iteration (-1: the initial row, -2: after a gradient polish)
     objective: float
     tspace: float
     cspace: float

@@ -1,0 +1,81 @@
+"""Seeded random instances: small ones for the tests, varied ones for ``scripts/bench_quality.py``.
+
+Both write instance JSON (:mod:`jaxseq._problem`): circles and ellipses on tilted planes in
+front of the KR 30 L16, inside its reach.  The same seed gives the same instance.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+
+def random_instance(seed: int, n_tasks: int = 4, n_points: int = 24, window=None) -> dict:
+    """Circles and ellipses of 20-60 mm on tilted planes in front of the KR30, as instance JSON."""
+    rng = np.random.default_rng(seed)
+    tasks = []
+    for t in range(n_tasks):
+        centre = np.array([rng.uniform(1.35, 1.75), rng.uniform(-0.45, 0.45), rng.uniform(0.45, 0.75)])
+        tilt = np.radians(rng.uniform(0, 25))
+        az = rng.uniform(0, 2 * np.pi)
+        normal = np.array([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)])
+        u = np.cross(normal, [0.0, 1.0, 0.0])
+        u /= np.linalg.norm(u)
+        v = np.cross(normal, u)
+        ra, rb = rng.uniform(0.01, 0.03, size=2)
+        s = np.linspace(0, 2 * np.pi, n_points, endpoint=False)
+        pts = centre + ra * np.cos(s)[:, None] * u + rb * np.sin(s)[:, None] * v
+        tasks.append({"name": f"t{t}", "points": pts.tolist(), "normals": [normal.tolist()] * n_points,
+                      "window_deg": None})
+    return {
+        "name": f"random_{seed}",
+        "tool_length": float(rng.uniform(0.2, 0.3)),
+        "window_deg": window or {"a": [30, 150], "b": [-15, 15], "c": [0, 10]},
+        "home": None,
+        "tasks": tasks,
+        "sequence": None,
+    }
+
+
+def write_instance(path, data: dict):
+    path.write_text(json.dumps(data))
+    return path
+
+
+def benchmark_instance(seed: int, n_tasks: int) -> dict:
+    """A varied instance of ``n_tasks`` contours for the quality benchmark.
+
+    Contours of 10-60 mm radius (circles, ellipses, 16-40 points) spread over a 0.6 m x
+    1.2 m x 0.4 m box in front of the robot, planes tilted up to 35 deg; every task gets
+    its own window: polar angle a from [15-45, 120-160] deg, azimuth b +-(0-30) deg and
+    roll c [0, 0-20] deg (a zero-width range fixes that angle).
+    """
+    rng = np.random.default_rng(10_000 + seed)
+    tasks = []
+    for t in range(n_tasks):
+        centre = np.array([rng.uniform(1.2, 1.8), rng.uniform(-0.6, 0.6), rng.uniform(0.35, 0.75)])
+        tilt = np.radians(rng.uniform(0, 35))
+        az = rng.uniform(0, 2 * np.pi)
+        normal = np.array([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)])
+        u = np.cross(normal, [0.0, 1.0, 0.0])
+        u /= np.linalg.norm(u)
+        v = np.cross(normal, u)
+        ra = rng.uniform(0.01, 0.06)
+        rb = ra * rng.uniform(0.4, 1.0)
+        n_points = int(rng.integers(16, 41))
+        s = np.linspace(0, 2 * np.pi, n_points, endpoint=False)
+        pts = centre + ra * np.cos(s)[:, None] * u + rb * np.sin(s)[:, None] * v
+        half_b = float(rng.choice([0.0, 10.0, 15.0, 30.0]))
+        window = {"a": [float(rng.uniform(15, 45)), float(rng.uniform(120, 160))],
+                  "b": [-half_b, half_b], "c": [0.0, float(rng.choice([0.0, 10.0, 20.0]))]}
+        tasks.append({"name": f"t{t}", "points": pts.tolist(), "normals": [normal.tolist()] * n_points,
+                      "window_deg": window})
+    return {
+        "name": f"bench_{seed}_{n_tasks}",
+        "tool_length": float(rng.uniform(0.2, 0.3)),
+        "window_deg": {"a": [30, 150], "b": [-15, 15], "c": [0, 10]},
+        "home": None,
+        "tasks": tasks,
+        "sequence": None,
+    }

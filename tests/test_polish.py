@@ -1,0 +1,125 @@
+"""The joint gradient polish (jaxseq._polish): implicit IK derivative, projection, never worse.
+
+float64 throughout (conftest).  Instances of 4 tasks share one shape, so the polish step
+compiles once for the module.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxseq
+from jaxseq._configuration import probe_goal
+from jaxseq._objective import Objective, smooth_move_time
+from jaxseq._metrics import move_time
+from jaxseq._optimize import initial_solution
+from jaxseq._polish import PolishSettings, follow_ik, from_z, goals, polish, project, reached, to_z
+from random_instances import random_instance, write_instance
+
+IK = jaxseq.IKConfig(include_2pi=True)
+OBJ = Objective("time", 0.01)
+FD_STEP = 1e-6  # m / rad of the central difference: truncation ~1e-12, rounding ~1e-10
+FD_RTOL = 1e-5  # relative agreement of dq/dt with the central difference (DLS converges to ~1e-12)
+GOAL_TOL = 1e-12  # plain-jnp goals vs the fused kernel: same formulas, float64 rounding only
+FEW = PolishSettings(max_steps=20, steps_per_check=10, restarts=3, learning_rate=0.01)
+
+
+@pytest.fixture(scope="module")
+def cases(robot, tmp_path_factory):
+    """Three random 4-task instances with their paper initial solutions."""
+    out = []
+    d = tmp_path_factory.mktemp("polish")
+    rba = jaxseq.RubberBand(objective=OBJ, ik=IK)
+    for seed in (21, 22, 23):
+        inst = random_instance(seed, n_tasks=4)
+        problem = jaxseq.load_problem(write_instance(d / f"p{seed}.json", inst))
+        _, prob, eps = initial_solution(robot, problem, rba)
+        out.append((prob, eps))
+    return out
+
+
+def _skew(w):
+    return jnp.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def test_implicit_ik_derivative_matches_finite_differences(robot):
+    rng = np.random.default_rng(0)
+    q0 = jnp.asarray(rng.uniform(-0.6, 0.6, (5, 6)) + np.array([0.0, -1.2, 1.4, 0.0, 0.8, 0.0]))
+    p0, R0 = jaxseq.fk(robot, q0)
+    v = jnp.asarray(rng.normal(size=(5, 3)))
+    w = jnp.asarray(rng.normal(size=(5, 3)))
+
+    def q_of(t):
+        p = p0 + t * v
+        R = jnp.stack([jax.scipy.linalg.expm(t * _skew(w[i])) @ R0[i] for i in range(5)])
+        return follow_ik(robot, IK, p, R, q0)
+
+    _, dq = jax.jvp(q_of, (jnp.asarray(0.0),), (jnp.asarray(1.0),))
+    fd = (q_of(jnp.asarray(FD_STEP)) - q_of(jnp.asarray(-FD_STEP))) / (2 * FD_STEP)
+    np.testing.assert_allclose(np.asarray(dq), np.asarray(fd), rtol=FD_RTOL, atol=FD_RTOL * float(jnp.abs(fd).max()))
+    # reverse mode (what the polish uses) is the transpose of the same linear map
+    ct = jnp.asarray(rng.normal(size=(5, 6)))
+    g = jax.grad(lambda t: jnp.sum(ct * q_of(t)))(jnp.asarray(0.0))
+    np.testing.assert_allclose(float(g), float(jnp.sum(ct * fd)), rtol=FD_RTOL)
+
+
+def test_goals_match_fused_kernel(cases):
+    prob, eps = cases[0]
+    p, R = goals(prob, eps.k, eps.abc)
+    p_ref, R_ref = probe_goal(prob, jnp.arange(4, dtype=jnp.int32), eps.k, eps.abc)
+    np.testing.assert_allclose(np.asarray(p), np.asarray(p_ref), atol=GOAL_TOL)
+    np.testing.assert_allclose(np.asarray(R), np.asarray(R_ref), atol=GOAL_TOL)
+
+
+def test_projection_keeps_windows(cases):
+    prob, _ = cases[0]
+    window = prob.tasks.window
+    z = jnp.asarray(np.random.default_rng(1).normal(0, 3, (4, 4)))
+    zp = project(window, z)
+    k, abc = from_z(window, zp)
+    w = np.asarray(window)
+    assert np.all((np.asarray(k) >= 0) & (np.asarray(k) < 1))
+    assert np.all((np.asarray(abc) >= w[:, :, 0] - 1e-12) & (np.asarray(abc) <= w[:, :, 1] + 1e-12))
+    np.testing.assert_allclose(np.asarray(project(window, zp)), np.asarray(zp), atol=1e-15)
+    # a point inside the window is a fixed point, k periodic
+    k_in, abc_in = jnp.asarray([0.1, 0.5, 0.9, 0.0]), jnp.asarray(w.mean(-1))
+    z_in = to_z(window, k_in, abc_in)
+    np.testing.assert_allclose(np.asarray(project(window, z_in.at[:, 0].add(3.0))), np.asarray(z_in), atol=1e-12)
+
+
+def test_smooth_time_bounds_exact_time(robot):
+    q = jnp.asarray(np.random.default_rng(2).normal(0, 1, (50, 2, 6)))
+    exact = move_time(q[:, 0], q[:, 1], robot.v_max, robot.a_max)
+    T = 0.01
+    smooth = smooth_move_time(q[:, 0], q[:, 1], robot.v_max, robot.a_max, T)
+    assert np.all(np.asarray(smooth) >= np.asarray(exact))
+    assert np.all(np.asarray(smooth) <= np.asarray(exact) + T * np.log(6) + 1e-12)
+
+
+@pytest.mark.parametrize("settings", [FEW, FEW._replace(learning_rate=5.0, seed=3)], ids=["adam", "huge-step"])
+def test_polish_never_worse_and_valid(robot, cases, settings):
+    for prob, eps in cases:
+        out, info = polish(robot, prob, eps, OBJ, IK, settings, return_info=True)
+        assert info.cost_out <= info.cost_in
+        exact = float(jaxseq._entry_points.tour_cost(prob, out, OBJ.pair_cost(prob)))
+        np.testing.assert_allclose(exact, info.cost_out, rtol=1e-12)
+        p, R = probe_goal(prob, jnp.arange(4, dtype=jnp.int32), out.k, out.abc)
+        assert bool(jnp.all(reached(robot, IK, out.q, p, R)))
+        w = np.asarray(prob.tasks.window)
+        abc = np.asarray(out.abc)
+        assert np.all((abc >= w[:, :, 0] - 1e-12) & (abc <= w[:, :, 1] + 1e-12))
+        assert np.all((np.asarray(out.k) >= 0) & (np.asarray(out.k) < 1))
+        if not info.improved:
+            assert out is eps
+    # from the paper's initial solution, a well-tuned polish finds something better
+    if settings is FEW:
+        assert any(polish(robot, prob, eps, OBJ, IK, settings, return_info=True)[1].improved
+                   for prob, eps in cases[:1])
+
+
+def test_bad_settings_are_one_line_errors():
+    with pytest.raises(ValueError, match="polish.restarts"):
+        PolishSettings(restarts=0).check()
+    with pytest.raises(ValueError, match="polish.temperature"):
+        PolishSettings(temperature=0.0).check()
