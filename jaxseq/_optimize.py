@@ -73,6 +73,7 @@ class OptimizerSettings:
     grid_n_b: int = 3
     grid_n_c: int = 2
     grid_coarse_to_fine: int = 0  # extra refinement rounds of the grid DP
+    grid_ik_chunk: int = 2048  # poses per jitted grid-IK call
     polish: bool = False  # gradient polish after the rubber band (jaxseq default: on)
     polish_rounds: int = 3  # polish / rubber-band-sweep alternations at most
     polish_restarts: int = 8  # R starts polished as one batch (restart 0 = the tour itself)
@@ -121,6 +122,7 @@ class OptimizerSettings:
             (s.cspace_weight >= 0, "cspace_weight", ">= 0"),
             (min(s.grid_n_k, s.grid_n_a, s.grid_n_b, s.grid_n_c) >= 1, "grid_n_k/a/b/c", ">= 1"),
             (s.grid_coarse_to_fine >= 0, "grid_coarse_to_fine", ">= 0"),
+            (s.grid_ik_chunk >= 1, "grid_ik_chunk", ">= 1"),
             (s.surrogate_temperature >= 0, "surrogate_temperature", ">= 0"),
             (s.polish_rounds >= 1, "polish_rounds", ">= 1"),
             (s.polish_restarts >= 1, "polish_restarts", ">= 1"),
@@ -137,7 +139,7 @@ class OptimizerSettings:
         from ._global import GridSettings
 
         return GridSettings(n_k=self.grid_n_k, n_a=self.grid_n_a, n_b=self.grid_n_b, n_c=self.grid_n_c,
-                            coarse_to_fine=self.grid_coarse_to_fine).check()
+                            coarse_to_fine=self.grid_coarse_to_fine, ik_chunk=self.grid_ik_chunk).check()
 
     def polish_settings(self):
         from ._polish import PolishSettings

@@ -312,11 +312,13 @@ def polish(robot, prob: ProblemArrays, eps: EntryPoints, objective: Objective, i
         opt_state = opt.init(z)
     carry = _Carry(z, q, opt_state, jnp.full((Rn,), jnp.inf, dt), z, q)
     steps, best_prev = 0, np.inf
+    # only these fields shape the compiled chunk: one compilation serves every other setting
+    chunk_key = PolishSettings(settings.temperature, settings.learning_rate, settings.steps_per_check)
     chunk_s = []  # wall of every chunk: the first one's excess over the second is compilation
     n_compiled = _polish_chunk._cache_size()
     while steps < settings.max_steps:
         tc = time.perf_counter()
-        carry = jax.block_until_ready(_polish_chunk(robot, ik_config, smooth, exact, settings, prob, eps, carry))
+        carry = jax.block_until_ready(_polish_chunk(robot, ik_config, smooth, exact, chunk_key, prob, eps, carry))
         chunk_s.append(time.perf_counter() - tc)
         steps += settings.steps_per_check
         best = float(jnp.min(carry.best_cost))

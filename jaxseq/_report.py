@@ -114,6 +114,28 @@ def table_one(title: str, initial: dict, final: dict, iterations: int, wall_s: f
     return "\n".join(lines)
 
 
+def table_compare(title: str, initial: dict, paper, jaxseq) -> str:
+    """Table I for two runs of the same experiment: rows T-space / Time / C-space and the
+    calculation time; columns initial (the paper's CIH solution), paper final and % of
+    initial, jaxseq final and % of initial.  ``paper``, ``jaxseq``: :class:`Result`."""
+    head = f"{'Metric':<18}{'initial':>10}{'paper final':>14}{'%':>8}{'jaxseq final':>14}{'%':>8}"
+    lines = [title, head]
+    for label, key, unit in _ROWS:
+        i, a, b = initial[key], paper.final[key], jaxseq.final[key]
+        pa, pb = (100.0 * x / i if i else float("nan") for x in (a, b))
+        lines.append(f"{label + ' (' + unit + ')':<18}{i:>10.3f}{a:>14.3f}{pa:>7.1f}%{b:>14.3f}{pb:>7.1f}%")
+
+    def calc(r):
+        return f"{r.init_time_s + r.wall_time_s:.2f} s"
+
+    lines.append(f"{'calculation time':<18}{'':>10}{calc(paper):>14}{'':>8}{calc(jaxseq):>14}")
+    for r in (paper, jaxseq):
+        lines.append(f"{r.pipeline}: objective {r.objective.describe()}; initial solution {r.init_time_s:.2f} s, "
+                     f"loop {r.wall_time_s:.2f} s (polish {r.polish_time_s:.2f} s), {r.iterations} iterations, "
+                     f"compile {r.compile_time_s:.2f} s apart")
+    return "\n".join(lines)
+
+
 def _png(fig) -> bytes:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
@@ -250,6 +272,10 @@ def result_summary(result, robot, extra: dict | None = None):
         instance_path=str(result.problem.path),
         metric=result.objective.metric,
         cspace_weight=result.objective.cspace_weight,
+        objective=result.objective.describe(),
+        pipeline=result.pipeline,
+        polish=[p._asdict() for p in result.polish],
+        polish_time_s=result.polish_time_s,
         status=result.status.value,
         initial=result.initial,
         final=result.final,

@@ -1,4 +1,4 @@
-"""The ``jaxseq`` command line: ``jaxseq run [CONFIG] [--out DIR]``, ``jaxseq init CONFIG``."""
+"""The ``jaxseq`` command line: ``jaxseq run [CONFIG] [--out DIR] [--compare]``, ``jaxseq init CONFIG``."""
 
 from __future__ import annotations
 
@@ -51,23 +51,16 @@ def _progress(total: int, quiet: bool):
     return holder, callback
 
 
-def cmd_run(args) -> int:
-    import jaxseq
-    from jaxseq._optimize import OptimizerSettings, optimize
-    from jaxseq._report import result_files, table_one, write_outputs
-    from jaxseq._rubber_band import Status
+def _run_one(cfg, robot, problem, settings, out, quiet):
+    from jaxseq._optimize import optimize
+    from jaxseq._report import result_files, write_outputs
 
-    cfg = jaxseq.load_config(args.config or _default_config())
-    robot = cfg.load_robot()
-    problem = cfg.load_problem()
-    settings = OptimizerSettings.from_table(cfg.optimizer, str(cfg.path))
     rba = settings.rubber_band(cfg.metric, cfg.ik_config(), cfg.stop)
-    out = pathlib.Path(args.out) if args.out else cfg.output_dir
     total = rba.max_iterations if rba.max_iterations < 10**9 else None
-    if not args.quiet:
-        print(f"jaxseq: {problem.name} ({len(problem.task_names)} tasks), objective {cfg.metric}, "
+    if not quiet:
+        print(f"jaxseq: {problem.name} ({len(problem.task_names)} tasks), objective {rba.objective.describe()}, "
               f"pipeline {settings.pipeline}; initial solution and compile ...", file=sys.stderr)
-    holder, callback = _progress(total, args.quiet)
+    holder, callback = _progress(total, quiet)
     try:
         res = optimize(problem, cfg, robot=robot, rba=rba, settings=settings, callback=callback)
     finally:
@@ -75,10 +68,45 @@ def cmd_run(args) -> int:
             holder["bar"].close()
     title = f"{problem.name}: min {cfg.metric} ({settings.pipeline} pipeline)"
     write_outputs(out, result_files(res, robot, title))
-    print(table_one(f"Test {problem.name}, objective: {cfg.metric}", res.initial, res.final, res.iterations,
-                    res.wall_time_s, res.compile_time_s,
-                    extra=[("Initial solution time", f"{res.init_time_s:.2f} s"), ("Status", res.status.value),
-                           ("Results", str(out))]))
+    return res
+
+
+# [optimizer] keys of the paper's method itself; --compare gives the paper run only these
+_PAPER_KEYS = ("samples_per_contour", "dk0", "dk_min", "stall_rtol", "orientation_tol_deg", "orientation_max_iters")
+
+
+def cmd_run(args) -> int:
+    import jaxseq
+    from jaxseq._optimize import OptimizerSettings
+    from jaxseq._report import table_compare, table_one
+    from jaxseq._rubber_band import Status
+
+    cfg = jaxseq.load_config(args.config or _default_config())
+    robot = cfg.load_robot()
+    problem = cfg.load_problem()
+    settings = OptimizerSettings.from_table(cfg.optimizer, str(cfg.path))
+    out = pathlib.Path(args.out) if args.out else cfg.output_dir
+    if args.compare:
+        paper_table = {k: v for k, v in cfg.optimizer.items() if k in _PAPER_KEYS}
+        paper_table["pipeline"] = "paper"
+        jaxseq_table = {**cfg.optimizer, "pipeline": "jaxseq"}
+        runs = {}
+        for name, table in (("paper", paper_table), ("jaxseq", jaxseq_table)):
+            s = OptimizerSettings.from_table(table, str(cfg.path))
+            runs[name] = _run_one(cfg, robot, problem, s, out / name, args.quiet)
+            if runs[name].status is Status.INTERRUPTED:
+                return 130
+        print(table_compare(f"Test {problem.name}, objective: {cfg.metric} (results in {out})",
+                            runs["paper"].initial, runs["paper"], runs["jaxseq"]))
+        return 0
+    res = _run_one(cfg, robot, problem, settings, out, args.quiet)
+    print(table_one(f"Test {problem.name}, objective: {res.objective.describe()}", res.initial, res.final,
+                    res.iterations, res.wall_time_s, res.compile_time_s,
+                    extra=[("Pipeline", settings.pipeline),
+                           ("Initial solution time", f"{res.init_time_s:.2f} s"),
+                           ("Gradient polish", f"{len(res.polish)} rounds, {res.polish_time_s:.2f} s"
+                            if res.polish else "off"),
+                           ("Status", res.status.value), ("Results", str(out))]))
     return 130 if res.status is Status.INTERRUPTED else 0
 
 
@@ -110,6 +138,9 @@ def main(argv=None) -> int:
     r.add_argument("config", nargs="?", help="experiment TOML file")
     r.add_argument("--out", help="output folder (default: the config's output.dir)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.add_argument("--compare", action="store_true",
+                   help="run the paper and the jaxseq pipeline, print both in one Table I, "
+                        "write each into OUT/paper and OUT/jaxseq")
     r.set_defaults(fn=cmd_run)
     i = sub.add_parser("init", help="compute and write the paper's initial solution only")
     i.add_argument("config", help="experiment TOML file")

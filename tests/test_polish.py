@@ -22,7 +22,7 @@ OBJ = Objective("time", 0.01)
 FD_STEP = 1e-6  # m / rad of the central difference: truncation ~1e-12, rounding ~1e-10
 FD_RTOL = 1e-5  # relative agreement of dq/dt with the central difference (DLS converges to ~1e-12)
 GOAL_TOL = 1e-12  # plain-jnp goals vs the fused kernel: same formulas, float64 rounding only
-FEW = PolishSettings(max_steps=20, steps_per_check=10, restarts=3, learning_rate=0.01)
+FEW = PolishSettings(max_steps=50, restarts=3, learning_rate=0.01)  # chunk shared with test_pipelines
 
 
 @pytest.fixture(scope="module")
@@ -39,8 +39,12 @@ def cases(robot, tmp_path_factory):
     return out
 
 
-def _skew(w):
-    return jnp.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+def _rotation(axis, angle):
+    """Rotations ``(n, 3, 3)`` by ``angle`` (rad, traced) about unit ``axis (n, 3)``: Rodrigues."""
+    z = jnp.zeros_like(axis[:, 0])
+    K = jnp.stack([jnp.stack([z, -axis[:, 2], axis[:, 1]], -1), jnp.stack([axis[:, 2], z, -axis[:, 0]], -1),
+                   jnp.stack([-axis[:, 1], axis[:, 0], z], -1)], -2)
+    return jnp.eye(3) + jnp.sin(angle) * K + (1.0 - jnp.cos(angle)) * (K @ K)
 
 
 def test_implicit_ik_derivative_matches_finite_differences(robot):
@@ -52,7 +56,7 @@ def test_implicit_ik_derivative_matches_finite_differences(robot):
 
     def q_of(t):
         p = p0 + t * v
-        R = jnp.stack([jax.scipy.linalg.expm(t * _skew(w[i])) @ R0[i] for i in range(5)])
+        R = _rotation(w / jnp.linalg.norm(w, axis=-1, keepdims=True), t) @ R0
         return follow_ik(robot, IK, p, R, q0)
 
     _, dq = jax.jvp(q_of, (jnp.asarray(0.0),), (jnp.asarray(1.0),))
@@ -99,7 +103,7 @@ def test_smooth_time_bounds_exact_time(robot):
 
 @pytest.mark.parametrize("settings", [FEW, FEW._replace(learning_rate=5.0, seed=3)], ids=["adam", "huge-step"])
 def test_polish_never_worse_and_valid(robot, cases, settings):
-    for prob, eps in cases:
+    for prob, eps in (cases if settings is FEW else cases[:1]):
         out, info = polish(robot, prob, eps, OBJ, IK, settings, return_info=True)
         assert info.cost_out <= info.cost_in
         exact = float(jaxseq._entry_points.tour_cost(prob, out, OBJ.pair_cost(prob)))

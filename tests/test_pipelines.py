@@ -1,0 +1,58 @@
+"""Pipeline choice: `jaxseq run --compare` end to end on a tiny config, and the pipeline defaults."""
+
+import json
+
+import pytest
+
+from jaxseq import cli
+from jaxseq._config import ConfigError
+from jaxseq._optimize import OptimizerSettings
+from random_instances import random_instance, write_instance
+
+
+def test_pipeline_defaults_and_overrides():
+    paper = OptimizerSettings.for_pipeline("paper")
+    assert paper.cspace_weight == 0.0 and not paper.polish and paper.orientation_start == "middle"
+    ours = OptimizerSettings.for_pipeline("jaxseq")
+    assert ours.cspace_weight == 0.01 and ours.polish and ours.orientation_start == "current"
+    assert OptimizerSettings.for_pipeline("jaxseq", cspace_weight=0.05, polish=False).cspace_weight == 0.05
+    with pytest.raises(ConfigError, match="optimizer.polish: expected bool"):
+        OptimizerSettings.from_table({"polish": 1}, "x.toml")
+    with pytest.raises(ConfigError, match="optimizer.polish_restarts: must be >= 1"):
+        OptimizerSettings.from_table({"polish_restarts": 0}, "x.toml")
+
+
+def test_compare_runs_both_pipelines(tmp_path, capsys):
+    write_instance(tmp_path / "inst.json", random_instance(11))
+    cfg = tmp_path / "exp.toml"
+    cfg.write_text("""
+name = "compare_test"
+metric = "time"
+[instance]
+path = "inst.json"
+[stop]
+max_iterations = 4
+[ik]
+include_2pi = true
+[optimizer]
+grid_n_k = 4
+grid_n_a = 2
+grid_n_b = 1
+grid_n_c = 1
+grid_ik_chunk = 256
+polish_max_steps = 50
+polish_restarts = 3
+polish_learning_rate = 0.01
+""")
+    out = tmp_path / "cmp"
+    assert cli.main(["run", str(cfg), "--out", str(out), "--quiet", "--compare"]) == 0
+    text = capsys.readouterr().out
+    for row in ("T-space (m)", "Time (s)", "C-space (rad)", "calculation time", "paper final", "jaxseq final"):
+        assert row in text
+    paper = json.loads((out / "paper" / "summary.json").read_text())
+    ours = json.loads((out / "jaxseq" / "summary.json").read_text())
+    assert paper["pipeline"] == "paper" and paper["cspace_weight"] == 0.0 and paper["polish"] == []
+    assert ours["pipeline"] == "jaxseq" and ours["cspace_weight"] == 0.01 and len(ours["polish"]) >= 1
+    assert "0.01 x cspace" in ours["objective"]
+    # the printed finals are the written ones
+    assert f"{paper['final']['time']:.3f}" in text and f"{ours['final']['time']:.3f}" in text
