@@ -96,6 +96,39 @@ def _sanitize(c: jax.Array) -> jax.Array:
 _BLOCK = 8  # from-nodes per block of the multi-row min-plus
 
 
+_ROWS = 8  # source nodes per loop iteration of _minplus_row (unrolled)
+
+
+def _minplus_row(pair_cost: PairCost, V, x_src, x_dst, forward: bool):
+    """``out[j] = min_i V[i] + cost(i, j)`` for ONE row of values: ``V (K_src,)``,
+    ``x_src (K_src, D)``, ``x_dst (K_dst, D)``; ``cost = pair_cost(x_src[i], x_dst[j])``
+    when ``forward``, else ``pair_cost(x_dst[j], x_src[i])`` (a backward pass).
+
+    A loop over source nodes, each one's costs to every destination an element-wise
+    vector kernel folded into a running minimum over ``(K_dst,)``.  The obvious form, a
+    fused broadcast min-reduced over the source axis, makes XLA:CPU emit a scalar
+    reduction loop per output: measured 7.3 ns a pair against 1.8 ns this way (one
+    core, float32, 15 x 2048^2 pairs, CPU time).
+    """
+    K = x_src.shape[0]
+    pad = (-K) % _ROWS
+    if pad:  # padded sources cost +inf to start from
+        V = jnp.pad(V, (0, pad), constant_values=jnp.inf)
+        x_src = jnp.pad(x_src, ((0, pad), (0, 0)), mode="edge")
+    nb = (K + pad) // _ROWS
+    Vb = V.reshape(nb, _ROWS)
+    xb = x_src.reshape(nb, _ROWS, x_src.shape[-1])
+
+    def block(b, acc):
+        for r in range(_ROWS):
+            x = xb[b, r][None, :]
+            c = pair_cost(x, x_dst) if forward else pair_cost(x_dst, x)
+            acc = jnp.minimum(acc, Vb[b, r] + _sanitize(c))
+        return acc
+
+    return jax.lax.fori_loop(0, nb, block, jnp.full((x_dst.shape[0],), jnp.inf, V.dtype))
+
+
 def _step(pair_cost: PairCost, V: jax.Array, x_from: jax.Array, x_to: jax.Array, valid_to):
     """One min-plus layer transition for a batch of DP rows.
 
@@ -111,8 +144,7 @@ def _step(pair_cost: PairCost, V: jax.Array, x_from: jax.Array, x_to: jax.Array,
     """
     S = V.shape[0]
     if S == 1:
-        C = _sanitize(pair_cost(x_from[None, :, :], x_to[:, None, :]))  # (K_to, K_from)
-        Vn = jnp.min(V[:, None, :] + C[None, :, :], axis=-1)
+        Vn = _minplus_row(pair_cost, V[0], x_from, x_to, True)[None, :]
         return jnp.where(valid_to[None, :], Vn, jnp.inf)
     C = _sanitize(pair_cost(x_from[:, None, :], x_to[None, :, :]))  # (K_from, K_to)
     C = jax.lax.optimization_barrier(C)
@@ -281,8 +313,7 @@ def _relaxed_lower_bounds(pair_cost, feats, valid, F, F_close):
 
     def back(G_next, layer):
         x_i, x_next, valid_i = layer
-        C = _sanitize(pair_cost(x_i[:, None, :], x_next[None, :, :]))  # (K_i, K_next), fused
-        G = jnp.min(C + G_next[None, :], axis=1)
+        G = _minplus_row(pair_cost, G_next, x_next, x_i, False)  # min over next nodes
         G = jnp.where(valid_i, G, jnp.inf)
         return G, G
 
