@@ -11,6 +11,17 @@ import json
 import numpy as np
 
 
+def _ellipse(centre, tilt, az, ra, rb, n_points):
+    """Points ``(n_points, 3)`` m of an ellipse with semi-axes ``ra, rb`` around ``centre``
+    on the plane whose normal is tilted by ``tilt`` rad from +z towards azimuth ``az``."""
+    normal = np.array([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)])
+    u = np.cross(normal, [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(normal, u)
+    s = np.linspace(0, 2 * np.pi, n_points, endpoint=False)
+    return centre + ra * np.cos(s)[:, None] * u + rb * np.sin(s)[:, None] * v, normal
+
+
 def random_instance(seed: int, n_tasks: int = 4, n_points: int = 24, window=None) -> dict:
     """Circles and ellipses of 20-60 mm on tilted planes in front of the KR30, as instance JSON."""
     rng = np.random.default_rng(seed)
@@ -19,13 +30,8 @@ def random_instance(seed: int, n_tasks: int = 4, n_points: int = 24, window=None
         centre = np.array([rng.uniform(1.35, 1.75), rng.uniform(-0.45, 0.45), rng.uniform(0.45, 0.75)])
         tilt = np.radians(rng.uniform(0, 25))
         az = rng.uniform(0, 2 * np.pi)
-        normal = np.array([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)])
-        u = np.cross(normal, [0.0, 1.0, 0.0])
-        u /= np.linalg.norm(u)
-        v = np.cross(normal, u)
         ra, rb = rng.uniform(0.01, 0.03, size=2)
-        s = np.linspace(0, 2 * np.pi, n_points, endpoint=False)
-        pts = centre + ra * np.cos(s)[:, None] * u + rb * np.sin(s)[:, None] * v
+        pts, normal = _ellipse(centre, tilt, az, ra, rb, n_points)
         tasks.append({"name": f"t{t}", "points": pts.tolist(), "normals": [normal.tolist()] * n_points,
                       "window_deg": None})
     return {
@@ -57,15 +63,10 @@ def benchmark_instance(seed: int, n_tasks: int) -> dict:
         centre = np.array([rng.uniform(1.2, 1.8), rng.uniform(-0.6, 0.6), rng.uniform(0.35, 0.75)])
         tilt = np.radians(rng.uniform(0, 35))
         az = rng.uniform(0, 2 * np.pi)
-        normal = np.array([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)])
-        u = np.cross(normal, [0.0, 1.0, 0.0])
-        u /= np.linalg.norm(u)
-        v = np.cross(normal, u)
         ra = rng.uniform(0.01, 0.06)
         rb = ra * rng.uniform(0.4, 1.0)
         n_points = int(rng.integers(16, 41))
-        s = np.linspace(0, 2 * np.pi, n_points, endpoint=False)
-        pts = centre + ra * np.cos(s)[:, None] * u + rb * np.sin(s)[:, None] * v
+        pts, normal = _ellipse(centre, tilt, az, ra, rb, n_points)
         half_b = float(rng.choice([0.0, 10.0, 15.0, 30.0]))
         window = {"a": [float(rng.uniform(15, 45)), float(rng.uniform(120, 160))],
                   "b": [-half_b, half_b], "c": [0.0, float(rng.choice([0.0, 10.0, 20.0]))]}

@@ -1,0 +1,123 @@
+"""Quality benchmark: the ``paper`` pipeline against the ``jaxseq`` pipeline (issue 8, item 6).
+
+Instances: the shipped test A and test B (their configs, 30 and 100 iterations), then
+``--random`` generated instances of 6-20 contours with per-task windows
+(:func:`jaxseq._random_instances.benchmark_instance`, seeds 0, 1, ...), each with
+``6 n`` iterations (the paper's budget per task of test A and B).  The metric is time;
+both pipelines get the same iteration budget.  Prints, per instance, the final time,
+C-space and wall time of both and the ratios, then the median ratios jaxseq / paper.
+
+Wall time = initial solution (CIH + IK + configuration DP, and for jaxseq the grid DP)
++ the rubber-band loop (+ gradient polish), the Stage-1 step's and the polish step's XLA
+compilation excluded, the initial solution's included unless the run is warm.  The
+shipped instances run twice (the warm run counts, ``--cold`` skips it); random
+instances run once (each has its own shapes, so every run compiles).
+
+    python scripts/bench_quality.py [--random 10] [--json quality.json] [--cold]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import pathlib
+import platform
+import statistics
+import tempfile
+import time
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+SHIPPED = (("A", "test_a.toml", 30), ("B", "test_b.toml", 100))
+
+
+def _run(problem, cfg, robot, pipeline: str, iterations: int):
+    import jaxseq
+    from jaxseq._optimize import OptimizerSettings
+
+    settings = OptimizerSettings.for_pipeline(pipeline)
+    rba = settings.rubber_band("time", cfg.ik_config(), cfg.stop)
+    rba = dataclasses.replace(rba, max_iterations=iterations, max_time_s=float("inf"), rel_tol=0.0)
+    t0 = time.perf_counter()
+    res = jaxseq.optimize(problem, robot=robot, rba=rba, settings=settings)
+    total = time.perf_counter() - t0
+    return dict(time=res.final["time"], cspace=res.final["cspace"], tspace=res.final["tspace"],
+                initial_time=res.initial["time"], wall_s=res.init_time_s + res.wall_time_s,
+                init_s=res.init_time_s, loop_s=res.wall_time_s, polish_s=res.polish_time_s,
+                compile_s=res.compile_time_s, process_s=total, iterations=res.iterations)
+
+
+def _random_sizes(count: int):
+    """``count`` contour counts spread evenly over 6..20."""
+    if count == 1:
+        return [6]
+    return [round(6 + 14 * i / (count - 1)) for i in range(count)]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--random", type=int, default=10, help="generated instances (6-20 contours)")
+    ap.add_argument("--json", default="bench_quality.json")
+    ap.add_argument("--cold", action="store_true", help="shipped instances once (no warm rerun)")
+    ap.add_argument("--skip-shipped", action="store_true")
+    args = ap.parse_args()
+    import jax
+
+    import jaxseq
+    from jaxseq._random_instances import benchmark_instance, write_instance
+
+    print(f"jaxseq quality benchmark: {platform.machine()}, {jax.device_count()} x {jax.devices()[0].platform}, "
+          f"jax {jax.__version__}, x64={jax.config.jax_enable_x64}")
+    cfg_b = jaxseq.load_config(ROOT / "configs" / "test_b.toml")
+    robot = cfg_b.load_robot()
+    cases = []
+    if not args.skip_shipped:
+        for name, fname, iters in SHIPPED:
+            cfg = jaxseq.load_config(ROOT / "configs" / fname)
+            cases.append((f"test_{name}", cfg, cfg.load_problem(), iters, not args.cold))
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix="jaxseq_quality_"))
+    for seed, n in enumerate(_random_sizes(args.random)):
+        path = write_instance(tmp / f"bench_{seed}.json", benchmark_instance(seed, n))
+        cases.append((f"random_{seed}", cfg_b, jaxseq.load_problem(path), 6 * n, False))
+
+    head = (f"{'instance':<11}{'n':>3}{'iter':>5}{'paper T':>9}{'paper C':>9}{'paper s':>9}"
+            f"{'jaxseq T':>10}{'jaxseq C':>10}{'jaxseq s':>10}{'T ratio':>9}{'C ratio':>9}")
+    print(head, flush=True)
+    rows = []
+    for label, cfg, problem, iters, warm in cases:
+        row = dict(instance=label, n=len(problem.task_names), iterations=iters, warm=warm)
+        for pipeline in ("paper", "jaxseq"):
+            r = _run(problem, cfg, robot, pipeline, iters)
+            if warm:
+                r = dict(_run(problem, cfg, robot, pipeline, iters), cold_wall_s=r["wall_s"])
+            row[pipeline] = r
+        row["time_ratio"] = row["jaxseq"]["time"] / row["paper"]["time"]
+        row["cspace_ratio"] = row["jaxseq"]["cspace"] / row["paper"]["cspace"]
+        rows.append(row)
+        p, j = row["paper"], row["jaxseq"]
+        print(f"{label:<11}{row['n']:>3}{iters:>5}{p['time']:>9.3f}{p['cspace']:>9.3f}{p['wall_s']:>9.2f}"
+              f"{j['time']:>10.3f}{j['cspace']:>10.3f}{j['wall_s']:>10.2f}{row['time_ratio']:>9.3f}"
+              f"{row['cspace_ratio']:>9.3f}", flush=True)
+    rnd = [r for r in rows if r["instance"].startswith("random")]
+    summary = {}
+    for name, sel in (("random", rnd), ("all", rows)):
+        if sel:
+            summary[name] = dict(median_time_ratio=statistics.median(r["time_ratio"] for r in sel),
+                                 median_cspace_ratio=statistics.median(r["cspace_ratio"] for r in sel),
+                                 count=len(sel))
+            s = summary[name]
+            print(f"median jaxseq/paper over {name} ({s['count']}): time {s['median_time_ratio']:.3f}, "
+                  f"C-space {s['median_cspace_ratio']:.3f}")
+    b = [r for r in rows if r["instance"] == "test_B"]
+    if b:
+        j = b[0]["jaxseq"]
+        print(f"test B jaxseq end to end{' (warm)' if b[0]['warm'] else ''}: {j['wall_s']:.2f} s "
+              f"(initial solution incl. grid DP {j['init_s']:.2f} s, RBA + polish {j['loop_s']:.2f} s, "
+              f"polish {j['polish_s']:.2f} s)")
+    out = dict(machine=platform.machine(), jax=jax.__version__, rows=rows, summary=summary)
+    pathlib.Path(args.json).write_text(json.dumps(out, indent=1))
+    print(f"wrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()
