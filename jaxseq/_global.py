@@ -40,9 +40,12 @@ with ``scripts/bench_global.py`` on the 2-core CPU while other jobs loaded it (l
 * IK of every goal (base DLS + 2pi variants, 4 chunks of 2,048 poses): 1.1 s warm, 5-7 s
   with its compilation;
 * DP ("auto" picks "prune"): two relaxed passes of 15 x 4,096^2 = 2.5e8 pair costs each,
-  measured 5-8 s per pass (20-30 ns a pair under that load, against the 7-10 ns the DP
-  module measured unloaded), then the exact stage on the survivors (36-392 nodes a layer,
-  cheap): 7-13 s warm in all.  The issue's 2 s target is NOT met here;
+  then the exact stage on the survivors (36-392 nodes a layer, cheap).  With the one-row
+  min-plus of :func:`jaxseq._layered_dp._minplus_row` (a loop of element-wise vector
+  folds; the fused minor-axis reduce it replaced made XLA:CPU emit scalar loops), pinned
+  to ONE core while other jobs loaded the machine (load average 5-6): DP 2.8-3.4 s wall
+  against 8.0-8.5 s before, grid IK + DP 2.0 s of CPU time against 4.2 s.  The issue's
+  2 s target is for the 2-core machine unloaded; we could not measure it quietly;
 * one ``coarse_to_fine`` round re-solves ~430 goals per task and re-runs the DP: it about
   doubles the cost and lowered the test-B objective from 2.136 to 2.082.
 """

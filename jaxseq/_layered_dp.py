@@ -34,7 +34,9 @@ The cycle is handled exactly, not by fixing the first layer's node:
   nodes or its work is at most ``_AUTO_DIRECT_PAIRS`` pair costs, else ``"prune"``.
 
 Measured on the 2-core CPU (``scripts/bench_dp.py``): a pair cost of the synchronous-PTP
-time metric is ~7-10 ns in float64 and dominates; ``"prune"`` costs about two fused passes
+time metric was ~7-10 ns in float64 as a fused broadcast + minor-axis min-reduce; the
+one-row passes now fold one source node at a time into a vector minimum
+(:func:`_minplus_row`, ~1.8 ns a pair in float32 on one core); ``"prune"`` costs about two fused passes
 (each pair cost evaluated twice) plus the survivors' exact stage.  The exact stage runs
 many start rows at once, where each layer's cost matrix is built once and min-reduced in
 blocks (see :func:`_step`), ~1 ns per pair and start.

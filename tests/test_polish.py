@@ -99,6 +99,16 @@ def test_smooth_time_bounds_exact_time(robot):
     smooth = smooth_move_time(q[:, 0], q[:, 1], robot.v_max, robot.a_max, T)
     assert np.all(np.asarray(smooth) >= np.asarray(exact))
     assert np.all(np.asarray(smooth) <= np.asarray(exact) + T * np.log(6) + 1e-12)
+    # the objective's surrogate is that plus the tie-breaker; .exact() switches it off
+    obj = Objective("time", 0.01, T)
+    limits = jaxseq.ProblemArrays(None, None, None, None, None, robot.v_max, robot.a_max)
+    zero = jnp.zeros((50, 3))
+    c = obj.pair_cost(limits)(q[:, 0], q[:, 1], zero, zero)
+    dq = np.asarray(q[:, 1] - q[:, 0])
+    # the smooth C-space norm sits within _NORM_EPS = 1e-9 rad of the exact one
+    np.testing.assert_allclose(np.asarray(c), np.asarray(smooth) + 0.01 * np.linalg.norm(dq, axis=-1), atol=1e-10)
+    c_exact = obj.exact().pair_cost(limits)(q[:, 0], q[:, 1], zero, zero)
+    np.testing.assert_allclose(np.asarray(c_exact), np.asarray(exact) + 0.01 * np.linalg.norm(dq, axis=-1), rtol=1e-12)
 
 
 @pytest.mark.parametrize("settings", [FEW, FEW._replace(learning_rate=5.0, seed=3)], ids=["adam", "huge-step"])
