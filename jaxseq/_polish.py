@@ -276,6 +276,10 @@ def _finish(robot, ik_config, prob, eps, k, abc, q):
     from ._configuration import probe_goal
 
     n = k.shape[0]
+    # z * scale can round one ulp past a window end: clip exactly (the IK check below decides)
+    window = prob.tasks.window
+    abc = jnp.clip(abc, window[..., 0], window[..., 1])
+    k = k - jnp.floor(k)
     p, R = probe_goal(prob, jnp.arange(n, dtype=jnp.int32), k, abc)
     base = _ik.ik_refine(robot, p, R, eps.branches, eps.branch_valid, base_config(ik_config))
     ok = jnp.all(reached(robot, ik_config, q, p, R))
