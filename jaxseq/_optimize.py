@@ -35,7 +35,7 @@ from ._entry_points import EntryPoints, ProblemArrays
 from ._goal import entry_goal
 from ._initial import initial_configurations
 from ._kinematics import fk
-from ._objective import Objective
+from ._objective import Objective, tour_metrics
 from ._orientation import OrientationSettings
 from ._position import PositionSettings, compiled_position_probes
 from ._problem import Problem, ProblemError
@@ -183,6 +183,7 @@ class Result:
     pipeline: str = "paper"
     polish: tuple = ()  # jaxseq._polish.PolishInfo of every polish round
     polish_time_s: float = 0.0  # wall of the polish rounds, compile excluded (also in wall_time_s)
+    paper_initial: Optional[dict] = None  # jaxseq pipeline: metrics of the paper's initial solution
 
     @property
     def task_names(self) -> list:
@@ -262,6 +263,11 @@ def _initial_entry_points(robot, ik_config, objective, prob, k, abc):
     return EntryPoints(k, abc, q, p, base.q, base.valid)
 
 
+@jax.jit
+def _exact_metrics(prob, eps):
+    return tour_metrics(prob, eps)
+
+
 def _metrics_dict(row) -> dict:
     return {"tspace": row.tspace, "cspace": row.cspace, "time": row.time}
 
@@ -285,9 +291,11 @@ def optimize(problem: Problem, config: Optional[Config] = None, *, robot=None, r
         rba = settings.rubber_band(config.metric, config.ik_config(), config.stop)
     t0 = time.perf_counter()
     order, prob, eps0 = initial_solution(robot, problem, rba, settings.samples_per_contour)
+    paper_initial = None
     if settings.pipeline == "jaxseq":
         from ._global import global_initial_solution
 
+        paper_initial = dict(zip(("tspace", "cspace", "time"), (float(x) for x in _exact_metrics(prob, eps0))))
         eps0 = global_initial_solution(robot, prob, eps0, rba.objective, rba.ik, settings.grid())
     jax.block_until_ready(eps0)
     init_time = time.perf_counter() - t0
@@ -335,4 +343,5 @@ def optimize(problem: Problem, config: Optional[Config] = None, *, robot=None, r
         status=status, iterations=iterations,
         wall_time_s=hist[-1].wall_s, compile_time_s=compile_time, init_time_s=init_time,
         evaluations=evaluations, pipeline=settings.pipeline, polish=tuple(polish_infos), polish_time_s=polish_s,
+        paper_initial=paper_initial,
     )

@@ -276,6 +276,7 @@ def result_summary(result, robot, extra: dict | None = None):
         pipeline=result.pipeline,
         polish=[p._asdict() for p in result.polish],
         polish_time_s=result.polish_time_s,
+        paper_initial=result.paper_initial,
         status=result.status.value,
         initial=result.initial,
         final=result.final,

@@ -100,13 +100,16 @@ def cmd_run(args) -> int:
                             runs["paper"].initial, runs["paper"], runs["jaxseq"]))
         return 0
     res = _run_one(cfg, robot, problem, settings, out, args.quiet)
+    extra = [("Pipeline", settings.pipeline)]
+    if res.paper_initial:  # the jaxseq pipeline's initial column is its grid-DP start
+        m = res.paper_initial
+        extra.append(("Paper initial solution (CIH + DP)",
+                      f"T-space {m['tspace']:.3f} m, time {m['time']:.3f} s, C-space {m['cspace']:.3f} rad"))
+    extra += [("Initial solution time", f"{res.init_time_s:.2f} s"),
+              ("Gradient polish", f"{len(res.polish)} rounds, {res.polish_time_s:.2f} s" if res.polish else "off"),
+              ("Status", res.status.value), ("Results", str(out))]
     print(table_one(f"Test {problem.name}, objective: {res.objective.describe()}", res.initial, res.final,
-                    res.iterations, res.wall_time_s, res.compile_time_s,
-                    extra=[("Pipeline", settings.pipeline),
-                           ("Initial solution time", f"{res.init_time_s:.2f} s"),
-                           ("Gradient polish", f"{len(res.polish)} rounds, {res.polish_time_s:.2f} s"
-                            if res.polish else "off"),
-                           ("Status", res.status.value), ("Results", str(out))]))
+                    res.iterations, res.wall_time_s, res.compile_time_s, extra=extra))
     return 130 if res.status is Status.INTERRUPTED else 0
 
 

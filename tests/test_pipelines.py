@@ -54,5 +54,6 @@ polish_learning_rate = 0.01
     assert paper["pipeline"] == "paper" and paper["cspace_weight"] == 0.0 and paper["polish"] == []
     assert ours["pipeline"] == "jaxseq" and ours["cspace_weight"] == 0.01 and len(ours["polish"]) >= 1
     assert "0.01 x cspace" in ours["objective"]
+    assert ours["paper_initial"] == pytest.approx(paper["initial"], rel=1e-6)  # the same CIH start
     # the printed finals are the written ones
     assert f"{paper['final']['time']:.3f}" in text and f"{ours['final']['time']:.3f}" in text
