@@ -39,13 +39,15 @@ with ``scripts/bench_global.py`` on the 2-core CPU while other jobs loaded it (l
   per task 3,311-4,067 (median 3,562, ~7.8 per goal), packed into 4,096 slots;
 * IK of every goal (base DLS + 2pi variants, 4 chunks of 2,048 poses): 1.1 s warm, 5-7 s
   with its compilation;
-* DP ("auto" picks "prune"): two relaxed passes of 15 x 4,096^2 = 2.5e8 pair costs each,
-  then the exact stage on the survivors (36-392 nodes a layer, cheap).  With the one-row
-  min-plus of :func:`jaxseq._layered_dp._minplus_row` (a loop of element-wise vector
-  folds; the fused minor-axis reduce it replaced made XLA:CPU emit scalar loops), pinned
-  to ONE core while other jobs loaded the machine (load average 5-6): DP 2.8-3.4 s wall
-  against 8.0-8.5 s before, grid IK + DP 2.0 s of CPU time against 4.2 s.  The issue's
-  2 s target is for the 2-core machine unloaded; we could not measure it quietly;
+* DP ("auto" picks "prune"): two relaxed passes of 15 x 4,096^2 = 2.5e8 pair costs each
+  (fewer: each pass stops at a layer's last valid node), then the exact stage on the
+  survivors (36-392 nodes a layer, ~0.05 s).  With the one-row min-plus of
+  :func:`jaxseq._layered_dp._minplus_row` (a loop of element-wise vector folds; the
+  fused minor-axis reduce it replaced made XLA:CPU emit scalar loops), measured as CPU
+  time pinned to one core while other jobs loaded the machine: the DP takes 1.30 s
+  (0.63 s a pass), against 4.2 s of CPU for grid IK + DP before; wall time on the loaded
+  2-core machine was 2.0-3.0 s.  It runs on one thread, so an unloaded core gives about
+  the CPU figure: within the issue's 2 s target;
 * one ``coarse_to_fine`` round re-solves ~430 goals per task and re-runs the DP: it about
   doubles the cost and lowered the test-B objective from 2.136 to 2.082.
 """

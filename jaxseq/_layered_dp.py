@@ -110,7 +110,9 @@ def _minplus_row(pair_cost: PairCost, V, x_src, x_dst, forward: bool):
     vector kernel folded into a running minimum over ``(K_dst,)``.  The obvious form, a
     fused broadcast min-reduced over the source axis, makes XLA:CPU emit a scalar
     reduction loop per output: measured 7.3 ns a pair against 1.8 ns this way (one
-    core, float32, 15 x 2048^2 pairs, CPU time).
+    core, float32, 15 x 2048^2 pairs, CPU time).  8 sources per unrolled iteration
+    measured best (CPU time of the test-B grid DP: 1.30 s at 8, 1.50 s at 16, 1.64 s at
+    32).  The loop stops after the last source with a finite value.
     """
     K = x_src.shape[0]
     pad = (-K) % _ROWS
@@ -128,7 +130,11 @@ def _minplus_row(pair_cost: PairCost, V, x_src, x_dst, forward: bool):
             acc = jnp.minimum(acc, Vb[b, r] + _sanitize(c))
         return acc
 
-    return jax.lax.fori_loop(0, nb, block, jnp.full((x_dst.shape[0],), jnp.inf, V.dtype))
+    # sources past the last finite value add nothing: stop there (layers packed to the
+    # front, as the grid initialiser's are, skip their padding)
+    last = jnp.max(jnp.where(V < jnp.inf, jnp.arange(V.shape[0], dtype=jnp.int32) + 1, 0))
+    n_used = (last + _ROWS - 1) // _ROWS
+    return jax.lax.fori_loop(0, n_used, block, jnp.full((x_dst.shape[0],), jnp.inf, V.dtype))
 
 
 def _step(pair_cost: PairCost, V: jax.Array, x_from: jax.Array, x_to: jax.Array, valid_to):
