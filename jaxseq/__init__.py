@@ -21,6 +21,7 @@ from ._kinematics import fk, fk_jacobian
 from ._objective import Objective
 from ._optimize import OptimizerSettings, Result, optimize
 from ._orientation import OrientationSettings
+from ._polish import PolishSettings, polish
 from ._position import PositionSettings
 from ._problem import Problem, ProblemError, load_problem
 from ._report import ResultError
@@ -29,9 +30,9 @@ from ._rubber_band import RubberBand, Status
 
 __all__ = [
     "Config", "ConfigError", "EntryPoints", "IKConfig", "IKSolutions", "ModelError", "Objective",
-    "OptimizerSettings", "OrientationSettings", "PositionSettings", "Problem", "ProblemArrays",
+    "OptimizerSettings", "OrientationSettings", "PolishSettings", "PositionSettings", "Problem", "ProblemArrays",
     "ProblemError", "Result", "ResultError", "Robot", "RubberBand", "Status", "add_2pi_variants",
     "fk", "fk_jacobian", "get_goal", "ik_refine", "ik_solve", "load_config", "load_problem",
-    "load_robot", "optimize",
+    "load_robot", "optimize", "polish",
 ]
 __version__ = "0.1.0"
