@@ -315,8 +315,12 @@ def optimize(problem: Problem, config: Optional[Config] = None, *, robot=None, r
         n = int(eps.k.shape[0])
         sweep = dataclasses.replace(rba, max_iterations=n, max_time_s=math.inf, rel_tol=0.0)
         for _ in range(settings.polish_rounds):
-            eps_p, info = polish(robot, prob, eps, rba.objective, rba.ik, settings.polish_settings(),
-                                 return_info=True)
+            try:
+                eps_p, info = polish(robot, prob, eps, rba.objective, rba.ik, settings.polish_settings(),
+                                     return_info=True)
+            except KeyboardInterrupt:  # as in the sweep: keep the best tour so far
+                status = Status.INTERRUPTED
+                break
             polish_infos.append(info)
             polish_s += info.wall_s
             compile_time += info.compile_s
