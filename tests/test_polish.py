@@ -4,6 +4,8 @@ float64 throughout (conftest).  Instances of 4 tasks share one shape, so the pol
 compiles once for the module.
 """
 
+import types
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -101,7 +103,7 @@ def test_smooth_time_bounds_exact_time(robot):
     assert np.all(np.asarray(smooth) <= np.asarray(exact) + T * np.log(6) + 1e-12)
     # the objective's surrogate is that plus the tie-breaker; .exact() switches it off
     obj = Objective("time", 0.01, T)
-    limits = jaxseq.ProblemArrays(None, None, None, None, None, robot.v_max, robot.a_max)
+    limits = types.SimpleNamespace(v_max=robot.v_max, a_max=robot.a_max)  # all pair_cost reads
     zero = jnp.zeros((50, 3))
     c = obj.pair_cost(limits)(q[:, 0], q[:, 1], zero, zero)
     dq = np.asarray(q[:, 1] - q[:, 0])
