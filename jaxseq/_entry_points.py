@@ -17,6 +17,11 @@ class ProblemArrays(NamedTuple):
 
     ``tasks`` is the contour pytree of :mod:`jaxseq._contour` (task ``i`` is the i-th
     of the tour).  ``home_q``/``home_p`` are only read where ``has_home`` is true.
+
+    ``n_tasks`` (traced) is the number of real tasks: a batch of problems stacks
+    instances of different sizes by padding each to a common ``n`` (tasks
+    ``n_tasks..n-1`` repeat the last real one, see :mod:`jaxseq._batch`); moves to
+    and from padded tasks weigh zero and the tour closes at task ``n_tasks - 1``.
     """
 
     tasks: object  # jaxseq._contour.Tasks
@@ -26,6 +31,7 @@ class ProblemArrays(NamedTuple):
     has_home: jax.Array  # () bool
     v_max: jax.Array  # (6,) rad/s
     a_max: jax.Array  # (6,) rad/s^2
+    n_tasks: jax.Array  # () int32, real tasks (<= the arrays' n)
 
 
 class EntryPoints(NamedTuple):
@@ -77,15 +83,19 @@ def tour_nodes(prob: ProblemArrays, eps: EntryPoints):
 def move_list(prob: ProblemArrays, n: int):
     """Every move of the tour as node-index pairs into :func:`tour_nodes`, with weights.
 
-    Returns ``(src, dst, w)``, each ``(n + 2,)``: home->EP_0, EP_j->EP_{j+1} (j < n-1),
-    EP_{n-1}->home, and the closing EP_{n-1}->EP_0.  The two home moves weigh 1 when
-    the problem has a home, the closing move when it has not.
+    ``n`` (static) is the arrays' task count, ``m = prob.n_tasks`` (traced) the real
+    one.  Returns ``(src, dst, w)``, each ``(n + 2,)``: home->EP_0, EP_j->EP_{j+1}
+    (j < n-1), EP_{m-1}->home, and the closing EP_{m-1}->EP_0.  The two home moves
+    weigh 1 when the problem has a home, the closing move when it has not; the moves
+    EP_j->EP_{j+1} with ``j + 1 >= m`` (into padding) weigh 0.
     """
     nodes = jnp.arange(1, n + 1, dtype=jnp.int32)
-    src = jnp.concatenate([jnp.array([0], jnp.int32), nodes[:-1], jnp.array([n, n], jnp.int32)])
+    m = jnp.asarray(prob.n_tasks, jnp.int32)
+    src = jnp.concatenate([jnp.array([0], jnp.int32), nodes[:-1], jnp.stack([m, m])])
     dst = jnp.concatenate([jnp.array([1], jnp.int32), nodes[1:], jnp.array([0, 1], jnp.int32)])
     h = prob.has_home.astype(prob.tool_length.dtype)
-    w = jnp.concatenate([h[None], jnp.ones(n - 1, h.dtype), h[None], (1 - h)[None]])
+    inner = (nodes[1:] <= m).astype(h.dtype)  # move EP_j -> EP_{j+1} is real iff j + 1 < m
+    w = jnp.concatenate([h[None], inner, h[None], (1 - h)[None]])
     return src, dst, w
 
 
@@ -107,13 +117,14 @@ def tour_cost(prob: ProblemArrays, eps: EntryPoints, pair_cost) -> jax.Array:
 
 def neighbours(prob: ProblemArrays, eps: EntryPoints, i, pair_cost) -> Neighbours:
     """The configurations before and after entry point ``i`` in the tour, and the cost
-    of every move that does not touch it (summed, not subtracted, so exact)."""
-    n = eps.q.shape[0]
+    of every move that does not touch it (summed, not subtracted, so exact).
+    ``i < prob.n_tasks``: a padded task has no place in the tour."""
+    m = jnp.asarray(prob.n_tasks, jnp.int32)
     q, p = tour_nodes(prob, eps)
     i = jnp.asarray(i, jnp.int32)
     node = i + 1
-    first, last = i == 0, i == n - 1
-    prev = jnp.where(first, jnp.where(prob.has_home, 0, n), node - 1)
+    first, last = i == 0, i == m - 1
+    prev = jnp.where(first, jnp.where(prob.has_home, 0, m), node - 1)
     nxt = jnp.where(last, jnp.where(prob.has_home, 0, 1), node + 1)
     c, w, src, dst = move_costs(prob, eps, pair_cost)
     untouched = (src != node) & (dst != node)

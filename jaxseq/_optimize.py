@@ -156,6 +156,7 @@ def problem_arrays(problem: Problem, robot, order) -> ProblemArrays:
         has_home=jnp.asarray(problem.home is not None),
         v_max=jnp.asarray(robot.v_max, dtype),
         a_max=jnp.asarray(robot.a_max, dtype),
+        n_tasks=jnp.asarray(len(order), jnp.int32),
     )
 
 
@@ -212,6 +213,21 @@ def _initial_entry_points(robot, ik_config, objective, prob, k, abc):
     return EntryPoints(k, abc, q, p, base.q, base.valid)
 
 
+def start(robot, problem: Problem, rba: RubberBand, settings: OptimizerSettings):
+    """The rubber band's start for ``settings.pipeline``: ``(order, prob, eps0, seconds)``.
+
+    Shared by :func:`optimize` and the sweeps (:mod:`jaxseq._sweep`).
+    """
+    t0 = time.perf_counter()
+    order, prob, eps0 = initial_solution(robot, problem, rba, settings.samples_per_contour)
+    if settings.pipeline == "jaxseq":
+        from ._global import global_initial_solution
+
+        eps0 = global_initial_solution(robot, prob, eps0, rba.objective, rba.ik, settings.grid())
+    jax.block_until_ready(eps0)
+    return order, prob, eps0, time.perf_counter() - t0
+
+
 def _metrics_dict(row) -> dict:
     return {"tspace": row.tspace, "cspace": row.cspace, "time": row.time}
 
@@ -233,14 +249,7 @@ def optimize(problem: Problem, config: Optional[Config] = None, *, robot=None, r
         if config is None:
             raise ValueError("optimize: give a config or an explicit RubberBand")
         rba = settings.rubber_band(config.metric, config.ik_config(), config.stop)
-    t0 = time.perf_counter()
-    order, prob, eps0 = initial_solution(robot, problem, rba, settings.samples_per_contour)
-    if settings.pipeline == "jaxseq":
-        from ._global import global_initial_solution
-
-        eps0 = global_initial_solution(robot, prob, eps0, rba.objective, rba.ik, settings.grid())
-    jax.block_until_ready(eps0)
-    init_time = time.perf_counter() - t0
+    order, prob, eps0, init_time = start(robot, problem, rba, settings)
 
     compiled, compile_time = None, 0.0
     if rba.max_iterations > 0:

@@ -62,10 +62,14 @@ def position_probes(robot, ik_config, objective, orientation: OrientationSetting
     return Probes(ks, jax.vmap(one)(ks))
 
 
-@functools.partial(jax.jit, static_argnames=("j",))
-def _accept(eps: EntryPoints, i, probes: Probes, j: int) -> EntryPoints:
+def accept_probe(eps: EntryPoints, i, probes: Probes, j) -> EntryPoints:
+    """``eps`` with entry point ``i`` replaced by probe ``j`` (0: ``k - dk``, 1: ``k + dk``);
+    ``i``, ``j`` traced.  Traceable; vmapped over problems by :mod:`jaxseq._batch`."""
     ch, abc = probes.result.choice, probes.result.abc
     return replace_entry(eps, i, probes.k[j], abc[j], ch.q[j], ch.p[j], ch.branches[j], ch.branch_valid[j])
+
+
+_accept = jax.jit(accept_probe)
 
 
 def compiled_position_probes(robot, ik_config, objective, orientation, prob: ProblemArrays, eps: EntryPoints):
@@ -100,6 +104,36 @@ class PositionOutcome(NamedTuple):
     evaluations: int  # Stage-3 probes evaluated
 
 
+ACCEPT, ROLLBACK, CONTINUE = "accept", "rollback", "continue"
+
+
+def probe_evaluations(iterations) -> int:
+    """Stage-3 probes behind one Stage-1 step: two starts plus six per Stage-2 iteration."""
+    return int(2 + 6 * iterations.sum())
+
+
+def decide(costs, cost_cur: float, last, dk: float, settings: PositionSettings):
+    """One decision of Alg. 2 after the probes ``k -+ dk`` cost ``costs`` (2 floats).
+
+    Returns ``(action, j, dk, last)``: ``ACCEPT`` probe ``j`` (it beats ``cost_cur``),
+    ``ROLLBACK`` (the probes' costs stopped changing, or ``dk`` fell below ``dk_min``:
+    the entry point stays), or ``CONTINUE`` with the halved ``dk``, remembering these
+    costs as ``last`` for the stall test.  The single and the batched Stage-1 loops
+    (:func:`optimize_position`, :func:`jaxseq._batch.optimize_position_batch`) both
+    decide here, so they follow the same rule.
+    """
+    costs = [float(c) for c in costs]
+    j = 0 if costs[0] < costs[1] else 1
+    if costs[j] < cost_cur:
+        return ACCEPT, j, dk, last
+    dk *= 0.5
+    scale = settings.stall_rtol * max(abs(cost_cur), 1.0)
+    stalled = last is not None and all(abs(a - b) <= scale or (a == b) for a, b in zip(costs, last))
+    if stalled or dk < settings.dk_min:
+        return ROLLBACK, j, dk, last
+    return CONTINUE, j, dk, costs
+
+
 def optimize_position(step, prob: ProblemArrays, eps: EntryPoints, i: int, cost_cur: float,
                       settings: PositionSettings) -> PositionOutcome:
     """Alg. 2 around the jitted ``step(prob, eps, i, dk) -> Probes``.  Never raises the cost."""
@@ -111,14 +145,9 @@ def optimize_position(step, prob: ProblemArrays, eps: EntryPoints, i: int, cost_
         probes = step(prob, eps, i_arr, jnp.asarray(dk, eps.k.dtype))
         n_steps += 1
         costs, iters = jax.device_get((probes.result.choice.cost, probes.result.iterations))
-        costs = [float(c) for c in costs]
-        n_evals += int(2 + 6 * iters.sum())
-        j = 0 if costs[0] < costs[1] else 1
-        if costs[j] < cost_cur:
-            return PositionOutcome(_accept(eps, i_arr, probes, j), costs[j], True, n_steps, n_evals)
-        dk *= 0.5
-        scale = settings.stall_rtol * max(abs(cost_cur), 1.0)
-        stalled = last is not None and all(abs(a - b) <= scale or (a == b) for a, b in zip(costs, last))
-        if stalled or dk < settings.dk_min:
-            return PositionOutcome(eps, cost_cur, False, n_steps, n_evals)  # rollback: EP_i unchanged
-        last = costs
+        n_evals += probe_evaluations(iters)
+        action, j, dk, last = decide(costs, cost_cur, last, dk, settings)
+        if action == ACCEPT:
+            return PositionOutcome(_accept(eps, i_arr, probes, jnp.asarray(j, jnp.int32)), float(costs[j]), True, n_steps, n_evals)
+        if action == ROLLBACK:
+            return PositionOutcome(eps, cost_cur, False, n_steps, n_evals)  # EP_i unchanged

@@ -85,21 +85,33 @@ class RubberBand:
 
     def init(self, prob: ProblemArrays, eps: EntryPoints) -> RBAState:
         row = self._row(prob, eps, 0, -1, 0.0, False)
-        return RBAState(eps, row.objective, 0, row.objective, time.perf_counter(), (row,), 0, Status.RUNNING)
+        return self.init_from_row(eps, row, time.perf_counter())
 
-    def step(self, robot, prob: ProblemArrays, state: RBAState, step_fn: Optional[Callable] = None) -> RBAState:
-        """One iteration: Stage 1 on tour position ``iteration mod n``."""
-        n = int(state.eps.k.shape[0])
-        i = state.iteration % n
-        out = optimize_position(step_fn or self.step_fn(robot), prob, state.eps, i, state.cost, self.position)
+    @staticmethod
+    def init_from_row(eps, row: HistoryRow, t_start: float) -> RBAState:
+        """The state before the first iteration, whose exact costs are ``row``."""
+        return RBAState(eps, row.objective, 0, row.objective, t_start, (row,), 0, Status.RUNNING)
+
+    def advance(self, state: RBAState, n: int, i: int, eps_new, costs_new, improved: bool,
+                evaluations: int, wall: float) -> RBAState:
+        """Book one finished iteration on task ``i`` of ``n``: the rule of record.
+
+        ``eps_new`` is Stage 1's result, ``costs_new`` its exact recomputed
+        ``(objective, tspace, cspace, time)`` (only read when ``improved``).  An
+        accepted step whose exact cost is not strictly lower is reverted: Stage 1 saw a
+        gain below the rounding of the tour sum, and the cost of record never rises.
+        The new state's last history row tells whether ``eps_new`` was kept
+        (``improved``).  Shared by :meth:`step` and :func:`jaxseq._batch.run_batch`
+        (which passes ``eps=None`` and keeps the entry points stacked itself).
+        """
         it = state.iteration + 1
-        wall = time.perf_counter() - state.t_start
-        row = self._row(prob, out.eps, it, i, wall, out.improved)
-        if out.improved and not row.objective < state.cost:
-            # Stage 1 saw a gain below the rounding of the tour sum: keep the old tour,
-            # so the cost of record (an exact recomputation) never increases
-            out = out._replace(eps=state.eps, improved=False)
-            row = self._row(prob, state.eps, it, i, wall, False)
+        if improved and float(costs_new[0]) < state.cost:
+            c = [float(x) for x in costs_new]
+            row = HistoryRow(it, i, c[0], c[1], c[2], c[3], wall, True)
+            eps = eps_new
+        else:  # the old tour: its exact costs are the last row's
+            row = state.history[-1]._replace(iteration=it, task=i, wall_s=wall, improved=False)
+            eps = state.eps
         cost = row.objective
         sweep_start = state.sweep_start_cost
         status = state.status
@@ -107,16 +119,25 @@ class RubberBand:
             if self.rel_tol > 0 and sweep_start - cost <= self.rel_tol * abs(sweep_start):
                 status = Status.CONVERGED
             sweep_start = cost
-        return state._replace(eps=out.eps, cost=cost, iteration=it, sweep_start_cost=sweep_start,
-                              history=state.history + (row,), evaluations=state.evaluations + out.evaluations,
+        return state._replace(eps=eps, cost=cost, iteration=it, sweep_start_cost=sweep_start,
+                              history=state.history + (row,), evaluations=state.evaluations + evaluations,
                               status=status)
 
-    def terminate(self, state: RBAState) -> Status:
+    def step(self, robot, prob: ProblemArrays, state: RBAState, step_fn: Optional[Callable] = None) -> RBAState:
+        """One iteration: Stage 1 on tour position ``iteration mod n``."""
+        n = int(prob.n_tasks)
+        i = state.iteration % n
+        out = optimize_position(step_fn or self.step_fn(robot), prob, state.eps, i, state.cost, self.position)
+        wall = time.perf_counter() - state.t_start
+        costs = _costs(self.objective, prob, out.eps) if out.improved else None
+        return self.advance(state, n, i, out.eps, costs, out.improved, out.evaluations, wall)
+
+    def terminate(self, state: RBAState, now: Optional[float] = None) -> Status:
         if state.status is not Status.RUNNING:
             return state.status
         if state.iteration >= self.max_iterations:
             return Status.MAX_ITERATIONS
-        if time.perf_counter() - state.t_start >= self.max_time_s:
+        if (time.perf_counter() if now is None else now) - state.t_start >= self.max_time_s:
             return Status.TIME_LIMIT
         return Status.RUNNING
 

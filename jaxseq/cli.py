@@ -1,4 +1,5 @@
-"""The ``jaxseq`` command line: ``jaxseq run [CONFIG] [--out DIR]``, ``jaxseq init CONFIG``."""
+"""The ``jaxseq`` command line: ``jaxseq run [CONFIG] [--out DIR]``, ``jaxseq init CONFIG``,
+``jaxseq sweep CONFIG``, ``jaxseq export RUN_DIR``."""
 
 from __future__ import annotations
 
@@ -103,6 +104,24 @@ def cmd_init(args) -> int:
     return 0
 
 
+def cmd_sweep(args) -> int:
+    from jaxseq._sweep import load_sweep, run_sweep, table
+
+    sweep = load_sweep(args.config)
+    out = pathlib.Path(args.out) if args.out else sweep.output_dir
+    if not args.quiet:
+        print(f"jaxseq sweep {sweep.name}: {len(sweep.cells)} cells from {sweep.base.path.name} -> {out}",
+              file=sys.stderr)
+    res = run_sweep(sweep, out, fresh=args.fresh, progress=not args.quiet)
+    if res.interrupted:
+        print(f"jaxseq: sweep interrupted; run the same command again to resume from {out / 'checkpoint.pkl'}",
+              file=sys.stderr)
+        return 130
+    print(table(res.rows))
+    print(f"Results: {out} (sweep.csv, sweep.png, sweep.json)")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="jaxseq", description="Improve robotic task sequences with freedom of execution.")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -115,6 +134,12 @@ def main(argv=None) -> int:
     i.add_argument("config", help="experiment TOML file")
     i.add_argument("--out", help="output folder")
     i.set_defaults(fn=cmd_init)
+    w = sub.add_parser("sweep", help="run a grid of experiments (windows, tool, metric, instance, seed) as batches")
+    w.add_argument("config", help="sweep TOML file (schema: jaxseq/_sweep.py)")
+    w.add_argument("--out", help="output folder (default: the sweep's output.dir)")
+    w.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint and start over")
+    w.add_argument("--quiet", action="store_true", help="no progress bars")
+    w.set_defaults(fn=cmd_sweep)
     from jaxseq._export import EXPORT_DESCRIPTION, EXPORT_HELP, FORMATS, run_cli
 
     x = sub.add_parser("export", help=EXPORT_HELP, description=EXPORT_DESCRIPTION)

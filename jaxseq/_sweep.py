@@ -1,0 +1,471 @@
+"""``jaxseq sweep CONFIG``: a grid of experiments run as batches (:mod:`jaxseq._batch`).
+
+A sweep file (TOML) names a base experiment (:mod:`jaxseq._config`: instance, stop
+rule, IK, robot, optimizer) and a grid of axes; every combination is one *cell*::
+
+    name = "sweep_windows"          # default: the file's stem
+    base = "test_b.toml"            # REQUIRED, relative to this file
+
+    [grid]                          # every axis optional; a missing one takes the base's value
+    a_half_width_deg = [0, 30, 60]  # a in [90 - h, 90 + h], h in [0, 90]
+    b_half_width_deg = [0, 15]      # b in [-h, h], h in [0, 180]
+    c_range_deg = [[0, 10]]         # c in [lo, hi]
+    tool_length = [0.25]            # m, > 0 (default: the instance's)
+    metric = ["time", "cspace"]     # objective: tspace | cspace | time
+    instance = ["instances/test_b.json"]   # relative to this file
+    seed = [0, 1, 2]                # integer >= 0, see below
+
+    [output]
+    dir = "runs/sweep_windows"      # default: runs/<name>
+
+A missing window axis takes the angle's range from the base's ``instance.window_deg``
+(which then must be given).  Cells that share their static settings (the metric; IK,
+robot and optimizer come from the base) form one batch; windows, tool length,
+instance and seed are traced and share it.
+
+Seeds: seed 0 starts a cell from the paper's initial solution (:func:`jaxseq._optimize
+.start`), exactly what ``jaxseq run`` starts from.  Seed ``s > 0`` perturbs it with a
+draw of ``numpy.random.default_rng(s)``: every entry point's ``k`` moves by a uniform
+offset in ``[-0.1, 0.1)`` (wrapped) and its ``(a, b, c)`` is drawn uniformly inside the
+cell's window; the configurations are then re-chosen by the same exact closed layered
+DP.  A task whose drawn goal the robot cannot reach keeps its unperturbed entry point.
+
+Outputs (all-or-nothing, after validating every entry point of every cell like
+``jaxseq run``): ``sweep.csv`` (one row per cell: axis values, initial and final
+metrics, iterations, status, times), ``sweep.png`` (improvement of the objective
+against the window's ``a`` half-width, one line per metric and ``b`` half-width) and
+``sweep.json`` (per cell: its axis values and ``jaxseq run``'s summary with entry
+points).  ``checkpoint.pkl`` in the output folder is rewritten atomically after the
+initial solutions and after every global iteration; running the same sweep again
+resumes from it (finished batches and iterations are not redone); ``--fresh`` ignores it.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import hashlib
+import io
+import itertools
+import os
+import pathlib
+import pickle
+import sys
+import time
+import tomllib
+from typing import Callable, Optional
+
+import numpy as np
+
+from ._config import Config, ConfigError, _Reader, _type_name, load_config
+from ._metrics import METRICS
+
+SWEEP_KEYS = {"name", "base", "grid", "output"}
+GRID_KEYS = ("a_half_width_deg", "b_half_width_deg", "c_range_deg", "tool_length", "metric", "instance", "seed")
+CHECKPOINT = "checkpoint.pkl"
+CHECKPOINT_VERSION = 1
+SEED_DK = 0.1  # seeded start: k offsets are uniform in [-SEED_DK, SEED_DK)
+
+
+@dataclasses.dataclass(frozen=True)
+class Cell:
+    """One grid point.  Angles deg (as written), tool length m (None: the instance's)."""
+
+    index: int
+    instance: pathlib.Path
+    window_deg: tuple  # ((a_lo, a_hi), (b_lo, b_hi), (c_lo, c_hi))
+    tool_length: float | None
+    metric: str
+    seed: int
+
+    def axes(self) -> dict:
+        (a0, a1), (b0, b1), (c0, c1) = self.window_deg
+        return dict(cell=self.index, instance=self.instance.stem, metric=self.metric,
+                    tool_length="" if self.tool_length is None else self.tool_length,
+                    a_half_width_deg=0.5 * (a1 - a0), b_half_width_deg=0.5 * (b1 - b0),
+                    a_lo_deg=a0, a_hi_deg=a1, b_lo_deg=b0, b_hi_deg=b1, c_lo_deg=c0, c_hi_deg=c1, seed=self.seed)
+
+    def problem(self, dtype=None):
+        """The cell's instance with its window and tool length."""
+        from ._problem import load_problem
+
+        p = load_problem(self.instance, [list(r) for r in self.window_deg], dtype=dtype)
+        return p if self.tool_length is None else dataclasses.replace(p, tool_length=self.tool_length)
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepConfig:
+    path: pathlib.Path
+    name: str
+    base: Config
+    cells: tuple
+    output_dir: pathlib.Path
+
+    def fingerprint(self) -> str:
+        """Identifies the sweep's work (base file's text and every cell), for resuming."""
+        h = hashlib.sha256(self.base.path.read_bytes())
+        h.update(repr([dataclasses.astuple(c) for c in self.cells]).encode())
+        return h.hexdigest()
+
+    def settings(self):
+        from ._optimize import OptimizerSettings
+
+        return OptimizerSettings.from_table(self.base.optimizer, str(self.base.path))
+
+    def rubber_band(self, metric: str):
+        return self.settings().rubber_band(metric, self.base.ik_config(), self.base.stop)
+
+
+def _axis(r: _Reader, grid: dict, key: str, item: Callable) -> list | None:
+    if key not in grid:
+        return None
+    vals = grid[key]
+    if not isinstance(vals, list) or not vals:
+        r.fail(f"grid.{key}: expected a non-empty array, got {_type_name(vals)}")
+    return [item(v, f"grid.{key}[{j}]") for j, v in enumerate(vals)]
+
+
+def load_sweep(path) -> SweepConfig:
+    """Load and validate a sweep file (schema in this module's docstring)."""
+    path = pathlib.Path(path)
+    r = _Reader(path)
+    if not path.is_file():
+        r.fail("sweep file not found")
+    try:
+        data = tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        r.fail(f"not valid TOML: {str(e).splitlines()[0]}")
+    for key in sorted(data):
+        if key not in SWEEP_KEYS:
+            r.fail(f"{key}: unknown key (expected {', '.join(sorted(SWEEP_KEYS))})")
+    name = r.string(data.get("name", path.stem), "name")
+    if "base" not in data:
+        r.fail("base: missing (the experiment config the cells start from)")
+    base = load_config(r.file(data["base"], "base"))
+    grid = r.table(data, "grid", set(GRID_KEYS))
+
+    def half(lo_max):
+        def f(v, where):
+            x = r.number(v, where, lo=0.0)
+            if x > lo_max:
+                r.fail(f"{where}: must be <= {lo_max:g}, got {x:g}")
+            return x
+        return f
+
+    def c_range(v, where):
+        if not isinstance(v, list) or len(v) != 2:
+            r.fail(f"{where}: expected [lower, upper] in degrees, got {_type_name(v)}")
+        lo, hi = r.number(v[0], f"{where}[0]"), r.number(v[1], f"{where}[1]")
+        if lo > hi:
+            r.fail(f"{where}: lower {lo:g} > upper {hi:g}")
+        if hi - lo > 360:
+            r.fail(f"{where}: [{lo:g}, {hi:g}] is wider than 360 degrees")
+        return (lo, hi)
+
+    def metric(v, where):
+        if v not in METRICS:
+            r.fail(f"{where}: expected one of {', '.join(METRICS)}, got {v!r}")
+        return v
+
+    a_half = _axis(r, grid, "a_half_width_deg", half(90.0))
+    b_half = _axis(r, grid, "b_half_width_deg", half(180.0))
+    c_rng = _axis(r, grid, "c_range_deg", c_range)
+    tools = _axis(r, grid, "tool_length", lambda v, w: r.number(v, w, lo=0.0, lo_open=True)) or [None]
+    metrics = _axis(r, grid, "metric", metric) or [base.metric]
+    instances = _axis(r, grid, "instance", r.file) or [base.instance]
+    seeds = _axis(r, grid, "seed", lambda v, w: r.integer(v, w, lo=0)) or [0]
+
+    bw = base.window_deg
+    for key, vals in (("a_half_width_deg", a_half), ("b_half_width_deg", b_half), ("c_range_deg", c_rng)):
+        if vals is None and bw is None:
+            r.fail(f"grid.{key}: missing, and the base config {base.path.name} has no instance.window_deg")
+    a_rng = [(90.0 - h, 90.0 + h) for h in a_half] if a_half is not None else [tuple(bw[0])]
+    b_rng = [(-h, h) for h in b_half] if b_half is not None else [tuple(bw[1])]
+    c_rng = c_rng if c_rng is not None else [tuple(bw[2])]
+
+    cells = tuple(Cell(j, inst, (a, b, c), tool, m, seed) for j, (inst, m, tool, a, b, c, seed) in enumerate(
+        itertools.product(instances, metrics, tools, a_rng, b_rng, c_rng, seeds)))
+    out = r.table(data, "output", {"dir"})
+    output_dir = pathlib.Path(r.string(out.get("dir", f"runs/{name}"), "output.dir"))
+    return SweepConfig(path, name, base, cells, output_dir)
+
+
+# ----------------------------------------------------------------------------- starts
+
+def seeded_start(robot, rba, prob, eps0, seed: int):
+    """The start of seed ``seed`` (0: ``eps0`` itself; see the module docstring)."""
+    if seed == 0:
+        return eps0
+    import jax.numpy as jnp
+
+    from ._optimize import _initial_entry_points, _goals
+    from . import _ik
+    from ._configuration import base_config
+
+    rng = np.random.default_rng(seed)
+    n = int(eps0.k.shape[0])
+    dtype = eps0.k.dtype
+    win = np.asarray(prob.tasks.window, np.float64)  # (n, 3, 2) rad
+    k = np.mod(np.asarray(eps0.k, np.float64) + rng.uniform(-SEED_DK, SEED_DK, n), 1.0)
+    abc = win[:, :, 0] + rng.uniform(0.0, 1.0, (n, 3)) * (win[:, :, 1] - win[:, :, 0])
+    p, R = _goals(prob, jnp.asarray(k, dtype), jnp.asarray(abc, dtype))
+    reach = np.asarray(_ik.ik_solve(robot, p, R, base_config(rba.ik)).valid.any(-1))
+    k = np.where(reach, k, np.asarray(eps0.k, np.float64))
+    abc = np.where(reach[:, None], abc, np.asarray(eps0.abc, np.float64))
+    return _initial_entry_points(robot, rba.ik, rba.objective, prob, jnp.asarray(k, dtype), jnp.asarray(abc, dtype))
+
+
+def _start_key(cell: Cell, rba, settings) -> tuple:
+    """What the paper's start of a cell depends on: the window enters only through its
+    middle (CIH's reachability and the start orientation), so cells that differ in
+    window half-widths share one start.  The ``jaxseq`` pipeline's grid spans the
+    whole window: there the window is part of the key."""
+    mid = tuple(0.5 * (lo + hi) for lo, hi in cell.window_deg)
+    window = cell.window_deg if settings.pipeline != "paper" else None
+    return (cell.instance, cell.tool_length, mid, window, rba.objective, rba.ik, settings)
+
+
+def cell_starts(sweep: SweepConfig, robot, cells, problems: Optional[dict] = None):
+    """Yield ``(order, prob, eps0, seconds)`` of each cell in ``cells``: the paper's
+    start (:func:`jaxseq._optimize.start`, computed once per :func:`_start_key`), then
+    the cell's seed (:func:`seeded_start`).  ``problems``: ``{index: Problem}`` already
+    loaded."""
+    import jax
+
+    from ._optimize import problem_arrays, start
+
+    settings = sweep.settings()
+    cache = {}
+    for c in cells:
+        problem = problems[c.index] if problems is not None else c.problem()
+        rba = sweep.rubber_band(c.metric)
+        key = _start_key(c, rba, settings)
+        t0 = time.perf_counter()
+        if key not in cache:
+            order, _, eps0, _ = start(robot, problem, rba, settings)
+            cache[key] = (order, eps0)
+        order, eps0 = cache[key]
+        prob = problem_arrays(problem, robot, order)
+        eps = jax.block_until_ready(seeded_start(robot, rba, prob, eps0, c.seed))
+        yield order, prob, eps, time.perf_counter() - t0
+
+
+# ----------------------------------------------------------------------------- checkpoint
+
+def _write_atomic(path: pathlib.Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _to_numpy(tree):
+    import jax
+
+    return jax.tree.map(np.asarray, jax.device_get(tree))
+
+
+@dataclasses.dataclass
+class SweepOutcome:
+    """A finished (or interrupted) sweep: one row and one summary per cell."""
+
+    sweep: SweepConfig
+    rows: list  # dicts, the columns of sweep.csv
+    summaries: list
+    interrupted: bool
+    out_dir: pathlib.Path
+    files: dict
+
+
+def run_sweep(sweep: SweepConfig, out_dir=None, *, robot=None, fresh: bool = False, progress: bool = False,
+              callback: Optional[Callable] = None, devices=None) -> SweepOutcome:
+    """Run every cell, batch by batch, resuming from ``out_dir/checkpoint.pkl``.
+
+    ``callback(states)``: after every global iteration of a batch (see
+    :func:`jaxseq._batch.run_batch`); a ``KeyboardInterrupt`` from it (or Ctrl-C) stops
+    the sweep with the checkpoint of the last finished iteration and nothing else
+    written (``interrupted=True``).  On success the outputs are written.
+    """
+    import jax
+
+    from ._batch import compile_batch, run_batch
+    from ._optimize import problem_arrays
+    from ._rubber_band import Status
+
+    out_dir = pathlib.Path(out_dir) if out_dir is not None else sweep.output_dir
+    robot = robot if robot is not None else sweep.base.load_robot()
+    settings = sweep.settings()
+    ck_path = out_dir / CHECKPOINT
+    fp = sweep.fingerprint()
+    ck = None
+    if ck_path.is_file() and not fresh:
+        try:
+            ck = pickle.loads(ck_path.read_bytes())
+        except Exception as e:  # a foreign or corrupt file: refuse rather than overwrite it
+            raise ConfigError(f"{ck_path}: unreadable checkpoint ({type(e).__name__}); rerun with --fresh") from None
+        if ck.get("version") != CHECKPOINT_VERSION or ck.get("fingerprint") != fp:
+            raise ConfigError(f"{ck_path}: checkpoint of a different sweep or version; rerun with --fresh")
+    if ck is None:
+        ck = dict(version=CHECKPOINT_VERSION, fingerprint=fp, starts={}, groups={})
+
+    def save():
+        out_dir.mkdir(parents=True, exist_ok=True)
+        _write_atomic(ck_path, pickle.dumps(ck, protocol=pickle.HIGHEST_PROTOCOL))
+
+    # initial solutions: one per distinct start, seeds drawn per cell
+    problems = {c.index: c.problem() for c in sweep.cells}
+    if progress:
+        from tqdm import tqdm
+    missing = [c for c in sweep.cells if c.index not in ck["starts"]]
+    if missing:
+        it = tqdm(missing, desc="starts", unit="cell", file=sys.stderr, dynamic_ncols=True) if progress else missing
+        for c, (order, prob, eps, init_s) in zip(it, cell_starts(sweep, robot, missing, problems)):
+            ck["starts"][c.index] = dict(order=np.asarray(order), eps0=_to_numpy(eps), init_s=init_s)
+            save()
+
+    groups = {}
+    for c in sweep.cells:
+        groups.setdefault(c.metric, []).append(c)
+    interrupted = False
+    for metric, cells in groups.items():
+        g = ck["groups"].setdefault(metric, dict(snapshot=None, final=None))
+        if g["final"] is not None:
+            continue
+        rba = sweep.rubber_band(metric)
+        probs = [problem_arrays(problems[c.index], robot, ck["starts"][c.index]["order"]) for c in cells]
+        snap = g["snapshot"]
+        eps = list(snap.eps) if snap is not None else [ck["starts"][c.index]["eps0"] for c in cells]
+        if progress:
+            sys.stderr.write(f"sweep {sweep.name}: {len(cells)} cells, objective {metric}; compiling ...\n")
+        compile_batch(robot, rba, probs, eps, devices)
+        bar = None
+        if progress:
+            total = max(min(rba.max_iterations, 10**6) - (min(s.iteration for s in snap.states) if snap else 0), 0)
+            bar = tqdm(total=total, desc=f"{metric}", unit="it", file=sys.stderr, dynamic_ncols=True)
+
+        def on_checkpoint(s, g=g):
+            g["snapshot"] = s
+            save()
+
+        def on_iteration(states, bar=bar):
+            if bar is not None and any(s.iteration for s in states):
+                bar.update(1)
+                bar.set_postfix_str(f"running {sum(s.status is Status.RUNNING for s in states)}")
+            if callback is not None:
+                callback(states)
+
+        try:
+            final = run_batch(robot, rba, probs, eps, callback=on_iteration, checkpoint=on_checkpoint,
+                              states=None if snap is None else snap.states,
+                              elapsed_s=0.0 if snap is None else snap.elapsed_s, devices=devices)
+        finally:
+            if bar is not None:
+                bar.close()
+        if any(s.status is Status.INTERRUPTED for s in final):
+            interrupted = True
+            break
+        g["final"] = [(_to_numpy(s.eps), s._replace(eps=None)) for s in final]
+        g["snapshot"] = None
+        g["cells"] = [c.index for c in cells]
+        save()
+    if interrupted:
+        return SweepOutcome(sweep, [], [], True, out_dir, {})
+    rows, summaries, files = _outputs(sweep, robot, problems, ck)
+    from ._report import write_outputs
+
+    write_outputs(out_dir, files)
+    return SweepOutcome(sweep, rows, summaries, False, out_dir, files)
+
+
+# ----------------------------------------------------------------------------- outputs
+
+CSV_FIELDS = ("cell", "instance", "metric", "tool_length", "a_half_width_deg", "b_half_width_deg", "a_lo_deg",
+              "a_hi_deg", "b_lo_deg", "b_hi_deg", "c_lo_deg", "c_hi_deg", "seed", "n_tasks",
+              "initial_tspace", "initial_cspace", "initial_time", "final_tspace", "final_cspace", "final_time",
+              "improvement_pct", "iterations", "status", "init_s", "wall_s")
+
+
+def _outputs(sweep: SweepConfig, robot, problems: dict, ck: dict):
+    """Validated rows, per-cell summaries and the rendered files (nothing written here)."""
+    import jax
+    import jax.numpy as jnp
+
+    from ._optimize import Result, _metrics_dict, problem_arrays
+    from ._report import result_summary, summary_json
+
+    final = {}
+    for metric, g in ck["groups"].items():
+        for idx, (eps, state) in zip(g["cells"], g["final"]):
+            final[idx] = (eps, state)
+    rows, summaries = [], []
+    for c in sweep.cells:
+        st = ck["starts"][c.index]
+        eps, state = final[c.index]
+        problem = problems[c.index]
+        rba = sweep.rubber_band(c.metric)
+        hist = state.history
+        res = Result(problem=problem, objective=rba.objective, order=st["order"],
+                     prob=problem_arrays(problem, robot, st["order"]),
+                     initial_eps=jax.tree.map(jnp.asarray, st["eps0"]), final_eps=jax.tree.map(jnp.asarray, eps),
+                     initial=_metrics_dict(hist[0]), final=_metrics_dict(hist[-1]), history=hist,
+                     status=state.status, iterations=state.iteration, wall_time_s=hist[-1].wall_s,
+                     compile_time_s=0.0, init_time_s=st["init_s"], evaluations=state.evaluations)
+        axes = c.axes()
+        summary, _ = result_summary(res, robot, extra=dict(sweep=sweep.name, cell=axes))
+        summaries.append(summary)
+        i0, f0 = res.initial[c.metric], res.final[c.metric]
+        rows.append(dict(axes, n_tasks=problem.n_tasks,
+                         **{f"initial_{m}": res.initial[m] for m in METRICS},
+                         **{f"final_{m}": res.final[m] for m in METRICS},
+                         improvement_pct=100.0 * (1.0 - f0 / i0) if i0 else 0.0,
+                         iterations=res.iterations, status=res.status.value, init_s=st["init_s"],
+                         wall_s=res.wall_time_s))
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=CSV_FIELDS)
+    w.writeheader()
+    w.writerows(rows)
+    files = {"sweep.csv": buf.getvalue(), "sweep.png": sweep_png(rows, sweep.name),
+             "sweep.json": summary_json(dict(sweep=sweep.name, path=str(sweep.path), base=str(sweep.base.path),
+                                             cells=summaries))}
+    return rows, summaries, files
+
+
+def sweep_png(rows: list, title: str) -> bytes:
+    """Improvement of each cell's objective (%, mean over instances, tool lengths, c
+    ranges and seeds) against the ``a`` half-width, one line per metric and ``b``
+    half-width: the plot of how much freedom of execution buys."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ._report import _png
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    lines = {}
+    for r in rows:
+        lines.setdefault((r["metric"], r["b_half_width_deg"]), {}).setdefault(r["a_half_width_deg"], []).append(
+            r["improvement_pct"])
+    for (metric, bh), pts in sorted(lines.items()):
+        xs = sorted(pts)
+        ax.plot(xs, [float(np.mean(pts[x])) for x in xs], marker="o", label=f"{metric}, b ±{bh:g}°")
+    ax.set_xlabel("half-width of the a window around 90° (deg)")
+    ax.set_ylabel("improvement of the objective (% of initial)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(title, fontsize=10)
+    return _png(fig)
+
+
+def table(rows: list) -> str:
+    """A short text table of the cells for the terminal."""
+    head = f"{'cell':>4} {'metric':<7}{'a ±':>6}{'b ±':>6}{'c':>12}{'seed':>5}{'initial':>10}{'final':>10}{'impr %':>8}{'iter':>6}"
+    lines = [head]
+    for r in rows:
+        m = r["metric"]
+        lines.append(f"{r['cell']:>4} {m:<7}{r['a_half_width_deg']:>6g}{r['b_half_width_deg']:>6g}"
+                     f"{'[' + format(r['c_lo_deg'], 'g') + ', ' + format(r['c_hi_deg'], 'g') + ']':>12}{r['seed']:>5}"
+                     f"{r['initial_' + m]:>10.4f}{r['final_' + m]:>10.4f}{r['improvement_pct']:>8.1f}{r['iterations']:>6}")
+    return "\n".join(lines)

@@ -1,0 +1,126 @@
+"""Benchmark a window sweep as ONE batch against the same cells run one after another.
+
+64 cells on test B (``configs/test_b.toml``: time metric, its IK and robot settings):
+half-width of ``a`` around 90 deg in {0, 10, ..., 70} x half-width of ``b`` in
+{0, 5, 10, 15} x ``c`` in {[0, 10], [0, 20]}, seed 0, the same stop rule for both
+sides (``--iterations``, default 100; no time limit, no rel_tol).
+
+* batched: :func:`jaxseq._batch.run_batch` on all cells; ``compile`` is
+  :func:`jaxseq._batch.compile_batch` (apart), ``wall`` the rubber-band loop only.
+* sequential: one :func:`jaxseq.optimize` per cell (what a user would write); ``wall``
+  is the sum of their rubber-band loops (``Result.wall_time_s``: the Stage-1 step is
+  compiled before the loop, once, since every cell has the same shapes), ``compile`` the
+  first call's.  ``--sequential N`` measures only the first N cells and extrapolates
+  the rate (said in the table).
+
+Initial solutions are apart from both walls (listed as ``init``: the batch shares one
+start per distinct window middle, the sequential calls compute one each).
+
+    python scripts/bench_sweep.py [--iterations 100] [--sequential 64] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import platform
+import tempfile
+import time
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+A_HALF = [0, 10, 20, 30, 40, 50, 60, 70]
+B_HALF = [0, 5, 10, 15]
+C_RANGES = [[0, 10], [0, 20]]
+
+
+def sweep_config(tmp: pathlib.Path, iterations: int) -> pathlib.Path:
+    base = (ROOT / "configs" / "test_b.toml").read_text()
+    base = base.replace('path = "instances/test_b.json"', f'path = "{ROOT / "configs" / "instances" / "test_b.json"}"')
+    base = base.replace("max_iterations = 100", f"max_iterations = {iterations}").replace(
+        "max_time_s = 600.0", "max_time_s = 1e9")
+    (tmp / "base.toml").write_text(base)
+    path = tmp / "bench_sweep.toml"
+    path.write_text(f"""
+name = "bench_sweep"
+base = "base.toml"
+[grid]
+a_half_width_deg = {A_HALF}
+b_half_width_deg = {B_HALF}
+c_range_deg = {C_RANGES}
+[output]
+dir = "{tmp / 'out'}"
+""")
+    return path
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--iterations", type=int, default=100)
+    ap.add_argument("--sequential", type=int, default=64, help="cells of the sequential baseline (<= 64)")
+    ap.add_argument("--json")
+    args = ap.parse_args()
+    import jax
+
+    import jaxseq
+    from jaxseq import _sweep
+    from jaxseq._batch import compile_batch, run_batch
+
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix="bench_sweep."))
+    sweep = _sweep.load_sweep(sweep_config(tmp, args.iterations))
+    cells = sweep.cells
+    robot = sweep.base.load_robot()
+    rba = sweep.rubber_band(sweep.base.metric)
+    settings = sweep.settings()
+    print(f"jaxseq sweep benchmark: {platform.machine()}, {jax.device_count()} x {jax.devices()[0].platform}, "
+          f"jax {jax.__version__}, {len(cells)} cells of test B, {args.iterations} iterations each", flush=True)
+
+    t0 = time.perf_counter()
+    starts = list(_sweep.cell_starts(sweep, robot, cells))
+    init_batch = time.perf_counter() - t0
+    probs = [s[1] for s in starts]
+    eps0 = [s[2] for s in starts]
+    compile_b = compile_batch(robot, rba, probs, eps0)
+    t0 = time.perf_counter()
+    finals = run_batch(robot, rba, probs, eps0)
+    wall_b = time.perf_counter() - t0
+
+    n_seq = max(1, min(args.sequential, len(cells)))
+    seq = []
+    for c in cells[:n_seq]:
+        seq.append(jaxseq.optimize(c.problem(), robot=robot, rba=rba, settings=settings))
+        print(f"  sequential {len(seq)}/{n_seq}: loop {seq[-1].wall_time_s:.2f} s", flush=True)
+    wall_s = sum(r.wall_time_s for r in seq)
+    init_s = sum(r.init_time_s for r in seq)
+    compile_s = seq[0].compile_time_s
+
+    agree = sum(abs(f.history[-1].objective - r.final[rba.objective.metric]) <= 1e-6 * abs(r.final[rba.objective.metric])
+                for f, r in zip(finals, seq))
+    rate_b = len(cells) / wall_b
+    rate_s = n_seq / wall_s
+    rows = [
+        dict(side="batched", cells=len(cells), wall_s=wall_b, cells_per_s=rate_b, compile_s=compile_b,
+             init_s=init_batch, ratio=rate_b / rate_s),
+        dict(side="sequential", cells=n_seq, wall_s=wall_s, cells_per_s=rate_s, compile_s=compile_s, init_s=init_s,
+             ratio=1.0, extrapolated_wall_64_s=wall_s * len(cells) / n_seq),
+    ]
+    print(f"{'side':<12}{'cells':>6}{'wall s':>9}{'cells/s':>9}{'ratio':>8}{'compile s':>11}{'init s':>8}")
+    for r in rows:
+        print(f"{r['side']:<12}{r['cells']:>6}{r['wall_s']:>9.2f}{r['cells_per_s']:>9.3f}{r['ratio']:>7.1f}x"
+              f"{r['compile_s']:>11.1f}{r['init_s']:>8.1f}")
+    if n_seq < len(cells):
+        print(f"(sequential: {n_seq} of {len(cells)} cells measured, rate extrapolated)")
+    print(f"final {rba.objective.metric} equal within 1e-6 (batched vs sequential): {agree} of {n_seq} cells "
+          f"(float32: a near tie may be settled differently by the rounding of a batched sum)")
+    mean_impr = sum(1 - f.history[-1].objective / f.history[0].objective for f in finals) / len(finals)
+    print(f"mean improvement of the batch: {100 * mean_impr:.1f} %")
+    if args.json:
+        pathlib.Path(args.json).write_text(json.dumps(dict(
+            machine=platform.machine(), devices=jax.device_count(), platform=jax.devices()[0].platform,
+            jax=jax.__version__, iterations=args.iterations, rows=rows, agree_1e6=agree,
+            batched_finals=[f.history[-1].objective for f in finals],
+            sequential_finals=[r.final[rba.objective.metric] for r in seq]), indent=1))
+
+
+if __name__ == "__main__":
+    main()

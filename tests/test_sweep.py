@@ -1,0 +1,255 @@
+"""Sweeps: batched rubber band over problems (padding, same answer as alone), checkpoint and
+resume, 2 forced host devices, and the sweep file's one-line errors.
+
+One small sweep (2 random instances of 4 and 3 tasks x 2 a-windows x seeds 0/1, 5
+iterations) is run once per module and shared; the optimiser's static settings equal
+those of test_rubber_band.py so the single-problem step compiles once per session.
+"""
+
+import json
+import os
+import pathlib
+import pickle
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxseq
+from jaxseq import _sweep
+from jaxseq._batch import pad_problem
+from jaxseq._entry_points import neighbours, tour_cost
+from jaxseq._optimize import OptimizerSettings
+from random_instances import random_instance, write_instance
+
+N_ITER = 5  # the 3-task instance wraps around its tour, the 4-task one does not
+SAME_RTOL = 1e-6  # the issue's bound: batched and alone differ only by the rounding of batched sums
+DEVICES_RTOL = 1e-9  # sharding splits the problem axis only: per-problem arithmetic is the same
+PAD_ATOL = 1e-12  # padded tasks add exact zeros; only the summation order of the tour sum may change
+
+
+def _write_sweep(d: pathlib.Path, extra_grid: str = "", base_extra: str = "") -> pathlib.Path:
+    write_instance(d / "i4.json", random_instance(21, n_tasks=4))
+    write_instance(d / "i3.json", random_instance(22, n_tasks=3))
+    (d / "base.toml").write_text(f"""
+metric = "time"
+[instance]
+path = "i4.json"
+window_deg = {{ a = [30, 150], b = [-15, 15], c = [0, 10] }}
+[stop]
+max_iterations = {N_ITER}
+[ik]
+include_2pi = true
+{base_extra}
+""")
+    grid = {"instance": '["i4.json", "i3.json"]', "a_half_width_deg": "[30, 60]", "seed": "[0, 1]"}
+    if extra_grid:  # replaces an axis of the same name
+        key, val = (x.strip() for x in extra_grid.split("=", 1))
+        grid[key] = val
+    grid_text = "\n".join(f"{k} = {v}" for k, v in grid.items())
+    path = d / "sweep.toml"
+    path.write_text(f"""
+name = "tiny"
+base = "base.toml"
+[grid]
+{grid_text}
+[output]
+dir = "{d / 'out'}"
+""")
+    return path
+
+
+@pytest.fixture(scope="module")
+def sweep_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("sweep")
+    return _write_sweep(d).parent
+
+
+@pytest.fixture(scope="module")
+def done(robot, sweep_dir):
+    sweep = _sweep.load_sweep(sweep_dir / "sweep.toml")
+    return _sweep.run_sweep(sweep, sweep_dir / "out", robot=robot)
+
+
+def test_outputs_validated_and_tidy(done, sweep_dir):
+    out = sweep_dir / "out"
+    assert {"sweep.csv", "sweep.png", "sweep.json", "checkpoint.pkl"} <= {p.name for p in out.iterdir()}
+    rows = (out / "sweep.csv").read_text().splitlines()
+    assert rows[0].split(",") == list(_sweep.CSV_FIELDS) and len(rows) == 1 + 8
+    assert (out / "sweep.png").read_bytes()[:4] == b"\x89PNG"
+    cells = json.loads((out / "sweep.json").read_text())["cells"]
+    assert len(cells) == 8 and all(len(c["entry_points"]) == c_n for c, c_n in
+                                   zip(cells, [r["n_tasks"] for r in done.rows]))
+    for r in done.rows:
+        assert r["iterations"] == N_ITER and r["status"] == "max_iterations"
+        assert r["final_time"] <= r["initial_time"]
+    # seed 1 starts elsewhere than seed 0 (same instance and window)
+    by = {(r["instance"], r["a_half_width_deg"], r["seed"]): r for r in done.rows}
+    assert by[("i4", 30.0, 1)]["initial_time"] != by[("i4", 30.0, 0)]["initial_time"]
+
+
+def test_each_cell_as_alone(robot, done):
+    """Every seed-0 cell of the batch ends where `jaxseq.optimize` of that cell alone ends."""
+    sweep = done.sweep
+    settings = sweep.settings()
+    for cell, row in zip(sweep.cells, done.rows):
+        if cell.seed:
+            continue  # seeded starts exist only in sweeps
+        alone = jaxseq.optimize(cell.problem(), robot=robot, rba=sweep.rubber_band(cell.metric), settings=settings)
+        assert alone.iterations == row["iterations"]
+        for m in ("tspace", "cspace", "time"):
+            np.testing.assert_allclose(row[f"final_{m}"], alone.final[m], rtol=SAME_RTOL, err_msg=f"cell {cell}")
+            np.testing.assert_allclose(row[f"initial_{m}"], alone.initial[m], rtol=SAME_RTOL)
+
+
+def test_padding_adds_exact_zero(done, robot):
+    """A problem padded with copies of its last task has the same tour cost and the same
+    neighbours of every real entry point."""
+    cell = done.sweep.cells[[r["n_tasks"] for r in done.rows].index(3)]
+    from jaxseq._optimize import initial_solution
+
+    rba = done.sweep.rubber_band("time")
+    _, prob, eps = initial_solution(robot, cell.problem(), rba)
+    big_prob, big_eps = pad_problem(prob, eps, 6, int(prob.tasks.coeffs.shape[1]) + 3)
+    for m in ("tspace", "cspace", "time"):
+        pair = jaxseq.Objective(m).pair_cost(prob)
+        np.testing.assert_allclose(tour_cost(big_prob, big_eps, pair), tour_cost(prob, eps, pair), rtol=0, atol=PAD_ATOL)
+        for i in range(3):
+            a, b = neighbours(prob, eps, i, pair), neighbours(big_prob, big_eps, i, pair)
+            for x, y in zip(a, b):
+                np.testing.assert_allclose(x, y, rtol=0, atol=PAD_ATOL)
+
+
+def test_interrupt_and_resume(robot, done, tmp_path, monkeypatch):
+    sweep = _sweep.load_sweep(_write_sweep(tmp_path))
+    out = tmp_path / "resumed"
+    seen = []
+
+    def stop_after_two(states):
+        seen.append(max(s.iteration for s in states))
+        if seen[-1] == 2:
+            raise KeyboardInterrupt
+
+    first = _sweep.run_sweep(sweep, out, robot=robot, callback=stop_after_two)
+    assert first.interrupted and not (out / "sweep.csv").exists()
+    ck = pickle.loads((out / _sweep.CHECKPOINT).read_bytes())
+    assert {s.iteration for s in ck["groups"]["time"]["snapshot"].states} == {2}
+
+    import jaxseq._optimize
+
+    def no_restart(*a, **k):
+        raise AssertionError("initial solutions must come from the checkpoint")
+
+    monkeypatch.setattr(jaxseq._optimize, "start", no_restart)
+    seen.clear()
+    second = _sweep.run_sweep(sweep, out, robot=robot, callback=lambda s: seen.append(max(x.iteration for x in s)))
+    assert not second.interrupted
+    assert seen == [2, 3, 4, 5]  # resumed after iteration 2: the first call reports the restored state
+    for a, b in zip(second.rows, done.rows):
+        for key in ("initial_time", "final_time", "final_cspace", "final_tspace", "iterations"):
+            assert a[key] == b[key], (key, a, b)
+    # a finished sweep rerun reads everything from the checkpoint
+    seen.clear()
+    third = _sweep.run_sweep(sweep, out, robot=robot, callback=lambda s: seen.append(1))
+    assert seen == [] and [r["final_time"] for r in third.rows] == [r["final_time"] for r in done.rows]
+
+
+_TWO_DEVICES = r"""
+import sys, json
+sys.path.insert(0, {tests!r})
+import jax
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_numpy_dtype_promotion", "strict")
+assert jax.device_count() == 2, jax.devices()
+from jaxseq import _sweep
+res = _sweep.run_sweep(_sweep.load_sweep({path!r}), {out!r})
+print(json.dumps([[r["final_time"], r["final_cspace"], r["iterations"]] for r in res.rows]))
+"""
+
+
+def test_two_host_devices_same_finals(done, sweep_dir, tmp_path):
+    """The seed-0 cells (2 per device) on 2 forced host devices end where they end on one.
+
+    Seeded cells are left out: one of them starts at a near tie of the time metric that
+    the rounding of a differently compiled batch settles either way (measured: it ends
+    at 0.8050 s in batches of 2, 4 and 8 on one device, at 0.8030 s alone and on 2)."""
+    path = _write_sweep(tmp_path, "seed = [0]")
+    # the subprocess resumes from a checkpoint holding the fixture's starts: it compiles
+    # and runs the sharded batch only
+    dev = _sweep.load_sweep(path)
+    full = pickle.loads((sweep_dir / "out" / _sweep.CHECKPOINT).read_bytes())
+    src = {(c.instance.name, c.window_deg, c.seed): c.index for c in done.sweep.cells}
+    starts = {c.index: full["starts"][src[(c.instance.name, c.window_deg, c.seed)]] for c in dev.cells}
+    (tmp_path / "two").mkdir()
+    (tmp_path / "two" / _sweep.CHECKPOINT).write_bytes(pickle.dumps(dict(
+        version=_sweep.CHECKPOINT_VERSION, fingerprint=dev.fingerprint(), starts=starts, groups={})))
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    code = _TWO_DEVICES.format(tests=str(pathlib.Path(__file__).parent), path=str(path), out=str(tmp_path / "two"))
+    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    two = json.loads(proc.stdout.strip().splitlines()[-1])
+    one = [[r["final_time"], r["final_cspace"], r["iterations"]] for r in done.rows if r["seed"] == 0]
+    assert len(two) == len(one) == 4
+    np.testing.assert_allclose(np.array(two), np.array(one), rtol=DEVICES_RTOL)
+
+
+@pytest.mark.parametrize("grid, base_extra, message", [
+    ("bogus = [1]", "", "grid.bogus: unknown key"),
+    ("", "", None),
+    ("b_half_width_deg = [-5]", "", "grid.b_half_width_deg[0]: must be >= 0"),
+    ("c_range_deg = [[10, 0]]", "", "grid.c_range_deg[0]: lower 10 > upper 0"),
+    ("metric = ['speed']", "", "grid.metric[0]: expected one of"),
+    ("tool_length = [0]", "", "grid.tool_length[0]: must be > 0"),
+    ("seed = [1.5]", "", "grid.seed[0]: expected an integer"),
+])
+def test_sweep_file_errors(tmp_path, grid, base_extra, message):
+    path = _write_sweep(tmp_path, grid, base_extra)
+    if message is None:
+        assert len(_sweep.load_sweep(path).cells) == 8
+        return
+    with pytest.raises(jaxseq.ConfigError) as e:
+        _sweep.load_sweep(path)
+    assert str(e.value).startswith(str(path)) and message in str(e.value) and "\n" not in str(e.value)
+
+
+def test_sweep_file_structural_errors(tmp_path):
+    path = _write_sweep(tmp_path)
+    cases = {
+        "extra = 1\nbase = 'base.toml'": "extra: unknown key",
+        "name = 'x'": "base: missing",
+        "base = 'nope.toml'": "base: file not found",
+        "base = 'base.toml'\n[grid]\na_half_width_deg = [91]": "grid.a_half_width_deg[0]: must be <= 90",
+        "base = 'base.toml'\n[grid]\nseed = []": "grid.seed: expected a non-empty array",
+    }
+    for text, message in cases.items():
+        path.write_text(text)
+        with pytest.raises(jaxseq.ConfigError) as e:
+            _sweep.load_sweep(path)
+        assert str(e.value).startswith(str(path)) and message in str(e.value), e.value
+    # a base without a window override needs every window axis
+    (tmp_path / "base.toml").write_text('[instance]\npath = "i4.json"\n')
+    path.write_text("base = 'base.toml'\n[grid]\na_half_width_deg = [10]")
+    with pytest.raises(jaxseq.ConfigError, match="grid.b_half_width_deg: missing, and the base config"):
+        _sweep.load_sweep(path)
+
+
+def test_checkpoint_of_another_sweep_is_refused(done, sweep_dir, tmp_path):
+    path = _write_sweep(tmp_path, "b_half_width_deg = [5]")
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / _sweep.CHECKPOINT).write_bytes((sweep_dir / "out" / _sweep.CHECKPOINT).read_bytes())
+    with pytest.raises(jaxseq.ConfigError, match="checkpoint of a different sweep"):
+        _sweep.run_sweep(_sweep.load_sweep(path), out)
+
+
+def test_cli_sweep_error_is_one_line(tmp_path, capsys):
+    from jaxseq import cli
+
+    bad = tmp_path / "s.toml"
+    bad.write_text("base = 'missing.toml'")
+    assert cli.main(["sweep", str(bad), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("jaxseq: error:") and "base: file not found" in err and "\n" not in err
