@@ -7,13 +7,16 @@ a leading axis and every Stage-1 step of all of them is ONE jitted call: the
 single-problem :func:`jaxseq._position.position_probes` under ``jax.vmap``, so Stage
 1/2/3 have one implementation.
 
-The Python loop steps every problem once per global iteration; problem ``p`` works on
-its OWN task ``iteration_p mod n_p``, so its sequence of tasks, decisions and results
-is the one it gets alone through :meth:`jaxseq.RubberBand.run` (up to the rounding of
-a batched reduction).  Stage 1's halving loop is masked per problem (own ``dk``, own
-stall memory), and decides with the same :func:`jaxseq._position.decide`; each
-iteration is booked with the same :meth:`jaxseq.RubberBand.advance` (exact recheck,
-convergence) and stopped with the same :meth:`jaxseq.RubberBand.terminate`.
+The Python loop makes one Stage-1 halving round of every running problem per batched
+call; problem ``p`` works on its OWN task ``iteration_p mod n_p`` with its own ``dk``
+and stall memory, and decides with the same :func:`jaxseq._position.decide` as
+:func:`jaxseq._position.optimize_position`.  A problem that has decided books its
+iteration with the same :meth:`jaxseq.RubberBand.advance` (exact recheck, convergence)
+and, unless :meth:`jaxseq.RubberBand.terminate` stops it, starts its next iteration in
+the next call, without waiting for the others' halving.  So each problem's sequence of
+tasks, decisions and results is the one it gets alone through
+:meth:`jaxseq.RubberBand.run` (up to the rounding of a batched reduction); problems
+only drift apart in how many iterations they have done at a given moment.
 
 Padding: problems with fewer tasks (or spline pieces) are padded by repeating their
 last real task; ``ProblemArrays.n_tasks`` keeps the real count, so padded tasks add
@@ -36,7 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._entry_points import EntryPoints, ProblemArrays
-from ._position import ACCEPT, ROLLBACK, PositionSettings, accept_probe, decide, position_probes, probe_evaluations
+from ._position import ACCEPT, ROLLBACK, accept_probe, decide, position_probes, probe_evaluations
 from ._rubber_band import RBAState, RubberBand, Status, _costs
 
 AXIS = "problems"
@@ -140,54 +143,6 @@ def batched_costs(objective, prob, eps):
     return jax.vmap(lambda p, e: _costs(objective, p, e))(prob, eps)
 
 
-# ----------------------------------------------------------------------------- Stage 1, masked
-
-class BatchPositionOutcome(NamedTuple):
-    eps: EntryPoints  # stacked; rows of problems that did not accept are unchanged
-    cost: np.ndarray  # (P,) Stage 1's cost of the outcome
-    improved: np.ndarray  # (P,) bool
-    steps: np.ndarray  # (P,) Stage-1 steps taken
-    evaluations: np.ndarray  # (P,) Stage-3 probes evaluated
-
-
-def optimize_position_batch(step, prob: ProblemArrays, eps: EntryPoints, i: np.ndarray, cost_cur: np.ndarray,
-                            active: np.ndarray, settings: PositionSettings, put: Callable = lambda x: x
-                            ) -> BatchPositionOutcome:
-    """Alg. 2 for every ``active`` problem at once, each on its own entry point ``i[p]``.
-
-    ``step(prob, eps, i (P,), dk (P,)) -> Probes (P, ...)`` is the batched Stage-1 step.
-    Each problem keeps its own ``dk`` and stall memory and stops on its own decision
-    (:func:`jaxseq._position.decide`); the loop runs while any problem is undecided, and
-    a decided or inactive problem's probes in later rounds are ignored.
-    """
-    P = len(i)
-    dk = np.full(P, settings.dk0, np.float64)
-    last = [None] * P
-    pending = np.array(active, bool)
-    improved = np.zeros(P, bool)
-    cost = np.array(cost_cur, np.float64)
-    steps = np.zeros(P, np.int64)
-    evals = np.zeros(P, np.int64)
-    i_arr = put(jnp.asarray(i, jnp.int32))
-    out = eps
-    while pending.any():
-        probes = step(prob, eps, i_arr, put(jnp.asarray(dk, eps.k.dtype)))
-        costs, iters = jax.device_get((probes.result.choice.cost, probes.result.iterations))
-        accept = np.zeros(P, bool)
-        j_arr = np.zeros(P, np.int32)
-        for p in np.flatnonzero(pending):
-            steps[p] += 1
-            evals[p] += probe_evaluations(iters[p])
-            action, j, dk[p], last[p] = decide(costs[p], cost_cur[p], last[p], dk[p], settings)
-            if action == ACCEPT:
-                accept[p], j_arr[p], improved[p], cost[p] = True, j, True, float(costs[p][j])
-            if action in (ACCEPT, ROLLBACK):
-                pending[p] = False
-        if accept.any():
-            out = _accept_masked(out, i_arr, probes, put(jnp.asarray(j_arr)), put(jnp.asarray(accept)))
-    return BatchPositionOutcome(out, cost, improved, steps, evals)
-
-
 # ----------------------------------------------------------------------------- Alg. 1, batched
 
 def compile_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: Sequence[EntryPoints],
@@ -219,7 +174,7 @@ def compile_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: 
 
 
 class BatchSnapshot(NamedTuple):
-    """A resumable picture of a batch after a whole global iteration (picklable).
+    """A resumable picture of a batch: its booked iterations (picklable).
 
     ``eps[p]``: problem ``p``'s entry points (NumPy, real tasks only); ``states[p]``:
     its :class:`RBAState` with ``eps=None``; ``elapsed_s``: loop time so far.
@@ -237,16 +192,19 @@ def run_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: Sequ
 
     ``probs``/``eps0``: one problem (tour order) and its start per entry, any task
     counts.  Static settings come from ``rba`` (one objective, IK config, ... for all).
-    ``callback(states)`` runs after the initial evaluation and after every global
-    iteration with the per-problem states (``eps=None``); ``checkpoint(snapshot)``
-    (a :class:`BatchSnapshot`) runs just before it.  To resume, pass a snapshot's
+    ``callback(states)`` runs after the initial evaluation and after every batched
+    round in which some problem finished an iteration, with the per-problem states
+    (``eps=None``); ``checkpoint(snapshot)`` (a :class:`BatchSnapshot`: booked
+    iterations only) runs just before it.  To resume, pass a snapshot's
     ``eps`` as ``eps0``, its ``states`` and ``elapsed_s``.  ``devices``: default
     ``jax.devices()``, the problem axis is sharded over them.
 
     Per problem the stopping rules of ``rba`` apply as alone (``max_iterations``,
     ``rel_tol`` -> CONVERGED, ``max_time_s`` counted from the batch's start).  Ctrl-C
     (or a ``KeyboardInterrupt`` from a callback) returns the states of the last
-    completed iteration, the running ones marked INTERRUPTED.
+    booked iterations, the running ones marked INTERRUPTED; a resumed run redoes only
+    the iterations that were under way (Stage 1 of an iteration depends on the booked
+    state only, so they end the same).
     """
     devices = list(jax.devices() if devices is None else devices)
     put = _placer(devices)
@@ -280,31 +238,57 @@ def run_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: Sequ
         if callback is not None:
             callback(tuple(states))
 
+    # Stage 1 of every problem, one halving round per batched call.  A problem that has
+    # decided books its iteration and starts its next one in the next call: nobody
+    # waits for the slowest problem's halving (measured on 64 cells of test B: the
+    # slowest took 2-4x the mean number of rounds).
+    P_pad = int(eps_b.k.shape[0])
+    dk = np.full(P_pad, rba.position.dk0, np.float64)
+    last = [None] * P_pad
+    evals = np.zeros(P_pad, np.int64)
+    mid = np.zeros(P_pad, bool)  # inside an iteration: Stage 1 has not decided yet
     final_status = [None] * P
     try:
         report()
         while True:
             now = time.perf_counter()
-            status = [rba.terminate(s, now) for s in states]
-            active = np.array([st is Status.RUNNING for st in status] + [False] * (eps_b.k.shape[0] - P))
+            status = [Status.RUNNING if mid[p] else rba.terminate(s, now) for p, s in enumerate(states)]
+            active = np.array([st is Status.RUNNING for st in status] + [False] * (P_pad - P))
             if not active.any():
                 final_status = status
                 break
-            i = np.array([s.iteration % n for s, n in zip(states, n_real)] + [0] * (len(active) - P))
-            cost = np.array([s.cost for s in states] + [0.0] * (len(active) - P))
-            out = optimize_position_batch(step, prob_b, eps_b, i, cost, active, rba.position, put)
+            mid |= active
+            i = np.array([s.iteration % n for s, n in zip(states, n_real)] + [0] * (P_pad - P), np.int32)
+            i_arr = put(jnp.asarray(i))
+            probes = step(prob_b, eps_b, i_arr, put(jnp.asarray(dk, eps_b.k.dtype)))
+            costs, iters = jax.device_get((probes.result.choice.cost, probes.result.iterations))
+            accept = np.zeros(P_pad, bool)
+            done = np.zeros(P_pad, bool)
+            j_arr = np.zeros(P_pad, np.int32)
+            for p in np.flatnonzero(active):
+                evals[p] += probe_evaluations(iters[p])
+                action, j, dk[p], last[p] = decide(costs[p], states[p].cost, last[p], dk[p], rba.position)
+                accept[p], j_arr[p], done[p] = action == ACCEPT, j, action in (ACCEPT, ROLLBACK)
+            if not done.any():
+                continue
+            new_costs = None
+            eps_acc = eps_b
+            if accept.any():
+                eps_acc = _accept_masked(eps_b, i_arr, probes, put(jnp.asarray(j_arr)), put(jnp.asarray(accept)))
+                new_costs = np.asarray(jax.device_get(batched_costs(rba.objective, prob_b, eps_acc)), np.float64)
             wall = time.perf_counter() - t_start
-            new_costs = (np.asarray(jax.device_get(batched_costs(rba.objective, prob_b, out.eps)), np.float64)
-                         if out.improved.any() else None)
-            keep = np.zeros(len(active), bool)
+            keep = np.zeros(P_pad, bool)
             new_states = list(states)
-            for p in np.flatnonzero(active[:P]):
+            for p in np.flatnonzero(done):
                 new_states[p] = rba.advance(states[p], n_real[p], int(i[p]), None,
-                                            None if new_costs is None else new_costs[:, p], bool(out.improved[p]),
-                                            int(out.evaluations[p]), wall)
+                                            None if new_costs is None else new_costs[:, p], bool(accept[p]),
+                                            int(evals[p]), wall)
                 keep[p] = new_states[p].history[-1].improved
-            new_eps = _select(put(jnp.asarray(keep)), out.eps, eps_b) if keep.any() else eps_b
-            states, eps_b = new_states, new_eps  # together: an interrupt leaves both at one iteration
+            new_eps = _select(put(jnp.asarray(keep)), eps_acc, eps_b) if keep.any() else eps_b
+            states, eps_b = new_states, new_eps  # together: an interrupt leaves both consistent
+            dk[done], evals[done], mid[done] = rba.position.dk0, 0, False
+            for p in np.flatnonzero(done):
+                last[p] = None
             report()
     except KeyboardInterrupt:
         now = time.perf_counter()

@@ -119,7 +119,7 @@ def decide(costs, cost_cur: float, last, dk: float, settings: PositionSettings):
     ``ROLLBACK`` (the probes' costs stopped changing, or ``dk`` fell below ``dk_min``:
     the entry point stays), or ``CONTINUE`` with the halved ``dk``, remembering these
     costs as ``last`` for the stall test.  The single and the batched Stage-1 loops
-    (:func:`optimize_position`, :func:`jaxseq._batch.optimize_position_batch`) both
+    (:func:`optimize_position`, :func:`jaxseq._batch.run_batch`) both
     decide here, so they follow the same rule.
     """
     costs = [float(c) for c in costs]

@@ -35,8 +35,8 @@ Outputs (all-or-nothing, after validating every entry point of every cell like
 metrics, iterations, status, times), ``sweep.png`` (improvement of the objective
 against the window's ``a`` half-width, one line per metric and ``b`` half-width) and
 ``sweep.json`` (per cell: its axis values and ``jaxseq run``'s summary with entry
-points).  ``checkpoint.pkl`` in the output folder is rewritten atomically after the
-initial solutions and after every global iteration; running the same sweep again
+points).  ``checkpoint.pkl`` in the output folder is rewritten atomically after each
+initial solution and whenever a cell finishes an iteration; running the same sweep again
 resumes from it (finished batches and iterations are not redone); ``--fresh`` ignores it.
 """
 
@@ -283,10 +283,10 @@ def run_sweep(sweep: SweepConfig, out_dir=None, *, robot=None, fresh: bool = Fal
               callback: Optional[Callable] = None, devices=None) -> SweepOutcome:
     """Run every cell, batch by batch, resuming from ``out_dir/checkpoint.pkl``.
 
-    ``callback(states)``: after every global iteration of a batch (see
+    ``callback(states)``: whenever a cell of a batch has finished an iteration (see
     :func:`jaxseq._batch.run_batch`); a ``KeyboardInterrupt`` from it (or Ctrl-C) stops
-    the sweep with the checkpoint of the last finished iteration and nothing else
-    written (``interrupted=True``).  On success the outputs are written.
+    the sweep with the checkpoint of the booked iterations and nothing else written
+    (``interrupted=True``).  On success the outputs are written.
     """
     import jax
 
@@ -341,17 +341,21 @@ def run_sweep(sweep: SweepConfig, out_dir=None, *, robot=None, fresh: bool = Fal
             sys.stderr.write(f"sweep {sweep.name}: {len(cells)} cells, objective {metric}; compiling ...\n")
         compile_batch(robot, rba, probs, eps, devices)
         bar = None
+        done_its = [sum(s.iteration for s in snap.states) if snap is not None else 0]
         if progress:
-            total = max(min(rba.max_iterations, 10**6) - (min(s.iteration for s in snap.states) if snap else 0), 0)
-            bar = tqdm(total=total, desc=f"{metric}", unit="it", file=sys.stderr, dynamic_ncols=True)
+            cap = min(rba.max_iterations, 10**6)
+            bar = tqdm(total=cap * len(cells), initial=done_its[0], desc=f"{metric} ({len(cells)} cells)",
+                       unit="it", file=sys.stderr, dynamic_ncols=True)
 
         def on_checkpoint(s, g=g):
             g["snapshot"] = s
             save()
 
         def on_iteration(states, bar=bar):
-            if bar is not None and any(s.iteration for s in states):
-                bar.update(1)
+            if bar is not None:
+                n = sum(s.iteration for s in states)
+                bar.update(n - done_its[0])
+                done_its[0] = n
                 bar.set_postfix_str(f"running {sum(s.status is Status.RUNNING for s in states)}")
             if callback is not None:
                 callback(states)

@@ -10,8 +10,8 @@ sides (``--iterations``, default 100; no time limit, no rel_tol).
 * sequential: one :func:`jaxseq.optimize` per cell (what a user would write); ``wall``
   is the sum of their rubber-band loops (``Result.wall_time_s``: the Stage-1 step is
   compiled before the loop, once, since every cell has the same shapes), ``compile`` the
-  first call's.  ``--sequential N`` measures only the first N cells and extrapolates
-  the rate (said in the table).
+  first call's.  ``--sequential N`` measures only N cells spread evenly over the grid
+  and extrapolates the rate (said in the table).
 
 Initial solutions are apart from both walls (listed as ``init``: the batch shares one
 start per distinct window middle, the sequential calls compute one each).
@@ -61,6 +61,7 @@ def main() -> None:
     ap.add_argument("--json")
     args = ap.parse_args()
     import jax
+    import numpy as np
 
     import jaxseq
     from jaxseq import _sweep
@@ -81,13 +82,32 @@ def main() -> None:
     probs = [s[1] for s in starts]
     eps0 = [s[2] for s in starts]
     compile_b = compile_batch(robot, rba, probs, eps0)
+    # profile: count the batched Stage-1 calls and the time spent inside them
+    from jaxseq import _batch
+
+    inner = _batch.batched_position_probes
+    prof = dict(calls=0, step_s=0.0, stage2_max=[])
+
+    def counted(*a):
+        t = time.perf_counter()
+        out = jax.block_until_ready(inner(*a))
+        prof["calls"] += 1
+        prof["step_s"] += time.perf_counter() - t
+        prof["stage2_max"].append(int(np.asarray(out.result.iterations).max()))
+        return out
+
+    _batch.batched_position_probes = counted
     t0 = time.perf_counter()
     finals = run_batch(robot, rba, probs, eps0)
     wall_b = time.perf_counter() - t0
+    _batch.batched_position_probes = inner
 
     n_seq = max(1, min(args.sequential, len(cells)))
+    # a subset spread over the grid: the first cells have zero-width windows (cheap)
+    picked = sorted({int(j) for j in np.linspace(0, len(cells) - 1, n_seq).round()})
+    n_seq = len(picked)
     seq = []
-    for c in cells[:n_seq]:
+    for c in (cells[j] for j in picked):
         seq.append(jaxseq.optimize(c.problem(), robot=robot, rba=rba, settings=settings))
         print(f"  sequential {len(seq)}/{n_seq}: loop {seq[-1].wall_time_s:.2f} s", flush=True)
     wall_s = sum(r.wall_time_s for r in seq)
@@ -95,7 +115,7 @@ def main() -> None:
     compile_s = seq[0].compile_time_s
 
     agree = sum(abs(f.history[-1].objective - r.final[rba.objective.metric]) <= 1e-6 * abs(r.final[rba.objective.metric])
-                for f, r in zip(finals, seq))
+                for f, r in zip((finals[j] for j in picked), seq))
     rate_b = len(cells) / wall_b
     rate_s = n_seq / wall_s
     rows = [
@@ -112,12 +132,18 @@ def main() -> None:
         print(f"(sequential: {n_seq} of {len(cells)} cells measured, rate extrapolated)")
     print(f"final {rba.objective.metric} equal within 1e-6 (batched vs sequential): {agree} of {n_seq} cells "
           f"(float32: a near tie may be settled differently by the rounding of a batched sum)")
+    steps = sum(f.evaluations for f in finals)
+    print(f"batched: {prof['calls']} Stage-1 calls, {prof['step_s']:.2f} s inside them "
+          f"({100 * prof['step_s'] / wall_b:.0f} % of the loop), Stage-2 iterations of the slowest lane per call: "
+          f"mean {np.mean(prof['stage2_max']):.1f}; Stage-3 probes evaluated {steps} "
+          f"(sequential cells: {sum(r.evaluations for r in seq)} for {n_seq})")
     mean_impr = sum(1 - f.history[-1].objective / f.history[0].objective for f in finals) / len(finals)
     print(f"mean improvement of the batch: {100 * mean_impr:.1f} %")
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(dict(
             machine=platform.machine(), devices=jax.device_count(), platform=jax.devices()[0].platform,
-            jax=jax.__version__, iterations=args.iterations, rows=rows, agree_1e6=agree,
+            jax=jax.__version__, iterations=args.iterations, rows=rows, agree_1e6=agree, batched_calls=prof["calls"],
+            batched_step_s=prof["step_s"], stage2_slowest_mean=float(np.mean(prof["stage2_max"])),
             batched_finals=[f.history[-1].objective for f in finals],
             sequential_finals=[r.final[rba.objective.metric] for r in seq]), indent=1))
 

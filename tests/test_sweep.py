@@ -128,15 +128,16 @@ def test_interrupt_and_resume(robot, done, tmp_path, monkeypatch):
     out = tmp_path / "resumed"
     seen = []
 
-    def stop_after_two(states):
-        seen.append(max(s.iteration for s in states))
-        if seen[-1] == 2:
+    def stop_midway(states):
+        seen.append(sum(s.iteration for s in states))
+        if seen[-1] >= 2 * len(states):  # about two iterations per cell booked
             raise KeyboardInterrupt
 
-    first = _sweep.run_sweep(sweep, out, robot=robot, callback=stop_after_two)
+    first = _sweep.run_sweep(sweep, out, robot=robot, callback=stop_midway)
     assert first.interrupted and not (out / "sweep.csv").exists()
     ck = pickle.loads((out / _sweep.CHECKPOINT).read_bytes())
-    assert {s.iteration for s in ck["groups"]["time"]["snapshot"].states} == {2}
+    booked = [s.iteration for s in ck["groups"]["time"]["snapshot"].states]
+    assert sum(booked) == seen[-1] and 0 < max(booked) < N_ITER
 
     import jaxseq._optimize
 
@@ -145,9 +146,9 @@ def test_interrupt_and_resume(robot, done, tmp_path, monkeypatch):
 
     monkeypatch.setattr(jaxseq._optimize, "start", no_restart)
     seen.clear()
-    second = _sweep.run_sweep(sweep, out, robot=robot, callback=lambda s: seen.append(max(x.iteration for x in s)))
+    second = _sweep.run_sweep(sweep, out, robot=robot, callback=lambda s: seen.append([x.iteration for x in s]))
     assert not second.interrupted
-    assert seen == [2, 3, 4, 5]  # resumed after iteration 2: the first call reports the restored state
+    assert seen[0] == booked  # the first report is the restored state: booked iterations are not redone
     for a, b in zip(second.rows, done.rows):
         for key in ("initial_time", "final_time", "final_cspace", "final_tspace", "iterations"):
             assert a[key] == b[key], (key, a, b)
