@@ -13,6 +13,7 @@ import os as _os
 # imported before jax, as in the `jaxseq` command.
 _os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
+from ._batch import run_batch
 from ._config import Config, ConfigError, load_config
 from ._entry_points import EntryPoints, ProblemArrays
 from ._goal import get_goal
@@ -32,6 +33,6 @@ __all__ = [
     "OptimizerSettings", "OrientationSettings", "PositionSettings", "Problem", "ProblemArrays",
     "ProblemError", "Result", "ResultError", "Robot", "RubberBand", "Status", "add_2pi_variants",
     "fk", "fk_jacobian", "get_goal", "ik_refine", "ik_solve", "load_config", "load_problem",
-    "load_robot", "optimize",
+    "load_robot", "optimize", "run_batch",
 ]
 __version__ = "0.1.0"

@@ -187,7 +187,8 @@ class BatchSnapshot(NamedTuple):
 
 def run_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: Sequence[EntryPoints],
               callback: Optional[Callable] = None, checkpoint: Optional[Callable] = None,
-              states: Optional[Sequence[RBAState]] = None, elapsed_s: float = 0.0, devices=None) -> list:
+              states: Optional[Sequence[RBAState]] = None, elapsed_s: float = 0.0, devices=None,
+              checkpoint_every_s: float = 0.0) -> list:
     """Run Alg. 1 on every problem at once; returns one final :class:`RBAState` per problem.
 
     ``probs``/``eps0``: one problem (tour order) and its start per entry, any task
@@ -195,7 +196,8 @@ def run_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: Sequ
     ``callback(states)`` runs after the initial evaluation and after every batched
     round in which some problem finished an iteration, with the per-problem states
     (``eps=None``); ``checkpoint(snapshot)`` (a :class:`BatchSnapshot`: booked
-    iterations only) runs just before it.  To resume, pass a snapshot's
+    iterations only) runs just before it, at most every ``checkpoint_every_s`` seconds,
+    and once more when the batch ends or is interrupted.  To resume, pass a snapshot's
     ``eps`` as ``eps0``, its ``states`` and ``elapsed_s``.  ``devices``: default
     ``jax.devices()``, the problem axis is sharded over them.
 
@@ -232,9 +234,16 @@ def run_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: Sequ
         return BatchSnapshot(tuple(unstack(eps_np, p, n_real[p]) for p in range(P)), tuple(states),
                              time.perf_counter() - t_start)
 
-    def report():
-        if checkpoint is not None:
+    last_checkpoint = [-float("inf")]
+
+    def save(force=False):
+        now = time.perf_counter()
+        if checkpoint is not None and (force or now - last_checkpoint[0] >= checkpoint_every_s):
             checkpoint(snapshot())
+            last_checkpoint[0] = now
+
+    def report():
+        save()
         if callback is not None:
             callback(tuple(states))
 
@@ -290,7 +299,9 @@ def run_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: Sequ
             for p in np.flatnonzero(done):
                 last[p] = None
             report()
+        save(force=True)
     except KeyboardInterrupt:
+        save(force=True)  # states and eps_b are always assigned together: a consistent picture
         now = time.perf_counter()
         final_status = [Status.INTERRUPTED if rba.terminate(s, now) is Status.RUNNING else rba.terminate(s, now)
                         for s in states]

@@ -129,6 +129,19 @@ class _Reader:
     def fail(self, msg: str):
         raise ConfigError(f"{self.path}: {msg}")
 
+    def toml(self, what: str, allowed: set[str]) -> dict:
+        """The file's TOML, whose top-level keys must be in ``allowed``."""
+        if not self.path.is_file():
+            self.fail(f"{what} file not found")
+        try:
+            data = tomllib.loads(self.path.read_text())
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+            self.fail(f"not valid TOML: {str(e).splitlines()[0]}")
+        for key in sorted(data):
+            if key not in allowed:
+                self.fail(f"{key}: unknown key (expected {', '.join(sorted(allowed))})")
+        return data
+
     def table(self, data, key: str, allowed: set[str]) -> dict:
         t = data.get(key, {})
         if not isinstance(t, dict):
@@ -227,15 +240,7 @@ def load_config(path) -> Config:
     """Load and validate an experiment TOML file (schema in this module's docstring)."""
     path = pathlib.Path(path)
     r = _Reader(path)
-    if not path.is_file():
-        r.fail("config file not found")
-    try:
-        data = tomllib.loads(path.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        r.fail(f"not valid TOML: {str(e).splitlines()[0]}")
-    for key in sorted(data):
-        if key not in SECTIONS | TOP_SCALARS:
-            r.fail(f"{key}: unknown key (expected {', '.join(sorted(TOP_SCALARS | SECTIONS))})")
+    data = r.toml("config", SECTIONS | TOP_SCALARS)
     name = r.string(data.get("name", path.stem), "name")
     metric = r.string(data.get("metric", "time"), "metric")
     if metric not in METRICS:

@@ -36,8 +36,9 @@ metrics, iterations, status, times), ``sweep.png`` (improvement of the objective
 against the window's ``a`` half-width, one line per metric and ``b`` half-width) and
 ``sweep.json`` (per cell: its axis values and ``jaxseq run``'s summary with entry
 points).  ``checkpoint.pkl`` in the output folder is rewritten atomically after each
-initial solution and whenever a cell finishes an iteration; running the same sweep again
-resumes from it (finished batches and iterations are not redone); ``--fresh`` ignores it.
+initial solution, during a batch at most every 5 s (and at once on Ctrl-C), and after it; running the same sweep again
+resumes from it (finished batches and booked iterations are not redone; a killed
+process loses at most the last 5 s); ``--fresh`` ignores it.
 """
 
 from __future__ import annotations
@@ -52,7 +53,6 @@ import pathlib
 import pickle
 import sys
 import time
-import tomllib
 from typing import Callable, Optional
 
 import numpy as np
@@ -64,6 +64,7 @@ SWEEP_KEYS = {"name", "base", "grid", "output"}
 GRID_KEYS = ("a_half_width_deg", "b_half_width_deg", "c_range_deg", "tool_length", "metric", "instance", "seed")
 CHECKPOINT = "checkpoint.pkl"
 CHECKPOINT_VERSION = 1
+CHECKPOINT_EVERY_S = 5.0  # a killed sweep redoes at most this much of a batch; Ctrl-C redoes nothing
 SEED_DK = 0.1  # seeded start: k offsets are uniform in [-SEED_DK, SEED_DK)
 
 
@@ -129,15 +130,7 @@ def load_sweep(path) -> SweepConfig:
     """Load and validate a sweep file (schema in this module's docstring)."""
     path = pathlib.Path(path)
     r = _Reader(path)
-    if not path.is_file():
-        r.fail("sweep file not found")
-    try:
-        data = tomllib.loads(path.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        r.fail(f"not valid TOML: {str(e).splitlines()[0]}")
-    for key in sorted(data):
-        if key not in SWEEP_KEYS:
-            r.fail(f"{key}: unknown key (expected {', '.join(sorted(SWEEP_KEYS))})")
+    data = r.toml("sweep", SWEEP_KEYS)
     name = r.string(data.get("name", path.stem), "name")
     if "base" not in data:
         r.fail("base: missing (the experiment config the cells start from)")
@@ -180,7 +173,7 @@ def load_sweep(path) -> SweepConfig:
         if vals is None and bw is None:
             r.fail(f"grid.{key}: missing, and the base config {base.path.name} has no instance.window_deg")
     a_rng = [(90.0 - h, 90.0 + h) for h in a_half] if a_half is not None else [tuple(bw[0])]
-    b_rng = [(-h, h) for h in b_half] if b_half is not None else [tuple(bw[1])]
+    b_rng = [(0.0 - h, h) for h in b_half] if b_half is not None else [tuple(bw[1])]
     c_rng = c_rng if c_rng is not None else [tuple(bw[2])]
 
     cells = tuple(Cell(j, inst, (a, b, c), tool, m, seed) for j, (inst, m, tool, a, b, c, seed) in enumerate(
@@ -363,7 +356,8 @@ def run_sweep(sweep: SweepConfig, out_dir=None, *, robot=None, fresh: bool = Fal
         try:
             final = run_batch(robot, rba, probs, eps, callback=on_iteration, checkpoint=on_checkpoint,
                               states=None if snap is None else snap.states,
-                              elapsed_s=0.0 if snap is None else snap.elapsed_s, devices=devices)
+                              elapsed_s=0.0 if snap is None else snap.elapsed_s, devices=devices,
+                              checkpoint_every_s=CHECKPOINT_EVERY_S)
         finally:
             if bar is not None:
                 bar.close()

@@ -254,3 +254,12 @@ def test_cli_sweep_error_is_one_line(tmp_path, capsys):
     assert cli.main(["sweep", str(bad), "--quiet"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("jaxseq: error:") and "base: file not found" in err and "\n" not in err
+
+
+def test_cli_sweep_prints_table(done, sweep_dir, capsys):
+    """`jaxseq sweep` on the finished fixture sweep: everything comes from its checkpoint."""
+    from jaxseq import cli
+
+    assert cli.main(["sweep", str(sweep_dir / "sweep.toml"), "--out", str(sweep_dir / "out"), "--quiet"]) == 0
+    text = capsys.readouterr().out
+    assert "impr %" in text and len([l for l in text.splitlines() if l.strip().startswith(("0 ", "7 "))]) == 2
