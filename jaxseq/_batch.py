@@ -262,6 +262,8 @@ def run_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: Sequ
         while True:
             now = time.perf_counter()
             status = [Status.RUNNING if mid[p] else rba.terminate(s, now) for p, s in enumerate(states)]
+            states = [s if st is s.status or st is Status.RUNNING else s._replace(status=st)
+                      for s, st in zip(states, status)]  # record who has stopped
             active = np.array([st is Status.RUNNING for st in status] + [False] * (P_pad - P))
             if not active.any():
                 final_status = status
