@@ -414,7 +414,7 @@ def _outputs(sweep: SweepConfig, robot, problems: dict, ck: dict):
         summary, _ = result_summary(res, robot, extra=dict(sweep=sweep.name, cell=axes))
         summaries.append(summary)
         i0, f0 = res.initial[c.metric], res.final[c.metric]
-        rows.append(dict(axes, n_tasks=problem.n_tasks,
+        rows.append(dict(axes, tool_length=problem.tool_length, n_tasks=problem.n_tasks,
                          **{f"initial_{m}": res.initial[m] for m in METRICS},
                          **{f"final_{m}": res.final[m] for m in METRICS},
                          improvement_pct=100.0 * (1.0 - f0 / i0) if i0 else 0.0,

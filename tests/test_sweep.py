@@ -86,9 +86,14 @@ def test_outputs_validated_and_tidy(done, sweep_dir):
     for r in done.rows:
         assert r["iterations"] == N_ITER and r["status"] == "max_iterations"
         assert r["final_time"] <= r["initial_time"]
-    # seed 1 starts elsewhere than seed 0 (same instance and window)
+    # seed 1 starts elsewhere than seed 0 (same instance and window), inside its window
     by = {(r["instance"], r["a_half_width_deg"], r["seed"]): r for r in done.rows}
     assert by[("i4", 30.0, 1)]["initial_time"] != by[("i4", 30.0, 0)]["initial_time"]
+    starts = pickle.loads((out / _sweep.CHECKPOINT).read_bytes())["starts"]
+    for c in done.sweep.cells:
+        abc = np.degrees(np.asarray(starts[c.index]["eps0"].abc))
+        w = np.asarray(c.window_deg)
+        assert np.all(abc >= w[:, 0] - 1e-9) and np.all(abc <= w[:, 1] + 1e-9), (c, abc)
 
 
 def test_each_cell_as_alone(robot, done):
