@@ -3,20 +3,27 @@
 A research sweep (:mod:`jaxseq._sweep`) or a set of restarts runs ``P`` problems that
 share their static settings (robot, IK config, objective, Stage-2 settings) and differ
 in traced arrays only: windows, tool length, instance, start.  They are stacked along
-a leading axis and every Stage-1 step of all of them is ONE jitted call: the
-single-problem :func:`jaxseq._position.position_probes` under ``jax.vmap``, so Stage
-1/2/3 have one implementation.
+a leading axis and run by two jitted kernels over them, built from the single-problem
+Stage-1 pieces of :mod:`jaxseq._position` under ``jax.vmap`` (Stage 1/2/3 have one
+implementation): :func:`batched_start` starts new Stage-1 probes (the IK discovery of
+:func:`jaxseq._position.start_probes`) for the problems that need it only, gathered
+into a few bucket sizes; :func:`batched_advance` runs at most ``stage2_chunk``
+Stage-2 iterations (:func:`jaxseq._position.advance_probes`) of every running problem,
+carrying each one's :class:`jaxseq._orientation.OrientationState` across calls.  A
+vmapped ``while_loop`` runs every lane until the slowest is done, so a short chunk
+keeps the lanes that finished early from idling for long: they decide and start their
+next step in the next call.
 
-The Python loop makes one Stage-1 halving round of every running problem per batched
-call; problem ``p`` works on its OWN task ``iteration_p mod n_p`` with its own ``dk``
-and stall memory, and decides with the same :func:`jaxseq._position.decide` as
-:func:`jaxseq._position.optimize_position`.  A problem that has decided books its
-iteration with the same :meth:`jaxseq.RubberBand.advance` (exact recheck, convergence)
-and, unless :meth:`jaxseq.RubberBand.terminate` stops it, starts its next iteration in
-the next call, without waiting for the others' halving.  So each problem's sequence of
-tasks, decisions and results is the one it gets alone through
-:meth:`jaxseq.RubberBand.run` (up to the rounding of a batched reduction); problems
-only drift apart in how many iterations they have done at a given moment.
+The Python loop decides, for each problem whose two probes are done, with the same
+:func:`jaxseq._position.decide` as :func:`jaxseq._position.optimize_position`; problem
+``p`` works on its OWN task ``iteration_p mod n_p`` with its own ``dk`` and stall
+memory.  A problem that has decided books its iteration with the same
+:meth:`jaxseq.RubberBand.advance` (exact recheck, convergence) and, unless
+:meth:`jaxseq.RubberBand.terminate` stops it, starts its next iteration in the next
+call, without waiting for the others.  So each problem's sequence of tasks, decisions
+and results is the one it gets alone through :meth:`jaxseq.RubberBand.run` (up to the
+rounding of a batched reduction); problems only drift apart in how many iterations
+they have done at a given moment.
 
 Padding: problems with fewer tasks (or spline pieces) are padded by repeating their
 last real task; ``ProblemArrays.n_tasks`` keeps the real count, so padded tasks add
@@ -39,7 +46,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._entry_points import EntryPoints, ProblemArrays
-from ._position import ACCEPT, ROLLBACK, accept_probe, decide, position_probes, probe_evaluations
+from ._orientation import OrientationState, orientation_done, orientation_result
+from ._position import (ACCEPT, CONTINUE, ROLLBACK, Probes, accept_probe, advance_probes, decide, probe_evaluations,
+                        start_probes)
 from ._rubber_band import RBAState, RubberBand, Status, _costs
 
 AXIS = "problems"
@@ -111,13 +120,71 @@ def _placer(devices) -> Callable:
 
 # ----------------------------------------------------------------------------- jitted pieces
 
-@functools.partial(jax.jit, static_argnames=("robot", "ik_config", "objective", "orientation"))
-def batched_position_probes(robot, ik_config, objective, orientation, prob: ProblemArrays, eps: EntryPoints,
-                            i, dk):
-    """:func:`position_probes` of every problem: ``prob``/``eps`` ``(P, ...)``, ``i (P,)``
-    int32, ``dk (P,)``; returns Probes with a leading ``P``.  Static as there."""
-    one = functools.partial(position_probes, robot, ik_config, objective, orientation)
-    return jax.vmap(one)(prob, eps, i, dk)
+_STATIC = ("robot", "ik_config", "objective", "orientation")
+
+
+def _start_one(robot, ik_config, objective, orientation):
+    return functools.partial(start_probes, robot, ik_config, objective, orientation)
+
+
+@functools.partial(jax.jit, static_argnames=_STATIC)
+def batched_start(robot, ik_config, objective, orientation, prob: ProblemArrays, eps: EntryPoints, idx, i, dk,
+                  ks, state: OrientationState):
+    """Start a new Stage-1 step (:func:`start_probes`: the IK discovery) of the problems
+    ``idx (B,)`` int32 only, padded with ``P`` (dropped); ``i``, ``dk (P,)``; returns
+    ``(ks (P, 2), state (P, 2, ...))`` with those rows replaced.  Static as there.
+
+    Gathering the problems that need it keeps the expensive discovery off the lanes
+    that are still inside their Stage 2 (``B`` comes from a few bucket sizes)."""
+    def take(x):
+        return jnp.take(x, idx, axis=0, mode="clip")
+
+    ks_b, state_b = jax.vmap(_start_one(robot, ik_config, objective, orientation))(
+        *jax.tree.map(take, (prob, eps, i, dk)))
+
+    def put(full, part):
+        return full.at[idx].set(part, mode="drop")
+
+    return put(ks, ks_b), jax.tree.map(put, state, state_b)
+
+
+@functools.partial(jax.jit, static_argnames=_STATIC + ("n_iters",))
+def batched_advance(robot, ik_config, objective, orientation, n_iters: int, prob: ProblemArrays, eps: EntryPoints,
+                    i, ks, state: OrientationState, run):
+    """At most ``n_iters`` (static) more Stage-2 iterations of both probes of every problem
+    with ``run (P,)`` (:func:`advance_probes`); returns ``(state, done (P, 2) bool)``.
+
+    The vmapped ``while_loop`` runs until every lane is done or ``n_iters``: a short
+    chunk bounds the work that lanes already done waste on the slowest lane."""
+    def one(p, e, i, k, s, r):
+        # a lane that does not run enters as done: the batched loop holds it
+        s_in = s._replace(it=jnp.where(r, s.it, jnp.maximum(s.it, orientation.max_iters)))
+        new = advance_probes(robot, ik_config, objective, orientation, p, e, i, k, s_in, n_iters)
+        new = jax.tree.map(lambda a, b: jnp.where(r, a, b), new, s)
+        return new, jax.vmap(lambda x: orientation_done(x, orientation))(new)
+
+    return jax.vmap(one)(prob, eps, i, ks, state, run)
+
+
+def _start_buckets(P_pad: int, multiple: int) -> list:
+    """Row counts of :func:`batched_start` calls: all, and a quarter and a sixteenth of
+    the problems where that is at least 8 (each a multiple of the device count), so a
+    few compilations serve every call.
+
+    A start call's row count can change its compiled reductions' rounding (last ulp);
+    with one bucket (up to 31 problems) a problem's results do not depend on which
+    others started with it, so an interrupted and resumed batch ends bit for bit where
+    an uninterrupted one ends."""
+    sizes = {P_pad} | {P_pad // d for d in (4, 16) if P_pad // d >= 8}
+    return sorted({-(-s // multiple) * multiple for s in sizes})
+
+
+def _empty_probes(robot, rba: RubberBand, prob, eps):
+    """Zero ``(ks (P, 2), OrientationState (P, 2, ...))`` of the shapes :func:`batched_start` fills."""
+    P = eps.k.shape[0]
+    shapes = jax.eval_shape(jax.vmap(_start_one(robot, rba.ik, rba.objective, rba.orientation)), prob, eps,
+                            jnp.zeros(P, jnp.int32), jnp.zeros(P, eps.k.dtype))
+    return jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
 
 
 @jax.jit
@@ -145,25 +212,38 @@ def batched_costs(objective, prob, eps):
 
 # ----------------------------------------------------------------------------- Alg. 1, batched
 
+STAGE2_CHUNK = 8  # Stage-2 iterations per batched call: 4 and 8 measured alike on bench_sweep (README)
+
+
+def _kernels(robot, rba: RubberBand, stage2_chunk: int):
+    static = (robot, rba.ik, rba.objective, rba.orientation)
+    return (functools.partial(batched_start, *static),
+            functools.partial(batched_advance, *static, stage2_chunk))
+
+
 def compile_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: Sequence[EntryPoints],
-                  devices=None) -> float:
+                  devices=None, stage2_chunk: int = STAGE2_CHUNK) -> float:
     """Compile :func:`run_batch`'s kernels for these problems' stacked shapes, apart from
-    the run; returns the seconds spent (one warm-up step, cost and accept calls, minus a
-    second, compiled step).  A later :func:`run_batch` on the same shapes and devices
-    then starts compiled."""
+    the run; returns the seconds spent (a warm-up of every kernel and start bucket,
+    minus a second, compiled pass).  A later :func:`run_batch` on the same shapes,
+    devices and ``stage2_chunk`` then starts compiled."""
     devices = list(jax.devices() if devices is None else devices)
     put = _placer(devices)
     prob_b, eps_b = put(stack_problems(probs, [jax.tree.map(jnp.asarray, e) for e in eps0], len(devices)))
     P = eps_b.k.shape[0]
-    step = functools.partial(batched_position_probes, robot, rba.ik, rba.objective, rba.orientation)
+    start, advance = _kernels(robot, rba, stage2_chunk)
     i = put(jnp.zeros(P, jnp.int32))
     dk = put(jnp.full(P, 0.5, eps_b.k.dtype))
     mask = put(jnp.zeros(P, bool))
+    ks, state = put(_empty_probes(robot, rba, prob_b, eps_b))
 
     def once():
-        probes = step(prob_b, eps_b, i, dk)
-        eps = _accept_masked(eps_b, i, probes, put(jnp.zeros(P, jnp.int32)), mask)
-        return jax.block_until_ready((probes, batched_costs(rba.objective, prob_b, _select(mask, eps, eps_b))))
+        out = []
+        for b in _start_buckets(P, len(devices)):
+            out.append(start(prob_b, eps_b, jnp.full(b, P, jnp.int32), i, dk, ks, state))
+        st, _ = advance(prob_b, eps_b, i, ks, state, mask)
+        eps = _accept_masked(eps_b, i, Probes(ks, orientation_result(st)), put(jnp.zeros(P, jnp.int32)), mask)
+        return jax.block_until_ready((out, batched_costs(rba.objective, prob_b, _select(mask, eps, eps_b))))
 
     t0 = time.perf_counter()
     once()
@@ -188,7 +268,7 @@ class BatchSnapshot(NamedTuple):
 def run_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: Sequence[EntryPoints],
               callback: Optional[Callable] = None, checkpoint: Optional[Callable] = None,
               states: Optional[Sequence[RBAState]] = None, elapsed_s: float = 0.0, devices=None,
-              checkpoint_every_s: float = 0.0) -> list:
+              checkpoint_every_s: float = 0.0, stage2_chunk: int = STAGE2_CHUNK) -> list:
     """Run Alg. 1 on every problem at once; returns one final :class:`RBAState` per problem.
 
     ``probs``/``eps0``: one problem (tour order) and its start per entry, any task
@@ -215,7 +295,7 @@ def run_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: Sequ
         raise ValueError(f"run_batch: {P} problems and {len(eps0)} starts")
     n_real = [int(p.n_tasks) for p in probs]
     prob_b, eps_b = put(stack_problems(probs, [jax.tree.map(jnp.asarray, e) for e in eps0], len(devices)))
-    step = functools.partial(batched_position_probes, robot, rba.ik, rba.objective, rba.orientation)
+    start, advance = _kernels(robot, rba, stage2_chunk)
 
     t0 = time.perf_counter()
     if states is None:
@@ -247,15 +327,21 @@ def run_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: Sequ
         if callback is not None:
             callback(tuple(states))
 
-    # Stage 1 of every problem, one halving round per batched call.  A problem that has
-    # decided books its iteration and starts its next one in the next call: nobody
-    # waits for the slowest problem's halving (measured on 64 cells of test B: the
-    # slowest took 2-4x the mean number of rounds).
+    # Stage 1 of every problem, its Stage 2 carried across batched calls: each call runs
+    # at most `stage2_chunk` Stage-2 iterations of every running problem; a problem
+    # whose two probes are done decides (its Stage-1 step is over) and, on CONTINUE or a
+    # new iteration, gets its next probes' start (the IK discovery) in a call over the
+    # problems that need one only.  So nobody waits for the slowest halving or the
+    # slowest Stage 2 (measured on 64 cells of test B: the slowest of 128 Stage-2
+    # searches ran 28 iterations per step on average, the mean lane ~7).
     P_pad = int(eps_b.k.shape[0])
+    buckets = _start_buckets(P_pad, len(devices))
+    ks_b, st_b = put(_empty_probes(robot, rba, prob_b, eps_b))
     dk = np.full(P_pad, rba.position.dk0, np.float64)
     last = [None] * P_pad
     evals = np.zeros(P_pad, np.int64)
     mid = np.zeros(P_pad, bool)  # inside an iteration: Stage 1 has not decided yet
+    need_start = np.zeros(P_pad, bool)  # its next Stage-1 probes have not started
     final_status = [None] * P
     try:
         report()
@@ -268,20 +354,30 @@ def run_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: Sequ
             if not active.any():
                 final_status = status
                 break
+            need_start |= active & ~mid
             mid |= active
             i = np.array([s.iteration % n for s, n in zip(states, n_real)] + [0] * (P_pad - P), np.int32)
             i_arr = put(jnp.asarray(i))
-            probes = step(prob_b, eps_b, i_arr, put(jnp.asarray(dk, eps_b.k.dtype)))
-            costs, iters = jax.device_get((probes.result.choice.cost, probes.result.iterations))
+            if need_start.any():
+                rows = np.flatnonzero(need_start)
+                idx = np.full(next(b for b in buckets if b >= len(rows)), P_pad, np.int32)
+                idx[:len(rows)] = rows
+                ks_b, st_b = start(prob_b, eps_b, jnp.asarray(idx), i_arr, put(jnp.asarray(dk, eps_b.k.dtype)),
+                                   ks_b, st_b)
+                need_start[:] = False
+            st_b, done2 = advance(prob_b, eps_b, i_arr, ks_b, st_b, put(jnp.asarray(active)))
+            done2, costs, iters = jax.device_get((done2, st_b.choice.cost, st_b.it))
             accept = np.zeros(P_pad, bool)
             done = np.zeros(P_pad, bool)
             j_arr = np.zeros(P_pad, np.int32)
-            for p in np.flatnonzero(active):
+            for p in np.flatnonzero(active & done2.all(axis=1)):
                 evals[p] += probe_evaluations(iters[p])
                 action, j, dk[p], last[p] = decide(costs[p], states[p].cost, last[p], dk[p], rba.position)
                 accept[p], j_arr[p], done[p] = action == ACCEPT, j, action in (ACCEPT, ROLLBACK)
+                need_start[p] = action == CONTINUE
             if not done.any():
                 continue
+            probes = Probes(ks_b, orientation_result(st_b))
             new_costs = None
             eps_acc = eps_b
             if accept.any():

@@ -42,47 +42,80 @@ class OrientationResult(NamedTuple):
     iterations: jax.Array  # () int
 
 
+class OrientationState(NamedTuple):
+    """Stage 2 between iterations (add leading axes when batched)."""
+
+    choice: Choice  # the best probe so far
+    abc: jax.Array  # (3,) rad, its angles
+    steps: jax.Array  # (3,) rad, current step per angle
+    it: jax.Array  # () int32, iterations done
+
+
+def orientation_init(start_choice: Choice, abc0, window) -> OrientationState:
+    """The state before the first iteration: ``abc0 (3,)`` rad with Stage-3 result
+    ``start_choice``, steps half the widths of ``window (3, 2)`` rad."""
+    return OrientationState(start_choice, abc0, 0.5 * (window[:, 1] - window[:, 0]), jnp.zeros((), jnp.int32))
+
+
+def orientation_done(s: OrientationState, settings: OrientationSettings):
+    """``()`` bool: the search has stopped (every step below ``tol`` or ``max_iters``)."""
+    tol = jnp.asarray(np.radians(settings.tol_deg), s.abc.dtype)
+    # zero-width windows have zero steps and are never probed
+    return ~((s.it < settings.max_iters) & jnp.any(s.steps > tol))
+
+
+def orientation_step(evaluate: Callable, s: OrientationState, window, settings: OrientationSettings
+                     ) -> OrientationState:
+    """One iteration of Alg. 3 (six probes); ``evaluate`` and ``window`` as in
+    :func:`optimize_orientation`.  Traceable."""
+    dtype = s.abc.dtype
+    moves = jnp.asarray(_MOVES, dtype)
+    axis = jnp.asarray(_AXIS)
+    tol = jnp.asarray(np.radians(settings.tol_deg), dtype)
+    delta = s.steps[axis]  # (6,)
+    cand = s.abc[None, :] + moves * delta[:, None]
+    ax_val = cand[jnp.arange(6), axis]
+    inside = (ax_val >= window[axis, 0]) & (ax_val <= window[axis, 1])
+    active = inside & (delta > tol)
+    probes = evaluate(cand, (s.choice.branches, s.choice.branch_valid))
+    cost = jnp.where(active, probes.cost, jnp.inf)
+    j = jnp.argmin(cost)
+    improved = cost[j] < s.choice.cost
+    best = jax.tree.map(lambda new, old: jnp.where(improved, new[j], old), probes, s.choice)
+    abc = jnp.where(improved, cand[j], s.abc)
+    # out-of-window probes halve their own step; no improvement halves all steps
+    n_out = jnp.zeros(3, dtype).at[axis].add((~inside).astype(dtype))
+    steps = s.steps * jnp.exp2(-n_out)
+    steps = jnp.where(improved, steps, 0.5 * steps)
+    return OrientationState(best, abc, steps, s.it + 1)
+
+
+def orientation_run(evaluate: Callable, s: OrientationState, window, settings: OrientationSettings,
+                    n_iters=None) -> OrientationState:
+    """Iterate from ``s`` until done, or for at most ``n_iters`` (static int) more
+    iterations, so that a batch can carry the search across calls.  Traceable: a
+    ``lax.while_loop``; a finished state is returned unchanged."""
+    def step(x):
+        return orientation_step(evaluate, x, window, settings)
+
+    if n_iters is None:
+        return jax.lax.while_loop(lambda x: ~orientation_done(x, settings), step, s)
+    s, _ = jax.lax.while_loop(lambda c: (c[1] < n_iters) & ~orientation_done(c[0], settings),
+                              lambda c: (step(c[0]), c[1] + 1), (s, jnp.zeros((), jnp.int32)))
+    return s
+
+
+def orientation_result(s: OrientationState) -> OrientationResult:
+    return OrientationResult(s.choice, s.abc, s.it)
+
+
 def optimize_orientation(evaluate: Callable, start_choice: Choice, abc0, window, settings: OrientationSettings
                          ) -> OrientationResult:
     """Pattern search from ``abc0 (3,)`` (rad) whose Stage-3 result is ``start_choice``.
 
     ``evaluate(abc (6, 3), warm) -> Choice`` with a leading axis of 6 runs Stage 3 for
     the six probes, warm-started from ``warm = (branches, valid)`` of the current best.
-    ``window (3, 2)`` rad.  Traceable: a ``lax.while_loop``.
+    ``window (3, 2)`` rad.  Traceable: a ``lax.while_loop`` over :func:`orientation_step`.
     """
-    dtype = abc0.dtype
-    moves = jnp.asarray(_MOVES, dtype)
-    axis = jnp.asarray(_AXIS)
-    tol = jnp.asarray(np.radians(settings.tol_deg), dtype)
-    steps0 = 0.5 * (window[:, 1] - window[:, 0])
-
-    class State(NamedTuple):
-        choice: Choice
-        abc: jax.Array
-        steps: jax.Array
-        it: jax.Array
-
-    def cond(s: State):
-        # zero-width windows have zero steps and are never probed
-        return (s.it < settings.max_iters) & jnp.any(s.steps > tol)
-
-    def body(s: State):
-        delta = s.steps[axis]  # (6,)
-        cand = s.abc[None, :] + moves * delta[:, None]
-        ax_val = cand[jnp.arange(6), axis]
-        inside = (ax_val >= window[axis, 0]) & (ax_val <= window[axis, 1])
-        active = inside & (delta > tol)
-        probes = evaluate(cand, (s.choice.branches, s.choice.branch_valid))
-        cost = jnp.where(active, probes.cost, jnp.inf)
-        j = jnp.argmin(cost)
-        improved = cost[j] < s.choice.cost
-        best = jax.tree.map(lambda new, old: jnp.where(improved, new[j], old), probes, s.choice)
-        abc = jnp.where(improved, cand[j], s.abc)
-        # out-of-window probes halve their own step; no improvement halves all steps
-        n_out = jnp.zeros(3, dtype).at[axis].add((~inside).astype(dtype))
-        steps = s.steps * jnp.exp2(-n_out)
-        steps = jnp.where(improved, steps, 0.5 * steps)
-        return State(best, abc, steps, s.it + 1)
-
-    s = jax.lax.while_loop(cond, body, State(start_choice, abc0, steps0, jnp.zeros((), jnp.int32)))
-    return OrientationResult(s.choice, s.abc, s.it)
+    return orientation_result(orientation_run(evaluate, orientation_init(start_choice, abc0, window), window,
+                                              settings))

@@ -18,7 +18,8 @@ import jax.numpy as jnp
 
 from ._configuration import optimize_configuration
 from ._entry_points import EntryPoints, ProblemArrays, neighbours, replace_entry
-from ._orientation import OrientationResult, OrientationSettings, optimize_orientation
+from ._orientation import (OrientationResult, OrientationSettings, OrientationState, orientation_init,
+                           orientation_result, orientation_run)
 
 
 class PositionSettings(NamedTuple):
@@ -36,6 +37,47 @@ class Probes(NamedTuple):
     result: OrientationResult  # choice (2, ...), abc (2, 3), iterations (2,)
 
 
+def _probe_setup(robot, ik_config, objective, orientation: OrientationSettings, prob: ProblemArrays,
+                 eps: EntryPoints, i):
+    """What both probes of entry point ``i`` share: ``(stage3(k, abc, warm) -> Choice,
+    window (3, 2) rad, abc0 (3,) rad, the Stage-2 start)``."""
+    pair = objective.pair_cost(prob)
+    nbrs = neighbours(prob, eps, i, pair)
+    window = prob.tasks.window[i]  # (3, 2) rad
+    middle = 0.5 * (window[:, 0] + window[:, 1])
+    abc0 = middle if orientation.start == "middle" else eps.abc[i]
+
+    def stage3(k, abc, warm):
+        return optimize_configuration(robot, ik_config, pair, prob, nbrs, i, k, abc, warm)
+
+    return stage3, window, abc0
+
+
+def start_probes(robot, ik_config, objective, orientation: OrientationSettings, prob: ProblemArrays,
+                 eps: EntryPoints, i, dk):
+    """The two probes ``k_i -+ dk`` before their Stage 2: ``(ks (2,), OrientationState (2, ...))``.
+
+    The start orientation gets a full IK discovery (k moved, the branches may differ):
+    the expensive part of a Stage-1 step.  Traceable; ``i``, ``dk`` traced.
+    """
+    stage3, window, abc0 = _probe_setup(robot, ik_config, objective, orientation, prob, eps, i)
+    ks = jnp.mod(eps.k[i] + jnp.stack([-dk, dk]), 1.0)
+    return ks, jax.vmap(lambda k: orientation_init(stage3(k, abc0, None), abc0, window))(ks)
+
+
+def advance_probes(robot, ik_config, objective, orientation: OrientationSettings, prob: ProblemArrays,
+                   eps: EntryPoints, i, ks, state: OrientationState, n_iters=None) -> OrientationState:
+    """Stage 2 of both probes from ``state``: until done, or at most ``n_iters`` (static)
+    more iterations.  Traceable."""
+    stage3, window, _ = _probe_setup(robot, ik_config, objective, orientation, prob, eps, i)
+
+    def one(k, s):
+        evaluate = jax.vmap(lambda abc, warm: stage3(k, abc, warm), in_axes=(0, None))
+        return orientation_run(evaluate, s, window, orientation, n_iters)
+
+    return jax.vmap(one)(ks, state)
+
+
 @functools.partial(jax.jit, static_argnames=("robot", "ik_config", "objective", "orientation"))
 def position_probes(robot, ik_config, objective, orientation: OrientationSettings,
                     prob: ProblemArrays, eps: EntryPoints, i, dk) -> Probes:
@@ -43,23 +85,9 @@ def position_probes(robot, ik_config, objective, orientation: OrientationSetting
 
     ``i`` and ``dk`` are traced: one compilation serves every task and step size.
     """
-    pair = objective.pair_cost(prob)
-    nbrs = neighbours(prob, eps, i, pair)
-    window = prob.tasks.window[i]  # (3, 2) rad
-    middle = 0.5 * (window[:, 0] + window[:, 1])
-    abc0 = middle if orientation.start == "middle" else eps.abc[i]
-    ks = jnp.mod(eps.k[i] + jnp.stack([-dk, dk]), 1.0)
-
-    def stage3(k, abc, warm):
-        return optimize_configuration(robot, ik_config, pair, prob, nbrs, i, k, abc, warm)
-
-    def one(k):
-        # the start orientation gets a full IK discovery: k moved, the branches may differ
-        start = stage3(k, abc0, None)
-        evaluate = jax.vmap(lambda abc, warm: stage3(k, abc, warm), in_axes=(0, None))
-        return optimize_orientation(evaluate, start, abc0, window, orientation)
-
-    return Probes(ks, jax.vmap(one)(ks))
+    ks, s0 = start_probes(robot, ik_config, objective, orientation, prob, eps, i, dk)
+    s = advance_probes(robot, ik_config, objective, orientation, prob, eps, i, ks, s0)
+    return Probes(ks, orientation_result(s))
 
 
 def accept_probe(eps: EntryPoints, i, probes: Probes, j) -> EntryPoints:

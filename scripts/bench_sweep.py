@@ -58,6 +58,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--iterations", type=int, default=100)
     ap.add_argument("--sequential", type=int, default=64, help="cells of the sequential baseline (<= 64)")
+    ap.add_argument("--chunk", type=int, default=None, help="Stage-2 iterations per batched call "
+                    "(default jaxseq._batch.STAGE2_CHUNK)")
     ap.add_argument("--json")
     args = ap.parse_args()
     import jax
@@ -65,8 +67,11 @@ def main() -> None:
 
     import jaxseq
     from jaxseq import _sweep
+    from jaxseq import _batch as _batch_mod
     from jaxseq._batch import compile_batch, run_batch
 
+    if args.chunk is None:
+        args.chunk = _batch_mod.STAGE2_CHUNK
     tmp = pathlib.Path(tempfile.mkdtemp(prefix="bench_sweep."))
     sweep = _sweep.load_sweep(sweep_config(tmp, args.iterations))
     cells = sweep.cells
@@ -81,26 +86,30 @@ def main() -> None:
     init_batch = time.perf_counter() - t0
     probs = [s[1] for s in starts]
     eps0 = [s[2] for s in starts]
-    compile_b = compile_batch(robot, rba, probs, eps0)
-    # profile: count the batched Stage-1 calls and the time spent inside them
+    compile_b = compile_batch(robot, rba, probs, eps0, stage2_chunk=args.chunk)
+    # profile: count the batched calls (Stage-1 starts, Stage-2 chunks) and the time inside them
     from jaxseq import _batch
 
-    inner = _batch.batched_position_probes
-    prof = dict(calls=0, step_s=0.0, stage2_max=[])
+    inner = dict(start=_batch.batched_start, advance=_batch.batched_advance)
+    prof = dict(start_calls=0, start_rows=0, advance_calls=0, start_s=0.0, advance_s=0.0, start_sizes={})
 
-    def counted(*a):
-        t = time.perf_counter()
-        out = jax.block_until_ready(inner(*a))
-        prof["calls"] += 1
-        prof["step_s"] += time.perf_counter() - t
-        prof["stage2_max"].append(int(np.asarray(out.result.iterations).max()))
-        return out
+    def counted(name):
+        def call(*a):
+            t = time.perf_counter()
+            out = jax.block_until_ready(inner[name](*a))
+            prof[f"{name}_s"] += time.perf_counter() - t
+            prof[f"{name}_calls"] += 1
+            if name == "start":
+                prof["start_rows"] += int((np.asarray(a[6]) < len(a[7])).sum())
+                prof["start_sizes"][len(a[6])] = prof["start_sizes"].get(len(a[6]), 0) + 1
+            return out
+        return call
 
-    _batch.batched_position_probes = counted
+    _batch.batched_start, _batch.batched_advance = counted("start"), counted("advance")
     t0 = time.perf_counter()
-    finals = run_batch(robot, rba, probs, eps0)
+    finals = run_batch(robot, rba, probs, eps0, stage2_chunk=args.chunk)
     wall_b = time.perf_counter() - t0
-    _batch.batched_position_probes = inner
+    _batch.batched_start, _batch.batched_advance = inner["start"], inner["advance"]
 
     n_seq = max(1, min(args.sequential, len(cells)))
     # a subset spread over the grid: the first cells have zero-width windows (cheap)
@@ -133,17 +142,19 @@ def main() -> None:
     print(f"final {rba.objective.metric} equal within 1e-6 (batched vs sequential): {agree} of {n_seq} cells "
           f"(float32: a near tie may be settled differently by the rounding of a batched sum)")
     steps = sum(f.evaluations for f in finals)
-    print(f"batched: {prof['calls']} Stage-1 calls, {prof['step_s']:.2f} s inside them "
-          f"({100 * prof['step_s'] / wall_b:.0f} % of the loop), Stage-2 iterations of the slowest lane per call: "
-          f"mean {np.mean(prof['stage2_max']):.1f}; Stage-3 probes evaluated {steps} "
+    inside = prof["start_s"] + prof["advance_s"]
+    print(f"batched: {prof['advance_calls']} Stage-2 chunk calls ({args.chunk} iterations each at most) "
+          f"{prof['advance_s']:.2f} s, {prof['start_calls']} start calls ({prof['start_rows']} problem starts, "
+          f"calls per size {prof['start_sizes']}) "
+          f"{prof['start_s']:.2f} s: {100 * inside / wall_b:.0f} % of the loop; Stage-3 probes evaluated {steps} "
           f"(sequential cells: {sum(r.evaluations for r in seq)} for {n_seq})")
     mean_impr = sum(1 - f.history[-1].objective / f.history[0].objective for f in finals) / len(finals)
     print(f"mean improvement of the batch: {100 * mean_impr:.1f} %")
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(dict(
             machine=platform.machine(), devices=jax.device_count(), platform=jax.devices()[0].platform,
-            jax=jax.__version__, iterations=args.iterations, rows=rows, agree_1e6=agree, batched_calls=prof["calls"],
-            batched_step_s=prof["step_s"], stage2_slowest_mean=float(np.mean(prof["stage2_max"])),
+            jax=jax.__version__, iterations=args.iterations, rows=rows, agree_1e6=agree, batched_profile=prof,
+            stage2_chunk=args.chunk,
             batched_finals=[f.history[-1].objective for f in finals],
             sequential_finals=[r.final[rba.objective.metric] for r in seq]), indent=1))
 
