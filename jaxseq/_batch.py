@@ -279,14 +279,16 @@ def run_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: Sequ
     iterations only) runs just before it, at most every ``checkpoint_every_s`` seconds,
     and once more when the batch ends or is interrupted.  To resume, pass a snapshot's
     ``eps`` as ``eps0``, its ``states`` and ``elapsed_s``.  ``devices``: default
-    ``jax.devices()``, the problem axis is sharded over them.
+    ``jax.devices()``, the problem axis is sharded over them.  ``stage2_chunk``: at most
+    this many Stage-2 iterations per batched call (static: one compilation each).
 
     Per problem the stopping rules of ``rba`` apply as alone (``max_iterations``,
     ``rel_tol`` -> CONVERGED, ``max_time_s`` counted from the batch's start).  Ctrl-C
     (or a ``KeyboardInterrupt`` from a callback) returns the states of the last
     booked iterations, the running ones marked INTERRUPTED; a resumed run redoes only
     the iterations that were under way (Stage 1 of an iteration depends on the booked
-    state only, so they end the same).
+    state only, so they end the same; with 32 problems or more, to the last ulp, see
+    :func:`_start_buckets`).
     """
     devices = list(jax.devices() if devices is None else devices)
     put = _placer(devices)
