@@ -18,7 +18,8 @@ import jax.numpy as jnp
 
 from ._configuration import optimize_configuration
 from ._entry_points import EntryPoints, ProblemArrays, neighbours, replace_entry
-from ._orientation import OrientationResult, OrientationSettings, optimize_orientation
+from ._orientation import (OrientationResult, OrientationSettings, OrientationState, orientation_init,
+                           orientation_result, orientation_run)
 
 
 class PositionSettings(NamedTuple):
@@ -36,6 +37,47 @@ class Probes(NamedTuple):
     result: OrientationResult  # choice (2, ...), abc (2, 3), iterations (2,)
 
 
+def _probe_setup(robot, ik_config, objective, orientation: OrientationSettings, prob: ProblemArrays,
+                 eps: EntryPoints, i):
+    """What both probes of entry point ``i`` share: ``(stage3(k, abc, warm) -> Choice,
+    window (3, 2) rad, abc0 (3,) rad, the Stage-2 start)``."""
+    pair = objective.pair_cost(prob)
+    nbrs = neighbours(prob, eps, i, pair)
+    window = prob.tasks.window[i]  # (3, 2) rad
+    middle = 0.5 * (window[:, 0] + window[:, 1])
+    abc0 = middle if orientation.start == "middle" else eps.abc[i]
+
+    def stage3(k, abc, warm):
+        return optimize_configuration(robot, ik_config, pair, prob, nbrs, i, k, abc, warm)
+
+    return stage3, window, abc0
+
+
+def start_probes(robot, ik_config, objective, orientation: OrientationSettings, prob: ProblemArrays,
+                 eps: EntryPoints, i, dk):
+    """The two probes ``k_i -+ dk`` before their Stage 2: ``(ks (2,), OrientationState (2, ...))``.
+
+    The start orientation gets a full IK discovery (k moved, the branches may differ):
+    the expensive part of a Stage-1 step.  Traceable; ``i``, ``dk`` traced.
+    """
+    stage3, window, abc0 = _probe_setup(robot, ik_config, objective, orientation, prob, eps, i)
+    ks = jnp.mod(eps.k[i] + jnp.stack([-dk, dk]), 1.0)
+    return ks, jax.vmap(lambda k: orientation_init(stage3(k, abc0, None), abc0, window))(ks)
+
+
+def advance_probes(robot, ik_config, objective, orientation: OrientationSettings, prob: ProblemArrays,
+                   eps: EntryPoints, i, ks, state: OrientationState, n_iters=None) -> OrientationState:
+    """Stage 2 of both probes from ``state``: until done, or at most ``n_iters`` (static)
+    more iterations.  Traceable."""
+    stage3, window, _ = _probe_setup(robot, ik_config, objective, orientation, prob, eps, i)
+
+    def one(k, s):
+        evaluate = jax.vmap(lambda abc, warm: stage3(k, abc, warm), in_axes=(0, None))
+        return orientation_run(evaluate, s, window, orientation, n_iters)
+
+    return jax.vmap(one)(ks, state)
+
+
 @functools.partial(jax.jit, static_argnames=("robot", "ik_config", "objective", "orientation"))
 def position_probes(robot, ik_config, objective, orientation: OrientationSettings,
                     prob: ProblemArrays, eps: EntryPoints, i, dk) -> Probes:
@@ -43,29 +85,19 @@ def position_probes(robot, ik_config, objective, orientation: OrientationSetting
 
     ``i`` and ``dk`` are traced: one compilation serves every task and step size.
     """
-    pair = objective.pair_cost(prob)
-    nbrs = neighbours(prob, eps, i, pair)
-    window = prob.tasks.window[i]  # (3, 2) rad
-    middle = 0.5 * (window[:, 0] + window[:, 1])
-    abc0 = middle if orientation.start == "middle" else eps.abc[i]
-    ks = jnp.mod(eps.k[i] + jnp.stack([-dk, dk]), 1.0)
-
-    def stage3(k, abc, warm):
-        return optimize_configuration(robot, ik_config, pair, prob, nbrs, i, k, abc, warm)
-
-    def one(k):
-        # the start orientation gets a full IK discovery: k moved, the branches may differ
-        start = stage3(k, abc0, None)
-        evaluate = jax.vmap(lambda abc, warm: stage3(k, abc, warm), in_axes=(0, None))
-        return optimize_orientation(evaluate, start, abc0, window, orientation)
-
-    return Probes(ks, jax.vmap(one)(ks))
+    ks, s0 = start_probes(robot, ik_config, objective, orientation, prob, eps, i, dk)
+    s = advance_probes(robot, ik_config, objective, orientation, prob, eps, i, ks, s0)
+    return Probes(ks, orientation_result(s))
 
 
-@functools.partial(jax.jit, static_argnames=("j",))
-def _accept(eps: EntryPoints, i, probes: Probes, j: int) -> EntryPoints:
+def accept_probe(eps: EntryPoints, i, probes: Probes, j) -> EntryPoints:
+    """``eps`` with entry point ``i`` replaced by probe ``j`` (0: ``k - dk``, 1: ``k + dk``);
+    ``i``, ``j`` traced.  Traceable; vmapped over problems by :mod:`jaxseq._batch`."""
     ch, abc = probes.result.choice, probes.result.abc
     return replace_entry(eps, i, probes.k[j], abc[j], ch.q[j], ch.p[j], ch.branches[j], ch.branch_valid[j])
+
+
+_accept = jax.jit(accept_probe)
 
 
 def compiled_position_probes(robot, ik_config, objective, orientation, prob: ProblemArrays, eps: EntryPoints):
@@ -100,6 +132,36 @@ class PositionOutcome(NamedTuple):
     evaluations: int  # Stage-3 probes evaluated
 
 
+ACCEPT, ROLLBACK, CONTINUE = "accept", "rollback", "continue"
+
+
+def probe_evaluations(iterations) -> int:
+    """Stage-3 probes behind one Stage-1 step: two starts plus six per Stage-2 iteration."""
+    return int(2 + 6 * iterations.sum())
+
+
+def decide(costs, cost_cur: float, last, dk: float, settings: PositionSettings):
+    """One decision of Alg. 2 after the probes ``k -+ dk`` cost ``costs`` (2 floats).
+
+    Returns ``(action, j, dk, last)``: ``ACCEPT`` probe ``j`` (it beats ``cost_cur``),
+    ``ROLLBACK`` (the probes' costs stopped changing, or ``dk`` fell below ``dk_min``:
+    the entry point stays), or ``CONTINUE`` with the halved ``dk``, remembering these
+    costs as ``last`` for the stall test.  The single and the batched Stage-1 loops
+    (:func:`optimize_position`, :func:`jaxseq._batch.run_batch`) both
+    decide here, so they follow the same rule.
+    """
+    costs = [float(c) for c in costs]
+    j = 0 if costs[0] < costs[1] else 1
+    if costs[j] < cost_cur:
+        return ACCEPT, j, dk, last
+    dk *= 0.5
+    scale = settings.stall_rtol * max(abs(cost_cur), 1.0)
+    stalled = last is not None and all(abs(a - b) <= scale or (a == b) for a, b in zip(costs, last))
+    if stalled or dk < settings.dk_min:
+        return ROLLBACK, j, dk, last
+    return CONTINUE, j, dk, costs
+
+
 def optimize_position(step, prob: ProblemArrays, eps: EntryPoints, i: int, cost_cur: float,
                       settings: PositionSettings) -> PositionOutcome:
     """Alg. 2 around the jitted ``step(prob, eps, i, dk) -> Probes``.  Never raises the cost."""
@@ -111,14 +173,9 @@ def optimize_position(step, prob: ProblemArrays, eps: EntryPoints, i: int, cost_
         probes = step(prob, eps, i_arr, jnp.asarray(dk, eps.k.dtype))
         n_steps += 1
         costs, iters = jax.device_get((probes.result.choice.cost, probes.result.iterations))
-        costs = [float(c) for c in costs]
-        n_evals += int(2 + 6 * iters.sum())
-        j = 0 if costs[0] < costs[1] else 1
-        if costs[j] < cost_cur:
-            return PositionOutcome(_accept(eps, i_arr, probes, j), costs[j], True, n_steps, n_evals)
-        dk *= 0.5
-        scale = settings.stall_rtol * max(abs(cost_cur), 1.0)
-        stalled = last is not None and all(abs(a - b) <= scale or (a == b) for a, b in zip(costs, last))
-        if stalled or dk < settings.dk_min:
-            return PositionOutcome(eps, cost_cur, False, n_steps, n_evals)  # rollback: EP_i unchanged
-        last = costs
+        n_evals += probe_evaluations(iters)
+        action, j, dk, last = decide(costs, cost_cur, last, dk, settings)
+        if action == ACCEPT:
+            return PositionOutcome(_accept(eps, i_arr, probes, jnp.asarray(j, jnp.int32)), float(costs[j]), True, n_steps, n_evals)
+        if action == ROLLBACK:
+            return PositionOutcome(eps, cost_cur, False, n_steps, n_evals)  # EP_i unchanged
