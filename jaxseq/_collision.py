@@ -10,14 +10,12 @@ Checked pairs (the rule, stated once):
 * robot vs environment: every robot capsule against every environment geom;
 * robot vs base: every robot capsule on link ``i >= 2`` against every base geom
   (link 1 stands on the base, a parent-child pair);
-* self-collision: capsules on links ``i < j`` with ``j - i >= 2`` (not parent and
-  child), minus what MuJoCo would exclude: bodies with the same weld body,
-  incompatible ``contype``/``conaffinity``, and ``<exclude>`` pairs; and minus
-  pairs that already penetrate at ``q = 0``, which are built-in overlaps of the
-  model (the KR 30 wrist: the flange capsule starts at the wrist centre, 0.145 m
-  past the forearm capsule's end, with radii summing to 0.17 m, so it touches
-  the forearm in every configuration).  This last part is MoveIt's "default
-  collision" rule: a pair that always touches proves nothing.
+* self-collision: capsules on different links, minus what MuJoCo would exclude:
+  parent and child bodies (MuJoCo's default ``filterparent``), bodies with the same
+  weld body, incompatible ``contype``/``conaffinity``, and ``<contact><exclude>``
+  pairs.  The shipped model lists its built-in overlaps (every parent-child pair and
+  the wrist's forearm/flange pair) as excludes (``scripts/make_model.py``), so the
+  rule is read from the model, not guessed from ``q = 0``.
 
 Distances (m, negative when penetrating):
 
@@ -43,6 +41,7 @@ element-wise loop; :func:`pair_clearances` returns every pair through
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import NamedTuple, Sequence
 
@@ -183,14 +182,18 @@ def collision_model(
         capsules.append(RobotCapsule(g, link_of_body[weld], a, b, float(m.geom_size[g, 0])))
 
     excluded = {int(x) for x in m.exclude_signature}  # (body1 << 16) + body2, body1 < body2
+    filter_parent = not (m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_FILTERPARENT)
 
     def mujoco_filtered(g1, g2):
         compatible = (m.geom_contype[g1] & m.geom_conaffinity[g2]) or (
             m.geom_contype[g2] & m.geom_conaffinity[g1]
         )
-        b1, b2 = int(m.geom_bodyid[g1]), int(m.geom_bodyid[g2])
-        same_weld = m.body_weldid[b1] == m.body_weldid[b2]
-        return (not compatible) or same_weld or ((min(b1, b2) << 16) + max(b1, b2)) in excluded
+        b1, b2 = int(m.body_weldid[m.geom_bodyid[g1]]), int(m.body_weldid[m.geom_bodyid[g2]])
+        same_weld = b1 == b2
+        # MuJoCo's parent filter skips world-body parents (link 1 on the base is our rule)
+        parent = filter_parent and 0 not in (b1, b2) and (
+            m.body_parentid[b1] == b2 or m.body_parentid[b2] == b1)
+        return (not compatible) or same_weld or parent or ((min(b1, b2) << 16) + max(b1, b2)) in excluded
 
     pairs = []
     for i, c in enumerate(capsules):
@@ -201,10 +204,8 @@ def collision_model(
     for i, c1 in enumerate(capsules):
         for j in range(i + 1, len(capsules)):
             c2 = capsules[j]
-            if abs(c1.link - c2.link) < 2 or mujoco_filtered(c1.geom, c2.geom):
+            if c1.link == c2.link or mujoco_filtered(c1.geom, c2.geom):
                 continue
-            if mujoco.mj_geomDistance(m, d, c1.geom, c2.geom, 1.0, None) <= 0.0:
-                continue  # built-in overlap at q = 0 (module docstring)
             pairs.append(Pair(min(i, j), max(i, j), "self"))
     if not pairs:
         raise CollisionError("collision model: no geom pairs to check")
@@ -448,3 +449,113 @@ def min_clearance(model: CollisionModel, chain: Chain, q: jax.Array) -> jax.Arra
 def collision_free(model: CollisionModel, chain: Chain, q: jax.Array, margin: float) -> jax.Array:
     """``(*batch,)`` bool: every checked pair is at least ``margin`` m apart."""
     return min_clearance(model, chain, q) >= margin
+
+
+# ---------------------------------------------------------------- traced environment
+
+ENV_BOX, ENV_CYLINDER = 0, 1  # EnvArrays.kind codes
+ENV_SLOTS = 8  # default padded geom count: problems with up to 8 geoms stack without re-padding
+
+
+class EnvArrays(NamedTuple):
+    """Environment geoms as traced arrays of a fixed length ``G`` (padding: ``active`` false).
+
+    ``size``: box half-sizes, or ``(radius, half_height, 0)`` of a cylinder (its axis the
+    geom frame's z), m.  Boxes and cylinders only: a mesh enters as its stand-in box
+    (:func:`jaxseq._problem.mesh_stand_in`).
+    """
+
+    R_world_geom: jax.Array  # (G, 3, 3)
+    p_world_geom: jax.Array  # (G, 3) m
+    size: jax.Array  # (G, 3) m
+    kind: jax.Array  # (G,) int32, ENV_BOX | ENV_CYLINDER
+    active: jax.Array  # (G,) bool
+
+
+class CollisionArrays(NamedTuple):
+    """What the validity check reads from the traced problem (a field of ProblemArrays)."""
+
+    env: EnvArrays
+    margin: jax.Array  # () m: a configuration is valid when every checked pair is this far apart
+    self_check: jax.Array  # () bool: count self-collision (the model's self pairs)
+
+
+def env_arrays(geoms: Sequence[tuple], slots: int = ENV_SLOTS, dtype=None) -> EnvArrays:
+    """``geoms``: ``(kind, R_world_geom (3, 3), p_world_geom (3,), size (3,))`` tuples, ``kind``
+    ``"box"`` or ``"cylinder"``; padded to ``max(slots, len(geoms))`` entries (``dtype``:
+    default JAX float)."""
+    dtype = dtype or jnp.result_type(float)
+    G = max(slots, len(geoms))
+    R = np.tile(np.eye(3), (G, 1, 1))
+    p, size = np.zeros((G, 3)), np.ones((G, 3))
+    kind, active = np.zeros(G, np.int32), np.zeros(G, bool)
+    for g, (k, R_g, p_g, s_g) in enumerate(geoms):
+        if k not in ("box", "cylinder"):
+            raise CollisionError(f"environment geom {g}: kind {k!r} (expected 'box' or 'cylinder')")
+        R[g], p[g], size[g] = R_g, p_g, s_g
+        kind[g], active[g] = (ENV_BOX if k == "box" else ENV_CYLINDER), True
+    return EnvArrays(jnp.asarray(R, dtype), jnp.asarray(p, dtype), jnp.asarray(size, dtype),
+                     jnp.asarray(kind), jnp.asarray(active))
+
+
+@functools.lru_cache(maxsize=16)
+def robot_collision_model(robot) -> CollisionModel:
+    """The robot's own collision model (capsules, base, self pairs), cached per robot object."""
+    return collision_model(robot.mj_model, robot.chain)
+
+
+def _self_static_terms(model: CollisionModel, ends):
+    """``[min over self pairs, min over analytic static pairs, *sdf segment terms]``."""
+    analytic, sdf = _pair_terms(model, ends)
+    m_self = m_static = float("inf")
+    for i, t in zip(_analytic_index(model), analytic):
+        if model.pairs[i].kind == "self":
+            m_self = jnp.minimum(m_self, t)
+        else:
+            m_static = jnp.minimum(m_static, t)
+    return [jnp.broadcast_to(m_self, ends[0][0].shape), jnp.broadcast_to(m_static, ends[0][0].shape), *sdf]
+
+
+def _env_clearance(model: CollisionModel, ends, env: EnvArrays):
+    """Minimum over robot capsules x active environment geoms, ``(B,)`` m.
+
+    Broadcast ``(C, G, B)`` element-wise: each capsule segment into each geom's frame,
+    then the golden-section sdf search of the module docstring on the box or the
+    cylinder sdf (both evaluated, one selected: ``kind`` is traced)."""
+    col = lambda t: jnp.stack([e[t] for e in ends])[:, None, :]  # (C, 1, B)
+    a, dvec = [col(t) for t in range(3)], [col(3 + t) for t in range(3)]
+    R, p = env.R_world_geom[None, :, :, :, None], env.p_world_geom[None, :, :, None]  # (1, G, 3, 3, 1)
+    rel = [a[j] - p[:, :, j] for j in range(3)]
+    x = [sum(R[:, :, j, i] * rel[j] for j in range(3)) for i in range(3)]  # R^T (a - p)
+    dx = [sum(R[:, :, j, i] * dvec[j] for j in range(3)) for i in range(3)]
+    s = env.size[None, :, :, None]
+    half = [s[:, :, i] for i in range(3)]
+    is_box = (env.kind == ENV_BOX)[None, :, None]
+
+    def sdf(y):
+        return jnp.where(is_box, _sdf_box(y, half), _sdf_cylinder(y, half[0], half[1]))
+
+    radii = jnp.asarray([c.radius for c in model.capsules], env.size.dtype)[:, None, None]
+    d = _segment_sdf_min(sdf, x, dx) - radii
+    d = jnp.where(env.active[None, :, None], d, jnp.inf)
+    return jnp.min(d, axis=(0, 1))
+
+
+def robot_clearance(model: CollisionModel, chain: Chain, q: jax.Array, coll: CollisionArrays) -> jax.Array:
+    """Minimum clearance ``(*batch,)`` m of ``q (*batch, 6)``: the robot's static pairs of
+    ``model`` (self pairs only when ``coll.self_check``; base pairs too) and every robot
+    capsule against the traced environment ``coll.env``.  ``model`` static, ``coll`` traced."""
+    batch, cols = _flat(q)
+    ends = _capsule_ends(model, chain, cols)
+    out = fused_outputs(lambda e: _self_static_terms(model, _split(e)), _join(ends))
+    m_self, m = out[0], out[1]
+    for _, d in _sdf_distances(model, out[2:]):
+        m = jnp.minimum(m, d)
+    m = jnp.minimum(m, jnp.where(coll.self_check, m_self, jnp.inf))
+    m = jnp.minimum(m, _env_clearance(model, ends, coll.env))
+    return m.reshape(batch)
+
+
+def robot_collision_free(robot, q: jax.Array, coll: CollisionArrays) -> jax.Array:
+    """``(*batch,)`` bool: ``q (*batch, 6)`` keeps :func:`robot_clearance` ``>= coll.margin``."""
+    return robot_clearance(robot_collision_model(robot), robot.chain, q, coll) >= coll.margin

@@ -27,6 +27,11 @@ TOML file, except ``output.dir``, which is relative to the working directory)::
     [output]
     dir = "runs/test_b"          # default: runs/<name>
 
+    [collision]                  # collision-aware validity (issue 7)
+    enabled = true               # false: no collision check at all
+    margin_m = 0.01              # clearance every checked pair must keep, m, >= 0
+    self = true                  # count self-collision between non-adjacent links
+
     [optimizer]                  # free-form table, read by the optimiser
 
 Every problem is a :class:`ConfigError` whose one-line message names the file and
@@ -70,6 +75,17 @@ class RobotSettings:
 
 
 @dataclasses.dataclass(frozen=True)
+class CollisionSettings:
+    """``[collision]``: a configuration is valid when the robot's capsules keep ``margin_m``
+    (m) from the instance's environment and the base, and, with ``self_check``, from each
+    other (the model's self pairs, :mod:`jaxseq._collision`)."""
+
+    enabled: bool = True
+    margin_m: float = 0.01
+    self_check: bool = True
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
     """A loaded experiment.  ``instance`` and ``robot.model`` are absolute paths."""
 
@@ -84,6 +100,7 @@ class Config:
     robot: RobotSettings
     output_dir: pathlib.Path
     optimizer: Mapping[str, Any]
+    collision: CollisionSettings = CollisionSettings()
 
     def ik_config(self):
         """The :class:`jaxseq._ik.IKConfig` with this file's overrides."""
@@ -109,7 +126,8 @@ class Config:
         return robot.with_limits(v_max=v, a_max=a)
 
 
-SECTIONS = {"instance", "stop", "ik", "robot", "output", "optimizer"}
+SECTIONS = {"instance", "stop", "ik", "robot", "output", "optimizer", "collision"}
+COLLISION_KEYS = {"enabled", "margin_m", "self"}
 TOP_SCALARS = {"name", "metric", "seed"}
 INSTANCE_KEYS = {"path", "window_deg"}
 STOP_KEYS = {"max_iterations", "max_time_s", "rel_tol"}
@@ -283,6 +301,17 @@ def load_config(path) -> Config:
     out = r.table(data, "output", OUTPUT_KEYS)
     output_dir = pathlib.Path(r.string(out.get("dir", f"runs/{name}"), "output.dir"))
 
+    co = r.table(data, "collision", COLLISION_KEYS)
+    for key in ("enabled", "self"):
+        if key in co and not isinstance(co[key], bool):
+            r.fail(f"collision.{key}: expected a boolean, got {_type_name(co[key])}")
+    collision = CollisionSettings(
+        enabled=co.get("enabled", CollisionSettings.enabled),
+        margin_m=r.number(co["margin_m"], "collision.margin_m", lo=0.0) if "margin_m" in co
+        else CollisionSettings.margin_m,
+        self_check=co.get("self", CollisionSettings.self_check),
+    )
+
     opt = data.get("optimizer", {})
     if not isinstance(opt, dict):
         r.fail(f"optimizer: expected a table, got {_type_name(opt)}")
@@ -299,6 +328,7 @@ def load_config(path) -> Config:
         robot=robot,
         output_dir=output_dir,
         optimizer=_freeze(opt),
+        collision=collision,
     )
 
 
@@ -310,4 +340,4 @@ def _raise_plain(msg: str):
     raise _PlainError(msg)
 
 
-__all__ = ["Config", "ConfigError", "RobotSettings", "StopRule", "load_config"]
+__all__ = ["CollisionSettings", "Config", "ConfigError", "RobotSettings", "StopRule", "load_config"]

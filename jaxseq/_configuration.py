@@ -4,6 +4,12 @@ For a probe ``(k, a, b, c)`` of entry point ``i``: its goal pose, every IK solut
 it (warm-started from known branches, or full discovery), and the solution with the
 least cost to the two neighbouring configurations.  Exhaustive over the whole set,
 2pi variants included when enabled.  Unreachable probes cost ``inf``.
+
+With ``prob.collision`` set, a joint vector that collides (:mod:`jaxseq._collision`) is
+invalid before the argmin.  The ``+-2pi`` variants of A1/A4/A6 have the same geometry as
+their base branch, so clearance is computed on the ``K_base`` base branches only and
+the verdict broadcast to the variants.  A probe whose every solution collides costs
+``inf``, like an unreachable one.
 """
 
 from __future__ import annotations
@@ -14,6 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from . import _ik
+from ._collision import robot_collision_free
 from ._entry_points import Neighbours, ProblemArrays
 from ._goal import entry_goal
 
@@ -27,6 +34,7 @@ class Choice(NamedTuple):
     branches: jax.Array  # (K_base, 6) base IK solutions: the warm start for the next probes
     branch_valid: jax.Array  # (K_base,)
     n_solutions: jax.Array  # () int, valid joint vectors the choice was made from
+    n_removed: jax.Array  # () int, joint vectors (variants included) the collision check removed
 
 
 def base_config(ik_config: "_ik.IKConfig") -> "_ik.IKConfig":
@@ -53,11 +61,7 @@ def optimize_configuration(robot, ik_config, pair_cost, prob: ProblemArrays, nbr
         base = _ik.ik_solve(robot, p_goal, R_goal, base_cfg)
     else:
         base = _ik.ik_refine(robot, p_goal, R_goal, warm[0], warm[1], base_cfg)
-    if ik_config.include_2pi:
-        # exhaustive over every in-limit variant; no compaction (a sort) is needed for an argmin
-        q_all, valid = _ik.enumerate_2pi_variants(robot, base.q, base.valid)
-    else:
-        q_all, valid = base.q, base.valid
+    q_all, valid, n_removed = candidate_set(robot, ik_config, prob.collision, base.q, base.valid)
     edge = pair_cost(nbrs.q_prev, q_all, nbrs.p_prev, p_goal) + pair_cost(q_all, nbrs.q_next, p_goal, nbrs.p_next)
     edge = jnp.where(valid, edge, jnp.inf)
     j = jnp.argmin(edge)
@@ -68,4 +72,22 @@ def optimize_configuration(robot, ik_config, pair_cost, prob: ProblemArrays, nbr
         branches=base.q,
         branch_valid=base.valid,
         n_solutions=jnp.sum(valid),
+        n_removed=n_removed,
     )
+
+
+def candidate_set(robot, ik_config, collision, q_base, valid_base):
+    """Every joint vector Stage 3 chooses from: ``(q (*b, M, 6), valid (*b, M), n_removed
+    (*b,))`` for base branches ``q_base (*b, K_base, 6)``; ``valid`` excludes vectors that
+    collide under ``collision`` (``ProblemArrays.collision``; None: no check), ``n_removed``
+    counts them (variants included)."""
+    free = valid_base
+    if collision is not None:
+        free = valid_base & robot_collision_free(robot, q_base, collision)
+    if ik_config.include_2pi:
+        # exhaustive over every in-limit variant; no compaction (a sort) is needed for an argmin
+        q_all, valid = _ik.enumerate_2pi_variants(robot, q_base, free)
+        unchecked = _ik.enumerate_2pi_variants(robot, q_base, valid_base)[1] if collision is not None else valid
+    else:
+        q_all, valid, unchecked = q_base, free, valid_base
+    return q_all, valid, jnp.sum(unchecked, axis=-1) - jnp.sum(valid, axis=-1)

@@ -17,6 +17,9 @@ class ProblemArrays(NamedTuple):
 
     ``tasks`` is the contour pytree of :mod:`jaxseq._contour` (task ``i`` is the i-th
     of the tour).  ``home_q``/``home_p`` are only read where ``has_home`` is true.
+    ``collision``: :class:`jaxseq._collision.CollisionArrays` (environment padded to a
+    fixed geom count, margin, self flag; traced, so problems stack), or None for no
+    collision check (a different pytree structure: its own compilation).
     """
 
     tasks: object  # jaxseq._contour.Tasks
@@ -26,6 +29,7 @@ class ProblemArrays(NamedTuple):
     has_home: jax.Array  # () bool
     v_max: jax.Array  # (6,) rad/s
     a_max: jax.Array  # (6,) rad/s^2
+    collision: object = None  # jaxseq._collision.CollisionArrays | None
 
 
 class EntryPoints(NamedTuple):

@@ -58,7 +58,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _ik
-from ._configuration import base_config
+from ._configuration import base_config, candidate_set
 from ._entry_points import EntryPoints, ProblemArrays, tour_cost
 from ._goal import entry_goal
 from ._initial import _feature_cost
@@ -177,28 +177,27 @@ def _grid_goals(tasks, tool_length, k, abc):
 
 
 @functools.partial(jax.jit, static_argnames=("robot", "ik_config"))
-def _solve_chunk(robot, ik_config, p, R):
+def _solve_chunk(robot, ik_config, p, R, collision=None):
     """Base IK of a chunk of poses ``(C, 3)``, ``(C, 3, 3)`` and all their joint vectors.
 
     Returns ``(base_q (C, Kb, 6), base_valid (C, Kb), q (C, M, 6), valid (C, M))`` with
-    ``M = 8 Kb`` slots (every 2pi variant) when ``ik_config.include_2pi``, else ``Kb``.
+    ``M = 8 Kb`` slots (every 2pi variant) when ``ik_config.include_2pi``, else ``Kb``;
+    ``valid`` is false for joint vectors that collide under ``collision``
+    (``ProblemArrays.collision``, the Stage-3 rule of :func:`candidate_set`).
     """
     base = _ik.ik_solve(robot, p, R, base_config(ik_config))
-    if ik_config.include_2pi:
-        q, valid = _ik.enumerate_2pi_variants(robot, base.q, base.valid)
-    else:
-        q, valid = base.q, base.valid
+    q, valid, _ = candidate_set(robot, ik_config, collision, base.q, base.valid)
     return base.q, base.valid, q, valid
 
 
-def _solve_all(robot, ik_config, p, R, chunk: int):
+def _solve_all(robot, ik_config, p, R, chunk: int, collision=None):
     """:func:`_solve_chunk` over ``p (B, 3)``, ``R (B, 3, 3)`` in fixed-size chunks (NumPy out)."""
     B = p.shape[0]
     outs = []
     for lo in range(0, B, chunk):
         idx = np.arange(lo, lo + chunk)
         idx = np.where(idx < B, idx, lo)  # pad the last chunk with its first pose
-        o = _solve_chunk(robot, ik_config, p[idx], R[idx])
+        o = _solve_chunk(robot, ik_config, p[idx], R[idx], collision)
         outs.append([np.asarray(x)[: min(chunk, B - lo)] for x in o])
     return [np.concatenate([o[j] for o in outs], axis=0) for j in range(4)]
 
@@ -228,7 +227,7 @@ def _one_round(robot, prob, ik_config, objective, grid, k_centre, abc_centre, r:
     t0 = time.perf_counter()
     p_goal, R_goal = _grid_goals(prob.tasks, prob.tool_length, jnp.asarray(k, dtype), jnp.asarray(abc, dtype))
     base_q, base_valid, q, valid = _solve_all(
-        robot, ik_config, p_goal.reshape(-1, 3), R_goal.reshape(-1, 3, 3), grid.ik_chunk)
+        robot, ik_config, p_goal.reshape(-1, 3), R_goal.reshape(-1, 3, 3), grid.ik_chunk, prob.collision)
     p_goal = np.asarray(p_goal)
     ik_s = time.perf_counter() - t0
     M = q.shape[1]

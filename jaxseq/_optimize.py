@@ -14,6 +14,7 @@ rubber band; set ``cspace_weight`` (e.g. 0.01) and ``orientation_start = "curren
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from typing import Any, Callable, Mapping, Optional
@@ -24,7 +25,8 @@ import numpy as np
 
 from . import _ik
 from ._cih import cih_tour
-from ._config import Config, ConfigError
+from ._collision import CollisionArrays, env_arrays, robot_collision_free
+from ._config import CollisionSettings, Config, ConfigError
 from ._configuration import base_config, probe_goal
 from ._contour import positions, window_middle
 from ._entry_points import EntryPoints, ProblemArrays
@@ -34,7 +36,7 @@ from ._kinematics import fk
 from ._objective import Objective
 from ._orientation import OrientationSettings
 from ._position import PositionSettings, compiled_position_probes
-from ._problem import Problem, ProblemError
+from ._problem import Problem, ProblemError, kernel_geoms
 from ._rubber_band import RBAState, RubberBand, Status
 
 PIPELINES = ("paper", "jaxseq")
@@ -133,14 +135,26 @@ class Result:
     compile_time_s: float  # the Stage-1 step's XLA compilation
     init_time_s: float  # CIH + IK + DP of the initial solution, compile included
     evaluations: int  # Stage-3 probes evaluated
+    collision: CollisionSettings = CollisionSettings()
+    removed_initial: int = 0  # colliding joint vectors the initial DP's check removed (variants included)
+    removed_stage3: int = 0  # colliding joint vectors removed over every Stage-3 probe
 
     @property
     def task_names(self) -> list:
         return [self.problem.task_names[t] for t in self.order]
 
 
-def problem_arrays(problem: Problem, robot, order) -> ProblemArrays:
-    """The problem's tasks permuted into tour ``order``, as traced arrays."""
+def collision_arrays(problem: Problem, settings: CollisionSettings, dtype):
+    """The traced collision check of ``problem`` under ``settings``; None when disabled."""
+    if not settings.enabled:
+        return None
+    return CollisionArrays(env_arrays(kernel_geoms(problem.environment), dtype=dtype),
+                           jnp.asarray(settings.margin_m, dtype), jnp.asarray(settings.self_check))
+
+
+def problem_arrays(problem: Problem, robot, order, collision: Optional[CollisionSettings] = None) -> ProblemArrays:
+    """The problem's tasks permuted into tour ``order``, as traced arrays.  ``collision``:
+    the validity check's settings (None: no check)."""
     tasks = jax.tree.map(lambda x: x[np.asarray(order)], problem.tasks)
     dtype = tasks.coeffs.dtype
     if problem.home is None:
@@ -156,6 +170,7 @@ def problem_arrays(problem: Problem, robot, order) -> ProblemArrays:
         has_home=jnp.asarray(problem.home is not None),
         v_max=jnp.asarray(robot.v_max, dtype),
         a_max=jnp.asarray(robot.a_max, dtype),
+        collision=None if collision is None else collision_arrays(problem, collision, dtype),
     )
 
 
@@ -171,28 +186,42 @@ def _sample_goals(tasks, tool_length, k):
     return pts, p, R
 
 
-def initial_solution(robot, problem: Problem, rba: RubberBand, samples: int = 64):
-    """The paper's baseline.  Returns ``(order (n,), prob ProblemArrays, eps EntryPoints)``."""
+@functools.partial(jax.jit, static_argnames=("robot",))
+def _free(robot, q, coll):
+    return robot_collision_free(robot, q, coll)
+
+
+def initial_solution(robot, problem: Problem, rba: RubberBand, samples: int = 64,
+                     collision: Optional[CollisionSettings] = None, return_removed: bool = False):
+    """The paper's baseline.  Returns ``(order (n,), prob ProblemArrays, eps EntryPoints)``,
+    plus ``removed`` (colliding joint vectors the initial DP's check dropped) when
+    ``return_removed``.  ``collision``: the validity check (None: none)."""
     dtype = problem.tasks.coeffs.dtype
     k_grid = jnp.arange(samples, dtype=dtype) / samples
     pts, p_goal, R_goal = _sample_goals(problem.tasks, jnp.asarray(problem.tool_length, dtype), k_grid)
     n = pts.shape[0]
-    # CIH may only pick points whose middle-window goal the robot reaches
-    reach = np.asarray(_ik.ik_solve(robot, p_goal, R_goal, base_config(rba.ik)).valid.any(-1))
+    # CIH may only pick points whose middle-window goal the robot reaches (collision-free)
+    sols = _ik.ik_solve(robot, p_goal, R_goal, base_config(rba.ik))
+    reach_any = np.asarray(sols.valid.any(-1))
+    coll = None if collision is None else collision_arrays(problem, collision, dtype)
+    valid = sols.valid if coll is None else sols.valid & _free(robot, sols.q, coll)
+    reach = np.asarray(valid.any(-1))
     unreachable = np.flatnonzero(~reach.any(1))
     if unreachable.size:
         t = unreachable[0]
-        raise ProblemError(f"{problem.path}: task {problem.task_names[t]!r}: no reachable node point "
+        why = ("every IK solution collides (collision margin "
+               f"{collision.margin_m:g} m)" if reach_any[t].any() else "no reachable node point")
+        raise ProblemError(f"{problem.path}: task {problem.task_names[t]!r}: {why} "
                            f"at {samples} evenly spaced k with the window-middle orientation")
     idx = [np.flatnonzero(reach[t]) for t in range(n)]
     cands = [np.asarray(pts[t])[idx[t]] for t in range(n)]
     cih = cih_tour(cands, problem.sequence)
     order = np.asarray(cih.order)
     k = np.array([idx[t][cih.entry_idx[t]] for t in order], np.float64) / samples
-    prob = problem_arrays(problem, robot, order)
+    prob = problem_arrays(problem, robot, order, collision)
     mid = window_middle(prob.tasks)
-    eps = _initial_entry_points(robot, rba.ik, rba.objective, prob, jnp.asarray(k, dtype), mid)
-    return order, prob, eps
+    eps, removed = _initial_entry_points(robot, rba.ik, rba.objective, prob, jnp.asarray(k, dtype), mid)
+    return (order, prob, eps, removed) if return_removed else (order, prob, eps)
 
 
 @jax.jit
@@ -201,15 +230,27 @@ def _goals(prob, k, abc):
 
 
 def _initial_entry_points(robot, ik_config, objective, prob, k, abc):
+    """Entry points at ``k``/``abc`` with the DP's configurations, and the number of
+    colliding joint vectors (variants included) the DP was not offered."""
     p, R = _goals(prob, k, abc)
     base = _ik.ik_solve(robot, p, R, base_config(ik_config))
-    sols = _ik.add_2pi_variants(robot, base, ik_config.max_solutions) if ik_config.include_2pi else base
+    variants = lambda b: _ik.add_2pi_variants(robot, b, ik_config.max_solutions) if ik_config.include_2pi else b
+    removed = 0
+    checked = base
+    if prob.collision is not None:
+        # the 2pi variants share their base branch's geometry: check the base branches only
+        checked = base._replace(valid=base.valid & _free(robot, base.q, prob.collision))
+        removed = int(jnp.sum(variants(base).valid)) - int(jnp.sum(variants(checked).valid))
+    sols = variants(checked)
+    if not bool(jnp.all(jnp.any(sols.valid, axis=-1))):
+        raise ProblemError(f"initial solution: entry point {int(jnp.argmin(jnp.any(sols.valid, -1)))} "
+                           "has no collision-free IK solution")
     pair = objective.static_pair_cost(prob.v_max, prob.a_max)
     home = prob.home_q if bool(prob.has_home) else None
     p_home = prob.home_p if home is not None else None
     choice, _ = initial_configurations(sols.q, sols.valid, p, pair, home, p_home)
     q = jnp.take_along_axis(sols.q, jnp.asarray(choice)[:, None, None], axis=1)[:, 0]
-    return EntryPoints(k, abc, q, p, base.q, base.valid)
+    return EntryPoints(k, abc, q, p, base.q, base.valid), removed
 
 
 def _metrics_dict(row) -> dict:
@@ -217,12 +258,13 @@ def _metrics_dict(row) -> dict:
 
 
 def optimize(problem: Problem, config: Optional[Config] = None, *, robot=None, rba: Optional[RubberBand] = None,
-             settings: Optional[OptimizerSettings] = None, callback: Optional[Callable[[RBAState], None]] = None
-             ) -> Result:
+             settings: Optional[OptimizerSettings] = None, callback: Optional[Callable[[RBAState], None]] = None,
+             collision: Optional[CollisionSettings] = None) -> Result:
     """Run the pipeline on ``problem``.
 
     Hyper-parameters come from ``config`` (a loaded experiment file) unless ``rba`` /
-    ``settings`` are given.  ``callback(state)`` is called after every iteration.
+    ``settings`` / ``collision`` are given (``collision`` default: ``config.collision``,
+    else :class:`~jaxseq._config.CollisionSettings` defaults).  ``callback(state)`` is called after every iteration.
     """
     if robot is None:
         robot = config.load_robot() if config is not None else __import__("jaxseq").load_robot()
@@ -233,8 +275,11 @@ def optimize(problem: Problem, config: Optional[Config] = None, *, robot=None, r
         if config is None:
             raise ValueError("optimize: give a config or an explicit RubberBand")
         rba = settings.rubber_band(config.metric, config.ik_config(), config.stop)
+    if collision is None:
+        collision = config.collision if config is not None else CollisionSettings()
     t0 = time.perf_counter()
-    order, prob, eps0 = initial_solution(robot, problem, rba, settings.samples_per_contour)
+    order, prob, eps0, removed0 = initial_solution(robot, problem, rba, settings.samples_per_contour,
+                                                   collision if collision.enabled else None, return_removed=True)
     if settings.pipeline == "jaxseq":
         from ._global import global_initial_solution
 
@@ -256,4 +301,5 @@ def optimize(problem: Problem, config: Optional[Config] = None, *, robot=None, r
         status=run_state.status, iterations=run_state.iteration,
         wall_time_s=hist[-1].wall_s, compile_time_s=compile_time, init_time_s=init_time,
         evaluations=run_state.evaluations,
+        collision=collision, removed_initial=removed0, removed_stage3=run_state.removed,
     )

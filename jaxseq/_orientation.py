@@ -40,6 +40,7 @@ class OrientationResult(NamedTuple):
     choice: Choice
     abc: jax.Array  # (3,) rad
     iterations: jax.Array  # () int
+    n_removed: jax.Array  # () int, colliding joint vectors removed over every evaluated probe
 
 
 def optimize_orientation(evaluate: Callable, start_choice: Choice, abc0, window, settings: OrientationSettings
@@ -61,6 +62,7 @@ def optimize_orientation(evaluate: Callable, start_choice: Choice, abc0, window,
         abc: jax.Array
         steps: jax.Array
         it: jax.Array
+        removed: jax.Array
 
     def cond(s: State):
         # zero-width windows have zero steps and are never probed
@@ -82,7 +84,9 @@ def optimize_orientation(evaluate: Callable, start_choice: Choice, abc0, window,
         n_out = jnp.zeros(3, dtype).at[axis].add((~inside).astype(dtype))
         steps = s.steps * jnp.exp2(-n_out)
         steps = jnp.where(improved, steps, 0.5 * steps)
-        return State(best, abc, steps, s.it + 1)
+        removed = s.removed + jnp.sum(jnp.where(active, probes.n_removed, 0))
+        return State(best, abc, steps, s.it + 1, removed)
 
-    s = jax.lax.while_loop(cond, body, State(start_choice, abc0, steps0, jnp.zeros((), jnp.int32)))
-    return OrientationResult(s.choice, s.abc, s.it)
+    s0 = State(start_choice, abc0, steps0, jnp.zeros((), jnp.int32), jnp.asarray(start_choice.n_removed))
+    s = jax.lax.while_loop(cond, body, s0)
+    return OrientationResult(s.choice, s.abc, s.it, s.removed)

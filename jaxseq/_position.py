@@ -98,6 +98,7 @@ class PositionOutcome(NamedTuple):
     improved: bool
     steps: int  # Stage-1 steps (jitted calls) taken
     evaluations: int  # Stage-3 probes evaluated
+    removed: int = 0  # colliding candidate joint vectors the Stage-3 probes removed
 
 
 def optimize_position(step, prob: ProblemArrays, eps: EntryPoints, i: int, cost_cur: float,
@@ -105,20 +106,22 @@ def optimize_position(step, prob: ProblemArrays, eps: EntryPoints, i: int, cost_
     """Alg. 2 around the jitted ``step(prob, eps, i, dk) -> Probes``.  Never raises the cost."""
     dk = settings.dk0
     last = None
-    n_steps = n_evals = 0
+    n_steps = n_evals = n_removed = 0
     i_arr = jnp.asarray(i, jnp.int32)
     while True:
         probes = step(prob, eps, i_arr, jnp.asarray(dk, eps.k.dtype))
         n_steps += 1
-        costs, iters = jax.device_get((probes.result.choice.cost, probes.result.iterations))
+        costs, iters, removed = jax.device_get(
+            (probes.result.choice.cost, probes.result.iterations, probes.result.n_removed))
         costs = [float(c) for c in costs]
         n_evals += int(2 + 6 * iters.sum())
+        n_removed += int(removed.sum())
         j = 0 if costs[0] < costs[1] else 1
         if costs[j] < cost_cur:
-            return PositionOutcome(_accept(eps, i_arr, probes, j), costs[j], True, n_steps, n_evals)
+            return PositionOutcome(_accept(eps, i_arr, probes, j), costs[j], True, n_steps, n_evals, n_removed)
         dk *= 0.5
         scale = settings.stall_rtol * max(abs(cost_cur), 1.0)
         stalled = last is not None and all(abs(a - b) <= scale or (a == b) for a, b in zip(costs, last))
         if stalled or dk < settings.dk_min:
-            return PositionOutcome(eps, cost_cur, False, n_steps, n_evals)  # rollback: EP_i unchanged
+            return PositionOutcome(eps, cost_cur, False, n_steps, n_evals, n_removed)  # rollback: EP_i unchanged
         last = costs

@@ -7,7 +7,13 @@
      "home": null,
      "tasks": [{"name": "vent_1", "points": [[x, y, z], ...],
                 "normals": [[nx, ny, nz], ...], "window_deg": null}],
-     "sequence": null}
+     "sequence": null,
+     "environment": {
+       "boxes": [{"name": "table", "pos": [1.6, 0, 0.3], "half_size": [0.5, 0.8, 0.3],
+                  "euler_deg": [0, 0, 0]}],
+       "cylinders": [{"name": "post", "pos": [x, y, z], "radius": 0.1, "half_height": 0.4,
+                      "quat": [1, 0, 0, 0]}],
+       "meshes": [{"name": "part", "file": "part.stl", "pos": [x, y, z], "scale": [1, 1, 1]}]}}
 
 Points and normals are in metres in the robot base frame; a contour is closed
 implicitly.  ``home``: optional joint vector (rad).  ``sequence``: optional fixed
@@ -15,6 +21,17 @@ order, as 0-based task indices or task names.  A task's ``window_deg`` (null:
 the instance's) follows DESIGN.md §1: ``a`` within [0, 180]; ``b`` and ``c`` are
 arcs on a circle, any ``lower <= upper`` with width <= 360 (signed ranges such as
 [-15, 15] are valid).
+
+``environment`` (optional; the robot's cell, in the robot base frame, m): ``boxes``
+(``half_size``, all > 0), ``cylinders`` (``radius``, ``half_height`` > 0, axis along the
+geom's z) and ``meshes`` (``file``: an STL or OBJ path relative to the instance file,
+loaded by MuJoCo; optional ``scale``, > 0).  Every object has a unique ``name``, a
+``pos`` and at most one of ``quat`` (w, x, y, z; normalised) or ``euler_deg`` (rotations
+about x, then the new y, then the new z, MuJoCo's default ``eulerseq="xyz"``); neither
+means no rotation.  The collision check sees a mesh as its stand-in box
+(:func:`mesh_stand_in`): the bounding box of its vertices in MuJoCo's principal-axis
+frame of the mesh, which contains the mesh's convex hull (what MuJoCo collides), so
+the check is conservative there.  Renders and MuJoCo's own distances use the mesh.
 
 Every problem with the file is a :class:`ProblemError` whose one-line message
 names the file and the key or task.
@@ -36,7 +53,15 @@ import numpy as np
 from ._contour import Tasks, make_tasks, window_middle
 from ._goal import entry_goal
 
-TOP_KEYS = {"name", "tool_length", "window_deg", "home", "tasks", "sequence"}
+TOP_KEYS = {"name", "tool_length", "window_deg", "home", "tasks", "sequence", "environment"}
+ENV_KEYS = ("boxes", "cylinders", "meshes")
+ENV_OBJECT_KEYS = {
+    "boxes": ({"name", "pos", "half_size"}, {"quat", "euler_deg"}),
+    "cylinders": ({"name", "pos", "radius", "half_height"}, {"quat", "euler_deg"}),
+    "meshes": ({"name", "pos", "file"}, {"quat", "euler_deg", "scale"}),
+}
+MESH_SUFFIXES = (".stl", ".obj")
+MIN_QUAT_NORM = 1e-9  # a quaternion shorter than this has no direction
 TOP_REQUIRED = ("tool_length", "window_deg", "tasks")
 TASK_KEYS = {"name", "points", "normals", "window_deg"}
 TASK_REQUIRED = ("points", "normals")
@@ -58,6 +83,179 @@ class ProblemError(ValueError):
     """An instance file is missing, malformed, or describes an impossible problem."""
 
 
+@dataclasses.dataclass(frozen=True)
+class EnvGeom:
+    """One object of the instance's environment, in the robot base frame (m).
+
+    ``size``: box half-sizes, ``(radius, half_height, 0)`` of a cylinder, or the mesh
+    ``scale``; ``mesh``: the mesh file (absolute) or None.
+    """
+
+    name: str
+    kind: str  # "box" | "cylinder" | "mesh"
+    pos: tuple  # (3,)
+    quat: tuple  # (4,) w, x, y, z, unit
+    size: tuple  # (3,)
+    mesh: pathlib.Path | None = None
+
+    @property
+    def R_world_geom(self) -> np.ndarray:
+        return _quat_to_mat(np.asarray(self.quat))
+
+
+def _quat_to_mat(q: np.ndarray) -> np.ndarray:
+    w, x, y, z = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def _euler_xyz_quat(deg) -> np.ndarray:
+    """Quaternion of intrinsic x-y-z rotations (MuJoCo's default ``eulerseq``)."""
+    q = np.array([1.0, 0.0, 0.0, 0.0])
+    for axis, a in enumerate(np.radians(deg)):
+        r = np.zeros(4)
+        r[0], r[1 + axis] = math.cos(a / 2), math.sin(a / 2)
+        w1, v1, w2, v2 = q[0], q[1:], r[0], r[1:]
+        q = np.concatenate([[w1 * w2 - v1 @ v2], w1 * v2 + w2 * v1 + np.cross(v1, v2)])
+    return q / np.linalg.norm(q)
+
+
+def mjcf_geoms(environment, name_prefix: str = "env_") -> tuple[str, str]:
+    """``(asset XML, worldbody XML)`` of the environment as MuJoCo geoms (meshes by file)."""
+    assets, geoms = [], []
+    for g in environment:
+        pos = " ".join(f"{x:.12g}" for x in g.pos)
+        quat = " ".join(f"{x:.12g}" for x in g.quat)
+        name = name_prefix + g.name
+        if g.kind == "box":
+            geoms.append(f'<geom name="{name}" type="box" pos="{pos}" quat="{quat}" '
+                         f'size="{" ".join(f"{x:.12g}" for x in g.size)}" rgba="0.6 0.6 0.62 1"/>')
+        elif g.kind == "cylinder":
+            geoms.append(f'<geom name="{name}" type="cylinder" pos="{pos}" quat="{quat}" '
+                         f'size="{g.size[0]:.12g} {g.size[1]:.12g}" rgba="0.5 0.55 0.6 1"/>')
+        else:
+            scale = " ".join(f"{x:.12g}" for x in g.size)
+            assets.append(f'<mesh name="{name}_mesh" file="{g.mesh}" scale="{scale}"/>')
+            geoms.append(f'<geom name="{name}" type="mesh" mesh="{name}_mesh" pos="{pos}" quat="{quat}" '
+                         f'rgba="0.7 0.7 0.75 1"/>')
+    return "\n".join(assets), "\n".join(geoms)
+
+
+def mesh_stand_in(geom: EnvGeom):
+    """The box the collision kernel uses for a mesh: ``(R_world_box (3, 3), p_world_box (3,),
+    half_size (3,))``, the vertices' bounding box in MuJoCo's principal-axis mesh frame
+    (contains the convex hull; see the module docstring)."""
+    import mujoco
+
+    asset, body = mjcf_geoms([geom])
+    m = mujoco.MjModel.from_xml_string(f"<mujoco><asset>{asset}</asset><worldbody>{body}</worldbody></mujoco>")
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)
+    start, count = int(m.mesh_vertadr[0]), int(m.mesh_vertnum[0])
+    v = np.asarray(m.mesh_vert[start:start + count], np.float64)  # geom frame
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    R = d.geom_xmat[0].reshape(3, 3).copy()
+    return R, d.geom_xpos[0] + R @ (0.5 * (lo + hi)), np.maximum(0.5 * (hi - lo), 1e-9)
+
+
+def kernel_geoms(environment) -> list:
+    """The environment as the collision kernel's ``(kind, R, p, size)`` boxes and cylinders."""
+    out = []
+    for g in environment:
+        if g.kind == "mesh":
+            out.append(("box", *mesh_stand_in(g)))
+        else:
+            out.append((g.kind, g.R_world_geom, np.asarray(g.pos), np.asarray(g.size)))
+    return out
+
+
+def _parse_environment(env, base: pathlib.Path, fail) -> tuple:
+    if env is None:
+        return ()
+    if not isinstance(env, Mapping):
+        fail(f"environment: expected an object with {', '.join(ENV_KEYS)}, got {_show(env)}")
+    unknown = sorted(set(env) - set(ENV_KEYS))
+    if unknown:
+        fail(f"environment.{unknown[0]}: unknown key (expected {', '.join(ENV_KEYS)})")
+    out, names = [], set()
+    for key in ENV_KEYS:
+        items = env.get(key, [])
+        if not isinstance(items, list):
+            fail(f"environment.{key}: expected a list of objects, got {_show(items)}")
+        required, optional = ENV_OBJECT_KEYS[key]
+        for j, o in enumerate(items):
+            label = f"environment.{key}[{j}]"
+            if not isinstance(o, Mapping):
+                fail(f"{label}: expected an object, got {_show(o)}")
+            name = o.get("name")
+            if not isinstance(name, str) or not name:
+                fail(f"{label}.name: expected a non-empty string, got {_show(name)}")
+            label = f"environment.{key}[{j}] ({name!r})"
+            bad = sorted(set(o) - required - optional)
+            if bad:
+                fail(f"{label}.{bad[0]}: unknown key (expected {', '.join(sorted(required | optional))})")
+            for r in sorted(required):
+                if r not in o:
+                    fail(f"{label}.{r}: missing")
+            if name in names:
+                fail(f"{label}.name: {name!r} is used twice in the environment")
+            names.add(name)
+            pos = _vector(o["pos"], f"{label}.pos", 3, fail)
+            if "quat" in o and "euler_deg" in o:
+                fail(f"{label}: give quat or euler_deg, not both")
+            if "quat" in o:
+                qv = o["quat"]
+                if not isinstance(qv, list) or len(qv) != 4:
+                    fail(f"{label}.quat: expected 4 numbers [w, x, y, z], got {_show(qv)}")
+                quat = np.array([_number(x, f"{label}.quat[{i}]", fail) for i, x in enumerate(qv)])
+                if np.linalg.norm(quat) < MIN_QUAT_NORM:
+                    fail(f"{label}.quat: zero quaternion")
+                quat = quat / np.linalg.norm(quat)
+            elif "euler_deg" in o:
+                quat = _euler_xyz_quat(_vector(o["euler_deg"], f"{label}.euler_deg", 3, fail))
+            else:
+                quat = np.array([1.0, 0.0, 0.0, 0.0])
+
+            def positive(k):
+                v = _number(o[k], f"{label}.{k}", fail)
+                if v <= 0:
+                    fail(f"{label}.{k}: must be > 0 m, got {v:g}")
+                return v
+
+            mesh = None
+            if key == "boxes":
+                size = _vector(o["half_size"], f"{label}.half_size", 3, fail)
+                if np.any(size <= 0):
+                    fail(f"{label}.half_size: every half-size must be > 0 m, got {size.tolist()}")
+                kind = "box"
+            elif key == "cylinders":
+                size, kind = np.array([positive("radius"), positive("half_height"), 0.0]), "cylinder"
+            else:
+                f = o["file"]
+                if not isinstance(f, str) or not f:
+                    fail(f"{label}.file: expected a file path, got {_show(f)}")
+                mesh = (base / f).resolve()
+                if mesh.suffix.lower() not in MESH_SUFFIXES:
+                    fail(f"{label}.file: {f!r} is not an STL or OBJ file")
+                if not mesh.is_file():
+                    fail(f"{label}.file: mesh file {str(mesh)!r} not found")
+                size = _vector(o.get("scale", [1.0, 1.0, 1.0]), f"{label}.scale", 3, fail)
+                if np.any(size <= 0):
+                    fail(f"{label}.scale: must be > 0, got {size.tolist()}")
+                kind = "mesh"
+            geom = EnvGeom(name, kind, tuple(pos.tolist()), tuple(quat.tolist()), tuple(size.tolist()), mesh)
+            if mesh is not None:
+                try:
+                    mesh_stand_in(geom)
+                except ValueError as e:
+                    fail(f"{label}.file: MuJoCo cannot load the mesh: {str(e).splitlines()[0]}")
+            out.append(geom)
+    return tuple(out)
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Problem:
     """A loaded instance.  Angles of windows in degrees (as written), lengths in m.
@@ -65,7 +263,8 @@ class Problem:
     ``points[i]``, ``normals[i]`` (unit): ``(P_i, 3)``; ``windows_deg``:
     ``(n_tasks, 3, 2)`` after any override; ``home``: ``(6,)`` rad or None;
     ``sequence``: tuple of task indices or None; ``tasks``: the splines
-    (:class:`jaxseq._contour.Tasks`, windows in rad).
+    (:class:`jaxseq._contour.Tasks`, windows in rad); ``environment``: tuple of
+    :class:`EnvGeom` (empty: no cell geometry).
     """
 
     name: str
@@ -79,6 +278,7 @@ class Problem:
     windows_deg: np.ndarray
     sequence: tuple[int, ...] | None
     tasks: Tasks
+    environment: tuple = ()  # of EnvGeom
 
     @property
     def n_tasks(self) -> int:
@@ -113,6 +313,13 @@ def _vectors(x, where: str, dim: int, fail) -> np.ndarray:
         for j, c in enumerate(v):
             out[i, j] = _number(c, f"{where}[{i}][{j}]", fail)
     return out
+
+
+def _vector(x, where: str, dim: int, fail) -> np.ndarray:
+    """``dim`` finite numbers -> ``(dim,)`` float64."""
+    if not isinstance(x, list) or len(x) != dim:
+        fail(f"{where}: expected {dim} numbers, got {_show(x)}")
+    return np.array([_number(c, f"{where}[{j}]", fail) for j, c in enumerate(x)])
 
 
 def parse_window(w, where: str, fail) -> np.ndarray:
@@ -266,6 +473,7 @@ def load_problem(path, window_override_deg=None, dtype=None) -> Problem:
     normals = [p[2] for p in parsed]
     windows = np.stack([window if window_override_deg is not None else p[3] for p in parsed])
     sequence = _parse_sequence(data.get("sequence"), names, fail)
+    environment = _parse_environment(data.get("environment"), path.parent, fail)
     tasks = make_tasks(points, normals, np.radians(windows), dtype=dtype)
     return Problem(
         name=name,
@@ -279,6 +487,7 @@ def load_problem(path, window_override_deg=None, dtype=None) -> Problem:
         windows_deg=windows,
         sequence=sequence,
         tasks=tasks,
+        environment=environment,
     )
 
 

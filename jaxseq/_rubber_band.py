@@ -56,6 +56,7 @@ class RBAState(NamedTuple):
     history: tuple  # of HistoryRow
     evaluations: int  # Stage-3 probes evaluated so far
     status: Status
+    removed: int = 0  # colliding candidate joint vectors Stage 3 removed so far
 
 
 @functools.partial(jax.jit, static_argnames=("objective",))
@@ -109,7 +110,7 @@ class RubberBand:
             sweep_start = cost
         return state._replace(eps=out.eps, cost=cost, iteration=it, sweep_start_cost=sweep_start,
                               history=state.history + (row,), evaluations=state.evaluations + out.evaluations,
-                              status=status)
+                              status=status, removed=state.removed + out.removed)
 
     def terminate(self, state: RBAState) -> Status:
         if state.status is not Status.RUNNING:

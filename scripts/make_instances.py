@@ -20,6 +20,16 @@ Contours are drawn in the (u, v) plane, counter-clockwise seen from above,
 sampled evenly by arc length, and lifted onto the surface; each point's normal
 is the surface's outward normal ``(-f_u, -f_v, 1)`` there.
 
+Each instance has an ``environment`` (the collision check's cell): the workpiece body, a
+box whose top lies ``BODY_GAP`` below the lowest contour point (the tool tip touches the
+contours, the robot must not touch the body), two clamp plates standing on its left and
+right ends, a table whose top is the body's bottom, and the floor the robot stands on.
+The KR 30 reaches these node points only on its front, elbow-up branches, whose two
+wrist-flip solutions differ only in the wrist: the clamps are placed where the wrist's
+drive housing hits them on one flip, near the outermost contours only, so some IK
+branches really collide and every task stays reachable collision-free (``main`` prints
+the fraction of IK solutions at the middle-window node points the check removes).
+
 Usage: ``python scripts/make_instances.py [OUT_DIR]`` (default ``configs/instances``).
 Files are written only after both instances load and validate.
 """
@@ -157,6 +167,49 @@ def test_b():
     return _instance("test_b", tasks)
 
 
+BODY_GAP = 0.03  # m, contour surface to the workpiece body's top
+BODY_DEPTH = 0.10  # m, thickness of the workpiece body
+BODY_PAD = 0.02  # m, the body reaches this far past the outermost contour point
+TABLE_HEIGHT = 0.10  # m, table top thickness (a slab on the floor would be plainer but hides less)
+TABLE_NEAR_X = 0.95  # m, the table's edge nearest the robot base (base radius 0.3 m, link 1 0.26 m)
+TABLE_FAR_PAD = 0.25  # m, table past the body on the far side and the flanks
+# Clamp plates stand on the body's left and right ends, CLAMP_GAP beside the outermost
+# contour points and CLAMP_HEIGHT tall: at the wrist's height (0.41 m above the contour
+# with the tool along the normal) the wrist's drive housing (0.23 m off the forearm axis)
+# reaches them on one wrist-flip branch, the forearm (0.10 m) and the wrist capsule (0.165 m along the A5 axis) do not.
+CLAMP_GAP = 0.20  # m
+CLAMP_HALF_THICKNESS = 0.02  # m
+CLAMP_HEIGHT = 0.70  # m above the body's top
+
+
+def _environment(tasks):
+    """Workpiece body, its clamps, table and floor boxes around the contours (module docstring)."""
+    pts = np.concatenate([t["points"] for t in tasks])
+    lo, hi = pts.min(axis=0) - BODY_PAD, pts.max(axis=0) + BODY_PAD
+    top = float(pts[:, 2].min()) - BODY_GAP
+    body_c = [0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]), top - 0.5 * BODY_DEPTH]
+    body_h = [0.5 * (hi[0] - lo[0]), 0.5 * (hi[1] - lo[1]), 0.5 * BODY_DEPTH]
+    t_top = top - BODY_DEPTH
+    t_x0, t_x1 = TABLE_NEAR_X, hi[0] + TABLE_FAR_PAD
+    t_y = max(abs(lo[1]), abs(hi[1])) + TABLE_FAR_PAD
+    r = lambda v: [round(float(x), 6) for x in v]
+    clamps = []
+    for side, y in (("left", float(pts[:, 1].max())), ("right", float(pts[:, 1].min()))):
+        sign = 1.0 if side == "left" else -1.0
+        yc = y + sign * (CLAMP_GAP + CLAMP_HALF_THICKNESS)
+        clamps.append({"name": f"clamp_{side}", "pos": r([body_c[0], yc, top + 0.5 * CLAMP_HEIGHT]),
+                       "half_size": r([body_h[0], CLAMP_HALF_THICKNESS, 0.5 * CLAMP_HEIGHT])})
+    return {
+        "boxes": [
+            {"name": "workpiece", "pos": r(body_c), "half_size": r(body_h)},
+            *clamps,
+            {"name": "table", "pos": r([0.5 * (t_x0 + t_x1), 0.0, t_top - 0.5 * TABLE_HEIGHT]),
+             "half_size": r([0.5 * (t_x1 - t_x0), t_y, 0.5 * TABLE_HEIGHT])},
+            {"name": "floor", "pos": [0.0, 0.0, -0.05], "half_size": [3.0, 3.0, 0.05]},
+        ],
+    }
+
+
 def _instance(name, tasks):
     return {
         "name": name,
@@ -165,6 +218,7 @@ def _instance(name, tasks):
         "home": None,
         "tasks": tasks,
         "sequence": None,
+        "environment": _environment(tasks),
     }
 
 
@@ -190,7 +244,12 @@ def to_json(inst) -> str:
         )
     lines.append(",\n".join(task_txt))
     lines.append("  ],")
-    lines.append(f'  "sequence": {json.dumps(inst["sequence"])}')
+    lines.append(f'  "sequence": {json.dumps(inst["sequence"])},')
+    env = inst["environment"]
+    lines.append('  "environment": {')
+    lines.append(",\n".join(f"    {json.dumps(k)}: [\n" + ",\n".join(f"      {json.dumps(o)}" for o in v) + "]"
+                            for k, v in env.items()))
+    lines.append("  }")
     lines.append("}")
     return "\n".join(lines) + "\n"
 

@@ -28,7 +28,8 @@
                     <geom name="link_3_1" type="capsule" fromto="0 -0.25 0 0.145 0.15 0" size="0.14"/>
                     <body name="link_4" pos="0.145 0 0" quat="0.707106781187 -0.707106781187 0 0">
                         <joint name="A4" axis="0 0 1" range="-350 350"/>
-                        <geom name="link_4_0" type="capsule" fromto="0 0 0.15 0 0 1.4" size="0.1"/>
+                        <geom name="link_4_0" type="capsule" fromto="0 0 0.25 0 0 1.4" size="0.1"/>
+                        <geom name="link_4_1" type="capsule" fromto="0 0.16 1.3 0 0.16 1.5" size="0.07"/>
                         <body name="link_5" pos="0 0 1.545" quat="0.707106781187 0.707106781187 0 0">
                             <joint name="A5" axis="0 0 1" range="-130 130"/>
                             <geom name="link_5_0" type="capsule" fromto="0 0 -0.08 0 0 0.08" size="0.085"/>
@@ -43,4 +44,12 @@
             </body>
         </body>
   </worldbody>
+  <contact>
+    <exclude body1="link_1" body2="link_2"/>
+    <exclude body1="link_2" body2="link_3"/>
+    <exclude body1="link_3" body2="link_4"/>
+    <exclude body1="link_4" body2="link_5"/>
+    <exclude body1="link_5" body2="link_6"/>
+    <exclude body1="link_4" body2="link_6"/>
+  </contact>
 </mujoco>
