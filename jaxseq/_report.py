@@ -2,7 +2,9 @@
 
 Everything written is validated first (:func:`validate_entry_points`): window holds,
 joints inside their limits, FK(q) by MuJoCo's C kinematics in float64 within 1e-5 m
-and 1e-4 rad of the goal, no NaN.  Files are rendered in memory, written into a
+and 1e-4 rad of the goal, no NaN, and (collision check on) every chosen configuration
+keeps the margin from the environment (and itself) by MuJoCo's C distances,
+:func:`jaxseq._scene.min_clearances`, within ``CLEARANCE_TOL``.  Files are rendered in memory, written into a
 temporary folder beside the output folder, and moved in only when all succeeded,
 so a failed run writes nothing half-way.
 """
@@ -26,6 +28,10 @@ GOAL_TOL_POS = 1e-5  # m: the acceptance of IK (issue 3), re-checked in float64
 GOAL_TOL_ROT = 1e-4  # rad
 WINDOW_TOL = 1e-9  # rad: the window is closed; allow float rounding on its bounds
 LIMIT_TOL = 1e-9  # rad
+# m: the kernel's verdict is a lower bound within ~2e-7 m of the exact distance and MuJoCo's
+# convex solver is within ~1e-6 m (tests/test_collision.py), so a kernel-approved
+# configuration reads at least margin - CLEARANCE_TOL here
+CLEARANCE_TOL = 1e-5
 
 
 class ResultError(RuntimeError):
@@ -236,12 +242,35 @@ def _frames_and_goals(problem, order, eps):
     return hom(R_node, p_node), hom(R_goal, p_goal)
 
 
+def check_clearance(robot, problem, collision, task_names, q, records=None) -> np.ndarray:
+    """MuJoCo-C clearance ``(n,)`` m of the chosen configurations ``q (n, 6)``; raises
+    :class:`ResultError` naming the entry point when one breaks ``collision.margin_m``.
+    Stores ``min_clearance_m`` in ``records`` when given."""
+    from ._scene import min_clearances
+
+    d = min_clearances(robot, problem.environment, q, collision.self_check)
+    for i, name in enumerate(task_names):
+        if collision.enabled and d[i] < collision.margin_m - CLEARANCE_TOL:
+            raise ResultError(f"entry point {i} (task {name!r}): the chosen configuration collides "
+                              f"(clearance {d[i]:.4g} m < margin {collision.margin_m:g} m)")
+        if records is not None:
+            records[i]["min_clearance_m"] = float(d[i])
+    return d
+
+
+def environment_record(problem) -> list:
+    """The instance's environment as plain data for ``summary.json``."""
+    return [dict(name=g.name, kind=g.kind, pos=list(g.pos), quat=list(g.quat), size=list(g.size),
+                 mesh=None if g.mesh is None else str(g.mesh)) for g in problem.environment]
+
+
 def result_summary(result, robot, extra: dict | None = None):
     """Validated ``(summary dict, entry-point records)`` of a :class:`jaxseq._optimize.Result`."""
     names = result.task_names
     frames, goals = _frames_and_goals(result.problem, result.order, result.final_eps)
     windows = np.asarray(result.prob.tasks.window, np.float64)
     records = entry_point_records(robot, names, result.final_eps, frames, goals, windows)
+    check_clearance(robot, result.problem, result.collision, names, np.asarray(result.final_eps.q), records)
     for label, m in (("initial", result.initial), ("final", result.final)):
         if not all(math.isfinite(v) for v in m.values()):
             raise ResultError(f"{label} metrics are not finite: {m}")
@@ -261,6 +290,10 @@ def result_summary(result, robot, extra: dict | None = None):
         sequence=names,
         tool_length=result.problem.tool_length,
         home=None if result.problem.home is None else np.asarray(result.problem.home).tolist(),
+        collision=dict(enabled=result.collision.enabled, margin_m=result.collision.margin_m,
+                       self=result.collision.self_check,
+                       removed_initial=result.removed_initial, removed_stage3=result.removed_stage3),
+        environment=environment_record(result.problem),
         history=[r._asdict() for r in result.history],
         entry_points=records,
     )

@@ -78,8 +78,17 @@ def cmd_run(args) -> int:
     print(table_one(f"Test {problem.name}, objective: {cfg.metric}", res.initial, res.final, res.iterations,
                     res.wall_time_s, res.compile_time_s,
                     extra=[("Initial solution time", f"{res.init_time_s:.2f} s"), ("Status", res.status.value),
-                           ("Results", str(out))]))
+                           ("Collision check", _collision_line(res)), ("Results", str(out))]))
     return 130 if res.status is Status.INTERRUPTED else 0
+
+
+def _collision_line(res) -> str:
+    c = res.collision
+    if not c.enabled:
+        return "off"
+    return (f"margin {c.margin_m:g} m, self {'on' if c.self_check else 'off'}, "
+            f"{len(res.problem.environment)} environment objects; removed {res.removed_initial} candidate "
+            f"solutions in the initial DP, {res.removed_stage3} in Stage 3 probes")
 
 
 def cmd_init(args) -> int:

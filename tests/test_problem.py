@@ -236,6 +236,38 @@ BAD_CASES = [
     ("sequence unknown name", lambda d: d.update(sequence=["c1", "c2", "c9"]), r"sequence\[2\]: no task named 'c9'"),
     ("sequence repeats", lambda d: d.update(sequence=[0, 1, 1]), r"sequence: must visit every task exactly once"),
     ("sequence index range", lambda d: d.update(sequence=[0, 1, 3]), r"sequence\[2\]: task index 3 outside 0\.\.2"),
+    # environment (issue 7)
+    ("env not an object", lambda d: d.update(environment=[1]), r"environment: expected an object"),
+    ("env unknown section", lambda d: d.update(environment={"spheres": []}), r"environment\.spheres: unknown key"),
+    ("env unknown object key", lambda d: d.update(environment={"boxes": [
+        {"name": "t", "pos": [1, 0, 0], "half_size": [1, 1, 1], "colour": 1}]}),
+     r"environment\.boxes\[0\] \('t'\)\.colour: unknown key"),
+    ("env missing name", lambda d: d.update(environment={"boxes": [{"pos": [1, 0, 0], "half_size": [1, 1, 1]}]}),
+     r"environment\.boxes\[0\]\.name: expected a non-empty string"),
+    ("env missing size", lambda d: d.update(environment={"boxes": [{"name": "t", "pos": [1, 0, 0]}]}),
+     r"environment\.boxes\[0\] \('t'\)\.half_size: missing"),
+    ("env pos nan", lambda d: d.update(environment={"boxes": [{"name": "t", "pos": [1, NAN, 0], "half_size": [1, 1, 1]}]}),
+     r"environment\.boxes\[0\] \('t'\)\.pos\[1\]: expected a finite number"),
+    ("env negative half size", lambda d: d.update(environment={"boxes": [
+        {"name": "t", "pos": [1, 0, 0], "half_size": [1, -1, 1]}]}),
+     r"environment\.boxes\[0\] \('t'\)\.half_size: every half-size must be > 0"),
+    ("env zero radius", lambda d: d.update(environment={"cylinders": [
+        {"name": "p", "pos": [1, 0, 0], "radius": 0, "half_height": 1}]}),
+     r"environment\.cylinders\[0\] \('p'\)\.radius: must be > 0 m"),
+    ("env zero quat", lambda d: d.update(environment={"boxes": [
+        {"name": "t", "pos": [1, 0, 0], "half_size": [1, 1, 1], "quat": [0, 0, 0, 0]}]}),
+     r"environment\.boxes\[0\] \('t'\)\.quat: zero quaternion"),
+    ("env quat and euler", lambda d: d.update(environment={"boxes": [
+        {"name": "t", "pos": [1, 0, 0], "half_size": [1, 1, 1], "quat": [1, 0, 0, 0], "euler_deg": [0, 0, 0]}]}),
+     r"environment\.boxes\[0\] \('t'\): give quat or euler_deg, not both"),
+    ("env duplicate name", lambda d: d.update(environment={"boxes": [
+        {"name": "t", "pos": [1, 0, 0], "half_size": [1, 1, 1]}],
+        "cylinders": [{"name": "t", "pos": [1, 0, 0], "radius": 1, "half_height": 1}]}),
+     r"environment\.cylinders\[0\] \('t'\)\.name: 't' is used twice"),
+    ("env missing mesh file", lambda d: d.update(environment={"meshes": [{"name": "m", "pos": [1, 0, 0], "file": "no.stl"}]}),
+     r"environment\.meshes\[0\] \('m'\)\.file: mesh file .*no\.stl' not found"),
+    ("env mesh suffix", lambda d: d.update(environment={"meshes": [{"name": "m", "pos": [1, 0, 0], "file": "m.ply"}]}),
+     r"environment\.meshes\[0\] \('m'\)\.file: 'm\.ply' is not an STL or OBJ file"),
 ]
 
 
