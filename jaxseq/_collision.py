@@ -271,7 +271,7 @@ def _sdf_cylinder(x, radius, half):
 _INV_PHI = (math.sqrt(5.0) - 1.0) / 2.0
 
 
-def _segment_sdf_min(sdf, p, dvec):
+def _segment_sdf_min(sdf, p, dvec, steps: int = _GOLDEN_STEPS):
     """Lower bound of ``min_t sdf(p + t dvec)``, ``t`` in [0, 1], for a convex ``sdf``.
 
     ``p``, ``dvec``: three ``(P, B)`` arrays (P pairs of one geom kind).  Golden-section
@@ -299,7 +299,7 @@ def _segment_sdf_min(sdf, p, dvec):
             jnp.where(left, f1, fn),
         )
 
-    lo, hi, x1, f1, x2, f2 = jax.lax.fori_loop(0, _GOLDEN_STEPS, step, (lo, hi, x1, at(x1), x2, at(x2)))
+    lo, hi, x1, f1, x2, f2 = jax.lax.fori_loop(0, steps, step, (lo, hi, x1, at(x1), x2, at(x2)))
     best = jnp.minimum(jnp.minimum(f1, f2), jnp.minimum(at(lo), at(hi)))
     length = _sqrt(sum(di * di for di in dvec))
     return best - length * (hi - lo)
@@ -453,23 +453,32 @@ def collision_free(model: CollisionModel, chain: Chain, q: jax.Array, margin: fl
 
 # ---------------------------------------------------------------- traced environment
 
-ENV_BOX, ENV_CYLINDER = 0, 1  # EnvArrays.kind codes
-ENV_SLOTS = 8  # default padded geom count: problems with up to 8 geoms stack without re-padding
+# Padded geom counts of EnvArrays: problems with up to this many boxes / cylinders stack
+# without re-padding.  Each slot costs every robot capsule one golden-section search.
+ENV_BOX_SLOTS = 6
+ENV_CYLINDER_SLOTS = 2
+# Golden-section steps of the traced environment kernel: bracket 0.618^24 ~ 1e-5 of the
+# segment (<= 1.25 m), so its lower bound is within 2.4e-5 m of the exact distance, inside
+# the 1e-4 m band a margin verdict is tested to; 34 steps (the static kernel's 2e-7 m) cost
+# 40% more in every Stage-3 probe
+ENV_GOLDEN_STEPS = 24
 
 
 class EnvArrays(NamedTuple):
-    """Environment geoms as traced arrays of a fixed length ``G`` (padding: ``active`` false).
+    """Environment geoms as traced arrays of fixed lengths ``Gb``, ``Gc`` (padding: inactive).
 
-    ``size``: box half-sizes, or ``(radius, half_height, 0)`` of a cylinder (its axis the
-    geom frame's z), m.  Boxes and cylinders only: a mesh enters as its stand-in box
-    (:func:`jaxseq._problem.mesh_stand_in`).
+    Boxes and cylinders (axis along the geom frame's z) only: a mesh enters as its
+    stand-in box (:func:`jaxseq._problem.mesh_stand_in`).
     """
 
-    R_world_geom: jax.Array  # (G, 3, 3)
-    p_world_geom: jax.Array  # (G, 3) m
-    size: jax.Array  # (G, 3) m
-    kind: jax.Array  # (G,) int32, ENV_BOX | ENV_CYLINDER
-    active: jax.Array  # (G,) bool
+    box_R: jax.Array  # (Gb, 3, 3) R_world_geom
+    box_p: jax.Array  # (Gb, 3) m, p_world_geom
+    box_half: jax.Array  # (Gb, 3) m, half-sizes
+    box_active: jax.Array  # (Gb,) bool
+    cyl_R: jax.Array  # (Gc, 3, 3)
+    cyl_p: jax.Array  # (Gc, 3) m
+    cyl_size: jax.Array  # (Gc, 2) m, radius and half-height
+    cyl_active: jax.Array  # (Gc,) bool
 
 
 class CollisionArrays(NamedTuple):
@@ -480,22 +489,26 @@ class CollisionArrays(NamedTuple):
     self_check: jax.Array  # () bool: count self-collision (the model's self pairs)
 
 
-def env_arrays(geoms: Sequence[tuple], slots: int = ENV_SLOTS, dtype=None) -> EnvArrays:
-    """``geoms``: ``(kind, R_world_geom (3, 3), p_world_geom (3,), size (3,))`` tuples, ``kind``
-    ``"box"`` or ``"cylinder"``; padded to ``max(slots, len(geoms))`` entries (``dtype``:
-    default JAX float)."""
+def env_arrays(geoms: Sequence[tuple], box_slots: int = ENV_BOX_SLOTS, cylinder_slots: int = ENV_CYLINDER_SLOTS,
+               dtype=None) -> EnvArrays:
+    """``geoms``: ``(kind, R_world_geom (3, 3), p_world_geom (3,), size)`` tuples, ``kind``
+    ``"box"`` (size: half-sizes) or ``"cylinder"`` (size: radius, half-height), padded to
+    at least ``box_slots`` / ``cylinder_slots`` entries (``dtype``: default JAX float)."""
     dtype = dtype or jnp.result_type(float)
-    G = max(slots, len(geoms))
-    R = np.tile(np.eye(3), (G, 1, 1))
-    p, size = np.zeros((G, 3)), np.ones((G, 3))
-    kind, active = np.zeros(G, np.int32), np.zeros(G, bool)
+    by = {"box": [], "cylinder": []}
     for g, (k, R_g, p_g, s_g) in enumerate(geoms):
-        if k not in ("box", "cylinder"):
+        if k not in by:
             raise CollisionError(f"environment geom {g}: kind {k!r} (expected 'box' or 'cylinder')")
-        R[g], p[g], size[g] = R_g, p_g, s_g
-        kind[g], active[g] = (ENV_BOX if k == "box" else ENV_CYLINDER), True
-    return EnvArrays(jnp.asarray(R, dtype), jnp.asarray(p, dtype), jnp.asarray(size, dtype),
-                     jnp.asarray(kind), jnp.asarray(active))
+        by[k].append((R_g, p_g, np.asarray(s_g, np.float64)[: 3 if k == "box" else 2]))
+
+    def pack(items, slots, n_size):
+        G = max(slots, len(items))
+        R, p, size, active = np.tile(np.eye(3), (G, 1, 1)), np.zeros((G, 3)), np.ones((G, n_size)), np.zeros(G, bool)
+        for g, (R_g, p_g, s_g) in enumerate(items):
+            R[g], p[g], size[g], active[g] = R_g, p_g, s_g, True
+        return jnp.asarray(R, dtype), jnp.asarray(p, dtype), jnp.asarray(size, dtype), jnp.asarray(active)
+
+    return EnvArrays(*pack(by["box"], box_slots, 3), *pack(by["cylinder"], cylinder_slots, 2))
 
 
 @functools.lru_cache(maxsize=16)
@@ -519,26 +532,25 @@ def _self_static_terms(model: CollisionModel, ends):
 def _env_clearance(model: CollisionModel, ends, env: EnvArrays):
     """Minimum over robot capsules x active environment geoms, ``(B,)`` m.
 
-    Broadcast ``(C, G, B)`` element-wise: each capsule segment into each geom's frame,
-    then the golden-section sdf search of the module docstring on the box or the
-    cylinder sdf (both evaluated, one selected: ``kind`` is traced)."""
+    Broadcast ``(C, G, B)`` element-wise per geom kind: each capsule segment into each
+    geom's frame, then the golden-section sdf search of the module docstring with
+    ``ENV_GOLDEN_STEPS`` steps."""
     col = lambda t: jnp.stack([e[t] for e in ends])[:, None, :]  # (C, 1, B)
     a, dvec = [col(t) for t in range(3)], [col(3 + t) for t in range(3)]
-    R, p = env.R_world_geom[None, :, :, :, None], env.p_world_geom[None, :, :, None]  # (1, G, 3, 3, 1)
-    rel = [a[j] - p[:, :, j] for j in range(3)]
-    x = [sum(R[:, :, j, i] * rel[j] for j in range(3)) for i in range(3)]  # R^T (a - p)
-    dx = [sum(R[:, :, j, i] * dvec[j] for j in range(3)) for i in range(3)]
-    s = env.size[None, :, :, None]
-    half = [s[:, :, i] for i in range(3)]
-    is_box = (env.kind == ENV_BOX)[None, :, None]
+    radii = jnp.asarray([c.radius for c in model.capsules], env.box_p.dtype)[:, None, None]
 
-    def sdf(y):
-        return jnp.where(is_box, _sdf_box(y, half), _sdf_cylinder(y, half[0], half[1]))
+    def kind_min(R, p, active, sdf):
+        R, p = R[None, :, :, :, None], p[None, :, :, None]  # (1, G, 3, 3, 1), (1, G, 3, 1)
+        rel = [a[j] - p[:, :, j] for j in range(3)]
+        x = [sum(R[:, :, j, i] * rel[j] for j in range(3)) for i in range(3)]  # R^T (a - p)
+        dx = [sum(R[:, :, j, i] * dvec[j] for j in range(3)) for i in range(3)]
+        d = _segment_sdf_min(sdf, x, dx, ENV_GOLDEN_STEPS) - radii
+        return jnp.min(jnp.where(active[None, :, None], d, jnp.inf), axis=(0, 1))
 
-    radii = jnp.asarray([c.radius for c in model.capsules], env.size.dtype)[:, None, None]
-    d = _segment_sdf_min(sdf, x, dx) - radii
-    d = jnp.where(env.active[None, :, None], d, jnp.inf)
-    return jnp.min(d, axis=(0, 1))
+    half = [env.box_half[None, :, i, None] for i in range(3)]
+    m = kind_min(env.box_R, env.box_p, env.box_active, lambda y: _sdf_box(y, half))
+    r, h = env.cyl_size[None, :, 0, None], env.cyl_size[None, :, 1, None]
+    return jnp.minimum(m, kind_min(env.cyl_R, env.cyl_p, env.cyl_active, lambda y: _sdf_cylinder(y, r, h)))
 
 
 def robot_clearance(model: CollisionModel, chain: Chain, q: jax.Array, coll: CollisionArrays) -> jax.Array:

@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 
 from jaxseq import cli
@@ -38,6 +39,11 @@ def test_run_writes_results_and_table(tmp_path, capsys):
     assert s["metric"] == "time" and s["iterations"] == 4
     assert s["final"]["time"] <= s["initial"]["time"]
     assert {p.name for p in out.iterdir()} == {"summary.json", "history.csv", "tour.png", "convergence.png"}
+    # collision check on by default: counted, and every entry point clear by MuJoCo C
+    assert "Collision check: margin 0.01 m" in text
+    assert s["collision"]["enabled"] and s["collision"]["removed_initial"] >= 0
+    assert s["environment"] == []
+    assert all(e["min_clearance_m"] >= s["collision"]["margin_m"] - 1e-5 for e in s["entry_points"])
 
 
 def test_init_writes_initial_solution(tmp_path, capsys):
@@ -76,3 +82,54 @@ def test_unreachable_task_is_a_one_line_error(tmp_path, capsys):
     assert cli.main(["run", str(cfg), "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "t2" in err[0] and "no reachable" in err[0]
+
+
+def _box_around(point, half=0.35):
+    return {"boxes": [{"name": "cage", "pos": [float(x) for x in point], "half_size": [half] * 3}]}
+
+
+def test_task_where_everything_collides_is_a_one_line_error(tmp_path, capsys):
+    data = random_instance(12)
+    for p in data["tasks"][2]["points"]:
+        p[1] -= 0.3  # 0.7 m from the other tasks, so the box below blocks t2 only
+    t2 = np.asarray(data["tasks"][2]["points"])
+    normal = np.asarray(data["tasks"][2]["normals"][0])
+    # a box around the wrist's place above task t2 (tool along the normal): every branch hits it
+    data["environment"] = _box_around(t2.mean(axis=0) + 0.41 * normal, 0.15)
+    cfg = _config(tmp_path, instance=data)
+    assert cli.main(["run", str(cfg), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "'t2'" in err[0] and "every IK solution collides" in err[0], err
+    assert not (tmp_path / "out").exists()
+
+
+def test_run_refuses_a_colliding_result(tmp_path):
+    """A result whose chosen configuration collides (here: an obstacle the optimiser did not
+    see) is refused when written: ResultError naming the entry point, nothing written."""
+    import dataclasses
+
+    import mujoco
+
+    import jaxseq
+    from jaxseq._optimize import OptimizerSettings, optimize
+    from jaxseq._report import ResultError, result_files, write_outputs
+
+    cfg = jaxseq.load_config(_config(tmp_path))
+    robot = cfg.load_robot()
+    problem = cfg.load_problem()
+    settings = OptimizerSettings.from_table(cfg.optimizer, str(cfg.path))
+    res = optimize(problem, cfg, robot=robot, rba=settings.rubber_band(cfg.metric, cfg.ik_config(), cfg.stop),
+                   settings=settings)
+    d = mujoco.MjData(robot.mj_model)
+    d.qpos[:] = np.asarray(res.final_eps.q[1], np.float64)
+    mujoco.mj_kinematics(robot.mj_model, d)
+    wrist = d.xpos[robot.mj_model.body("link_5").id]
+    obstacle = jaxseq.load_problem  # the same instance, plus a box at entry point 1's wrist
+    data = json.loads(cfg.instance.read_text())
+    data["environment"] = _box_around(wrist, 0.05)
+    path = write_instance(tmp_path / "with_box.json", data)
+    bad = dataclasses.replace(res, problem=dataclasses.replace(problem, environment=obstacle(path).environment))
+    out = tmp_path / "refused"
+    with pytest.raises(ResultError, match=r"entry point 1 \(task '.*'\): the chosen configuration collides"):
+        write_outputs(out, result_files(bad, robot, "x"))
+    assert not out.exists()

@@ -173,3 +173,24 @@ def test_bad_models(robot, tmp_path):
     m = mujoco.MjModel.from_xml_string(xml)  # MJX cannot load it (no cylinder-box), so no load_robot
     with pytest.raises(CollisionError, match="robot geom 'tool' must be a capsule"):
         collision_model(m, robot.chain)
+
+
+def test_make_model_regenerates_the_shipped_model(robot):
+    import sys
+
+    sys.path.insert(0, str(robot.path.parents[2] / "scripts"))
+    try:
+        import make_model
+    finally:
+        sys.path.pop(0)
+    assert make_model.build_xml() == make_model.MODEL_PATH.read_text()
+    assert make_model.MODEL_PATH.resolve() == robot.path.resolve()
+    # every excluded body pair is in the model, and no checked self pair touches at q = 0
+    m = robot.mj_model
+    assert len(m.exclude_signature) == len(make_model.EXCLUDES)
+    cm = collision_model(m, robot.chain)
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)
+    for p, (g1, g2) in zip(cm.pairs, cm.pair_geoms()):
+        if p.kind == "self":
+            assert mujoco.mj_geomDistance(m, d, g1, g2, DISTMAX, None) > 0, (m.geom(g1).name, m.geom(g2).name)

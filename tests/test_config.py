@@ -58,6 +58,7 @@ def test_minimal_config_defaults(tmp_path):
     assert dict(cfg.ik) == {} and dict(cfg.optimizer) == {}
     assert cfg.output_dir == pathlib.Path("runs/exp")
     assert cfg.robot.model is None and cfg.robot.v_max_deg_s is None
+    assert (cfg.collision.enabled, cfg.collision.margin_m, cfg.collision.self_check) == (True, 0.01, True)
 
 
 def test_relative_instance_path_is_relative_to_the_file(tmp_path):
@@ -82,6 +83,10 @@ v_max_deg_s = [50, 40, 40, 115, 82.5, 124.5]
 a_max_deg_s2 = [500, 400, 400, 1150, 825, 1245]
 [output]
 dir = "out/x"
+[collision]
+enabled = true
+margin_m = 0.025
+self = false
 [optimizer]
 cspace_weight = 0.01
 schedule = {start = 1, list = [1, 2]}
@@ -93,6 +98,7 @@ schedule = {start = 1, list = [1, 2]}
     ik = cfg.ik_config()
     assert (ik.n_seeds, ik.tol_pos, ik.include_2pi) == (16, 1e-6, True)
     assert cfg.output_dir == pathlib.Path("out/x")
+    assert (cfg.collision.enabled, cfg.collision.margin_m, cfg.collision.self_check) == (True, 0.025, False)
     assert cfg.optimizer["cspace_weight"] == 0.01 and cfg.optimizer["schedule"]["list"] == (1, 2)
     robot = cfg.load_robot()
     np.testing.assert_allclose(robot.v_max, np.radians([50, 40, 40, 115, 82.5, 124.5]), rtol=TOL)
@@ -144,6 +150,11 @@ BAD_CASES = [
     ("output type", MINIMAL + "[output]\ndir = 3\n", r"^output\.dir: expected a non-empty string"),
     ("optimizer not a table", "optimizer = 1\n" + MINIMAL, r"^optimizer: expected a table"),
     ("invalid toml", "metric = \n" + MINIMAL, r"^not valid TOML"),
+    ("collision unknown key", MINIMAL + "[collision]\nmargin = 0.01\n", r"^collision\.margin: unknown key"),
+    ("collision margin negative", MINIMAL + "[collision]\nmargin_m = -0.01\n", r"^collision\.margin_m: must be >= 0"),
+    ("collision margin nan", MINIMAL + "[collision]\nmargin_m = nan\n", r"^collision\.margin_m: expected a finite"),
+    ("collision self type", MINIMAL + "[collision]\nself = 1\n", r"^collision\.self: expected a boolean"),
+    ("collision enabled type", MINIMAL + "[collision]\nenabled = 'yes'\n", r"^collision\.enabled: expected a boolean"),
 ]
 
 
