@@ -289,6 +289,7 @@ def result_summary(result, robot, extra: dict | None = None):
         evaluations=result.evaluations,
         sequence=names,
         tool_length=result.problem.tool_length,
+        robot_model=str(robot.path),
         home=None if result.problem.home is None else np.asarray(result.problem.home).tolist(),
         collision=dict(enabled=result.collision.enabled, margin_m=result.collision.margin_m,
                        self=result.collision.self_check,

@@ -1,4 +1,5 @@
-"""The ``jaxseq`` command line: ``jaxseq run [CONFIG] [--out DIR]``, ``jaxseq init CONFIG``."""
+"""The ``jaxseq`` command line: ``jaxseq run [CONFIG] [--out DIR]``, ``jaxseq init CONFIG``,
+``jaxseq export RUN_DIR``, ``jaxseq render RUN_DIR``."""
 
 from __future__ import annotations
 
@@ -113,6 +114,8 @@ def cmd_init(args) -> int:
 
 
 def main(argv=None) -> int:
+    # MuJoCo reads MUJOCO_GL when first imported: headless EGL unless the user chose (jaxseq render)
+    os.environ.setdefault("MUJOCO_GL", "egl")
     ap = argparse.ArgumentParser(prog="jaxseq", description="Improve robotic task sequences with freedom of execution.")
     sub = ap.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="optimise an experiment (default: configs/default.toml, test B, time)")
@@ -132,16 +135,28 @@ def main(argv=None) -> int:
                    help="krl: KUKA .src/.dat pair; csv: joint_targets.csv")
     x.add_argument("--out", help="folder to write into (default: RUN_DIR)")
     x.set_defaults(fn=run_cli)
+    from jaxseq._render import RENDER_HELP
+    from jaxseq._render import run_cli as render_cli
+
+    g = sub.add_parser("render", help=RENDER_HELP, description=RENDER_HELP)
+    g.add_argument("run_dir", help="output folder of `jaxseq run` (holds summary.json)")
+    g.add_argument("--out", help="folder to write into (default: RUN_DIR)")
+    g.add_argument("--width", type=int, default=480, help="pixels per picture")
+    g.add_argument("--height", type=int, default=360)
+    g.add_argument("--frames", type=int, default=10, help="animation frames per PTP move")
+    g.add_argument("--no-animation", action="store_true", help="contact sheet only")
+    g.set_defaults(fn=render_cli)
     args = ap.parse_args(argv)
     _setup_jax()
     from jaxseq._config import ConfigError
     from jaxseq._problem import ProblemError
+    from jaxseq._render import RenderError
     from jaxseq._report import ResultError
     from jaxseq._robot import ModelError
 
     try:
         return args.fn(args)
-    except (ConfigError, ProblemError, ModelError, ResultError, FileNotFoundError) as e:
+    except (ConfigError, ProblemError, ModelError, ResultError, RenderError, FileNotFoundError) as e:
         print(f"jaxseq: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:  # before the sweep started (during the sweep the best tour is written)
