@@ -13,7 +13,7 @@ import os as _os
 # imported before jax, as in the `jaxseq` command.
 _os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
-from ._config import Config, ConfigError, load_config
+from ._config import CollisionSettings, Config, ConfigError, load_config
 from ._entry_points import EntryPoints, ProblemArrays
 from ._goal import get_goal
 from ._ik import IKConfig, IKSolutions, add_2pi_variants, ik_refine, ik_solve
@@ -28,7 +28,7 @@ from ._robot import ModelError, Robot, load_robot
 from ._rubber_band import RubberBand, Status
 
 __all__ = [
-    "Config", "ConfigError", "EntryPoints", "IKConfig", "IKSolutions", "ModelError", "Objective",
+    "CollisionSettings", "Config", "ConfigError", "EntryPoints", "IKConfig", "IKSolutions", "ModelError", "Objective",
     "OptimizerSettings", "OrientationSettings", "PositionSettings", "Problem", "ProblemArrays",
     "ProblemError", "Result", "ResultError", "Robot", "RubberBand", "Status", "add_2pi_variants",
     "fk", "fk_jacobian", "get_goal", "ik_refine", "ik_solve", "load_config", "load_problem",

@@ -31,6 +31,13 @@ Distances (m, negative when penetrating):
   the signed distance is minus the depth to the nearest face, which differs from
   MuJoCo's penetration depth: compare those only where both are positive.
 
+Two ways in.  :func:`collision_model` reads every world geom of an MJCF as a static
+(closed-over) geom: the robot's base, or a scene written into the model.  The instance's
+environment instead is TRACED (:class:`EnvArrays` in :class:`CollisionArrays`, a field of
+``ProblemArrays``: boxes and cylinders in fixed, padded slots, padding inactive), so
+problems with different cells stack along a leading axis and share one compilation;
+:func:`robot_clearance` combines both (robot capsules stay static from the model).
+
 Everything is scalar arithmetic on lists of ``(B,)`` arrays on top of
 :func:`jaxseq._kinematics._chain_frames`, so :func:`min_clearance` is ONE fused
 element-wise loop; :func:`pair_clearances` returns every pair through

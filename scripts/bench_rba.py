@@ -5,7 +5,11 @@ initial and final costs, wall time of the loop (warm: compile excluded), the Sta
 step's compile time, and the initial solution's time.  Each run is done twice in the
 same process; the second, warm run is the one whose wall time counts.
 
-    python scripts/bench_rba.py [--json out.json] [--cases A:time,B:cspace,...]
+    python scripts/bench_rba.py [--json out.json] [--cases A:time,B:cspace,...] [--collision on|off|both]
+
+``--collision`` (default ``on``, the config default): the collision check of issue 7
+(``[collision]`` defaults: margin 0.01 m, self-collision on, the instance's environment);
+``both`` runs every case without and with it, for the slowdown.
 """
 
 from __future__ import annotations
@@ -20,8 +24,9 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 CASES = {"A": ("test_a.toml", 30), "B": ("test_b.toml", 100)}
 
 
-def run_case(test: str, metric: str) -> dict:
-    """One Table-I case (shipped config of test ``A``/``B``, ``metric``), run cold then warm.
+def run_case(test: str, metric: str, collision: bool = True) -> dict:
+    """One Table-I case (shipped config of test ``A``/``B``, ``metric``), run cold then warm,
+    with the config's collision check or (``collision=False``) none.
 
     Returns ``{cfg, robot, problem, settings, rba, iterations, cold, warm}``.
     """
@@ -35,8 +40,9 @@ def run_case(test: str, metric: str) -> dict:
     settings = OptimizerSettings.from_table(cfg.optimizer, str(cfg.path))
     rba = settings.rubber_band(metric, cfg.ik_config(), cfg.stop)
     rba = dataclasses.replace(rba, max_iterations=iters, max_time_s=float("inf"), rel_tol=0.0)
-    cold = jaxseq.optimize(problem, robot=robot, rba=rba, settings=settings)
-    warm = jaxseq.optimize(problem, robot=robot, rba=rba, settings=settings)
+    coll = dataclasses.replace(cfg.collision, enabled=collision and cfg.collision.enabled)
+    cold = jaxseq.optimize(problem, robot=robot, rba=rba, settings=settings, collision=coll)
+    warm = jaxseq.optimize(problem, robot=robot, rba=rba, settings=settings, collision=coll)
     assert warm.final == cold.final, "the optimiser must be deterministic"
     return dict(cfg=cfg, robot=robot, problem=problem, settings=settings, rba=rba, iterations=iters,
                 cold=cold, warm=warm)
@@ -46,29 +52,33 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json")
     ap.add_argument("--cases", default="A:cspace,A:time,B:cspace,B:time")
+    ap.add_argument("--collision", choices=("on", "off", "both"), default="on")
     args = ap.parse_args()
+    modes = {"on": [True], "off": [False], "both": [False, True]}[args.collision]
     import jax
 
     rows = []
     print(f"jaxseq RBA benchmark: {platform.machine()}, {jax.device_count()} x {jax.devices()[0].platform}, "
           f"jax {jax.__version__}, x64={jax.config.jax_enable_x64}")
-    head = (f"{'test':<5}{'metric':<8}{'iter':>5}{'init T':>9}{'final T':>9}{'init C':>9}{'final C':>9}"
-            f"{'impr %':>8}{'compile s':>10}{'init s':>8}{'wall s':>8}{'ms/iter':>9}")
+    head = (f"{'test':<5}{'metric':<8}{'coll':>5}{'iter':>5}{'init T':>9}{'final T':>9}{'init C':>9}{'final C':>9}"
+            f"{'impr %':>8}{'compile s':>10}{'init s':>8}{'wall s':>8}{'ms/iter':>9}{'removed':>14}")
     print(head)
-    for case in args.cases.split(","):
+    for case, coll in [(c, m) for c in args.cases.split(",") for m in modes]:
         test, metric = case.split(":")
-        run = run_case(test, metric)
+        run = run_case(test, metric, coll)
         cold, warm = run["cold"], run["warm"]
         key = metric
         impr = 100.0 * (1 - warm.final[key] / warm.initial[key])
         row = dict(test=test, metric=metric, iterations=warm.iterations, initial=warm.initial, final=warm.final,
                    improvement_pct=impr, compile_s=cold.compile_time_s, init_cold_s=cold.init_time_s,
                    init_warm_s=warm.init_time_s, wall_warm_s=warm.wall_time_s, wall_cold_s=cold.wall_time_s,
-                   evaluations=warm.evaluations)
+                   evaluations=warm.evaluations, collision=coll, removed_initial=warm.removed_initial,
+                   removed_stage3=warm.removed_stage3)
         rows.append(row)
-        print(f"{test:<5}{metric:<8}{warm.iterations:>5}{warm.initial['time']:>9.3f}{warm.final['time']:>9.3f}"
+        removed = f"{warm.removed_initial}+{warm.removed_stage3}" if coll else "-"
+        print(f"{test:<5}{metric:<8}{'on' if coll else 'off':>5}{warm.iterations:>5}{warm.initial['time']:>9.3f}{warm.final['time']:>9.3f}"
               f"{warm.initial['cspace']:>9.3f}{warm.final['cspace']:>9.3f}{impr:>8.1f}{cold.compile_time_s:>10.1f}"
-              f"{warm.init_time_s:>8.2f}{warm.wall_time_s:>8.2f}{1e3 * warm.wall_time_s / warm.iterations:>9.1f}",
+              f"{warm.init_time_s:>8.2f}{warm.wall_time_s:>8.2f}{1e3 * warm.wall_time_s / warm.iterations:>9.1f}{removed:>14}",
               flush=True)
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(rows, indent=1))
