@@ -22,7 +22,9 @@ Distances (m, negative when penetrating):
 * capsule-capsule: exact segment-segment closest points (clamped parameters,
   Ericson's scheme) minus both radii;
 * capsule-sphere: exact point-segment distance minus both radii;
-* capsule-box and capsule-cylinder: the minimum over the segment of the static
+* capsule-box: exact and loop-free (:func:`_segment_box`: end points, the 12 edges, and
+  inside the box the minimum of its sdf along the segment), minus the capsule radius;
+* capsule-cylinder: the minimum over the segment of the static
   geom's signed distance function, minus the capsule radius.  That function is
   convex along the segment, so a golden-section search with ``_GOLDEN_STEPS``
   steps brackets its minimiser; we return the best value found minus
@@ -268,6 +270,47 @@ def _sdf_box(x, half):
     return outside + inside
 
 
+def _segment_box(p, dvec, half):
+    """Exact signed distance from the segment ``p + t dvec``, ``t`` in [0, 1], to a box of
+    ``half``-sizes at the origin (lists of three broadcastable arrays; no loop).
+
+    Outside: the minimum of both end points' distances and the 12 edges' segment-segment
+    distances (a closest pair on a face interior has the segment parallel to that face,
+    so sliding along it reaches an end point or an edge at the same distance).  When the
+    segment enters the box (exact slab test): a value <= 0, the deeper end point's sdf
+    (not the penetration depth).
+    """
+    zero = jnp.zeros_like(p[0] + dvec[0] + half[0])
+    b = [_sum(pi, di) for pi, di in zip(p, dvec)]
+    d = jnp.minimum(_box_outside(p, half), _box_outside(b, half))
+    for k in range(3):
+        i, j = (k + 1) % 3, (k + 2) % 3
+        for si in (-1.0, 1.0):
+            for sj in (-1.0, 1.0):
+                e0 = [None] * 3
+                e0[k], e0[i], e0[j] = -half[k] + zero, si * half[i] + zero, sj * half[j] + zero
+                ed = [zero, zero, zero]
+                ed[k] = 2.0 * half[k] + zero
+                d = jnp.minimum(d, _segment_segment(p, dvec, e0, ed))
+    # slab test: the parameter interval inside every slab |p_i + t d_i| <= h_i
+    lo, hi = jnp.zeros_like(zero), jnp.ones_like(zero)
+    for pi, di, h in zip(p, dvec, half):
+        flat = jnp.abs(di) < _PARALLEL
+        safe = jnp.where(flat, 1.0, di)
+        t0, t1 = (-h - pi) / safe, (h - pi) / safe
+        lo = jnp.where(flat, jnp.where(jnp.abs(pi) > h, 2.0, lo), jnp.maximum(lo, jnp.minimum(t0, t1)))
+        hi = jnp.where(flat, hi, jnp.minimum(hi, jnp.maximum(t0, t1)))
+    inside = lo <= hi
+    # entering: the deeper end point's sdf, or 0 when both ends are outside (an upper bound
+    # of the depth; the verdict "collides" is exact, the depth is not)
+    depth = jnp.minimum(jnp.minimum(_sdf_box(p, half), _sdf_box(b, half)), 0.0)
+    return jnp.where(inside, depth, d)
+
+
+def _box_outside(x, half):
+    return _sqrt(sum(jnp.maximum(jnp.abs(xi) - h, 0.0) ** 2 for xi, h in zip(x, half)))
+
+
 def _sdf_cylinder(x, radius, half):
     dr = _sqrt(x[0] * x[0] + x[1] * x[1]) - radius
     dz = jnp.abs(x[2]) - half
@@ -391,11 +434,10 @@ def _sdf_distances(model: CollisionModel, seg: jax.Array):
         x = seg[rows]  # (P, 6, B)
         p, dvec = [x[:, i] for i in range(3)], [x[:, 3 + i] for i in range(3)]
         if kind == "box":
-            half = [sizes[:, i : i + 1] for i in range(3)]
-            sdf = lambda y: _sdf_box(y, half)
+            d = _segment_box(p, dvec, [sizes[:, i : i + 1] for i in range(3)]) - radii
         else:
             sdf = lambda y: _sdf_cylinder(y, sizes[:, 0:1], sizes[:, 1:2])
-        d = _segment_sdf_min(sdf, p, dvec) - radii
+            d = _segment_sdf_min(sdf, p, dvec) - radii
         out += [(i, d[j]) for j, (i, _, _, _) in enumerate(members)]
     return out
 
@@ -460,14 +502,16 @@ def collision_free(model: CollisionModel, chain: Chain, q: jax.Array, margin: fl
 
 # ---------------------------------------------------------------- traced environment
 
-# Padded geom counts of EnvArrays: problems with up to this many boxes / cylinders stack
-# without re-padding.  Each slot costs every robot capsule one golden-section search.
-ENV_BOX_SLOTS = 6
-ENV_CYLINDER_SLOTS = 2
-# Golden-section steps of the traced environment kernel: bracket 0.618^24 ~ 1e-5 of the
-# segment (<= 1.25 m), so its lower bound is within 2.4e-5 m of the exact distance, inside
-# the 1e-4 m band a margin verdict is tested to; 34 steps (the static kernel's 2e-7 m) cost
-# 40% more in every Stage-3 probe
+# Minimum padded geom counts of EnvArrays.  Every slot costs every robot capsule one
+# distance in every Stage-3 probe (a box: 12 segment-segment distances, ~0.2 us; a
+# cylinder: the golden-section loop, whose per-iteration cost dominates small batches),
+# so by default a problem gets exactly its own geoms; a sweep that stacks problems passes
+# its maximum counts (``box_slots``/``cylinder_slots``) so that all shapes agree.
+ENV_BOX_SLOTS = 0
+ENV_CYLINDER_SLOTS = 0
+# Golden-section steps for environment cylinders: bracket 0.618^24 ~ 1e-5 of the segment
+# (<= 1.25 m), a lower bound within 2.4e-5 m of the exact distance, inside the 1e-4 m band
+# a margin verdict is tested to
 ENV_GOLDEN_STEPS = 24
 
 
@@ -540,24 +584,27 @@ def _env_clearance(model: CollisionModel, ends, env: EnvArrays):
     """Minimum over robot capsules x active environment geoms, ``(B,)`` m.
 
     Broadcast ``(C, G, B)`` element-wise per geom kind: each capsule segment into each
-    geom's frame, then the golden-section sdf search of the module docstring with
-    ``ENV_GOLDEN_STEPS`` steps."""
+    geom's frame, then the exact box distance, or for cylinders the golden-section sdf
+    search of the module docstring with ``ENV_GOLDEN_STEPS`` steps."""
     col = lambda t: jnp.stack([e[t] for e in ends])[:, None, :]  # (C, 1, B)
     a, dvec = [col(t) for t in range(3)], [col(3 + t) for t in range(3)]
     radii = jnp.asarray([c.radius for c in model.capsules], env.box_p.dtype)[:, None, None]
 
-    def kind_min(R, p, active, sdf):
+    def kind_min(R, p, active, dist):
+        if active.shape[0] == 0:  # no slots of this kind: nothing to compute
+            return jnp.full(a[0].shape[-1:], jnp.inf, a[0].dtype)
         R, p = R[None, :, :, :, None], p[None, :, :, None]  # (1, G, 3, 3, 1), (1, G, 3, 1)
         rel = [a[j] - p[:, :, j] for j in range(3)]
         x = [sum(R[:, :, j, i] * rel[j] for j in range(3)) for i in range(3)]  # R^T (a - p)
         dx = [sum(R[:, :, j, i] * dvec[j] for j in range(3)) for i in range(3)]
-        d = _segment_sdf_min(sdf, x, dx, ENV_GOLDEN_STEPS) - radii
+        d = dist(x, dx) - radii
         return jnp.min(jnp.where(active[None, :, None], d, jnp.inf), axis=(0, 1))
 
     half = [env.box_half[None, :, i, None] for i in range(3)]
-    m = kind_min(env.box_R, env.box_p, env.box_active, lambda y: _sdf_box(y, half))
+    m = kind_min(env.box_R, env.box_p, env.box_active, lambda x, dx: _segment_box(x, dx, half))
     r, h = env.cyl_size[None, :, 0, None], env.cyl_size[None, :, 1, None]
-    return jnp.minimum(m, kind_min(env.cyl_R, env.cyl_p, env.cyl_active, lambda y: _sdf_cylinder(y, r, h)))
+    cyl = lambda x, dx: _segment_sdf_min(lambda y: _sdf_cylinder(y, r, h), x, dx, ENV_GOLDEN_STEPS)
+    return jnp.minimum(m, kind_min(env.cyl_R, env.cyl_p, env.cyl_active, cyl))
 
 
 def robot_clearance(model: CollisionModel, chain: Chain, q: jax.Array, coll: CollisionArrays) -> jax.Array:

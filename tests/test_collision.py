@@ -10,9 +10,9 @@ from jaxseq._collision import CollisionError, collision_free, collision_model, m
 
 N_CONFIGS = 1000
 DISTMAX = 1.0  # m; mj_geomDistance returns distmax for pairs farther than this
-# Both sides are exact float64 geometry for capsule/sphere pairs (~1e-15 m seen); MuJoCo's
+# Both sides are exact float64 geometry for capsule/sphere/box pairs (~1e-15 m seen); MuJoCo's
 # cylinder/box distances come from its convex solver (ccd_tolerance 1e-6 by default, ~1e-10 m
-# seen), our golden-section lower bound is within 2 |segment| 0.618^34 ~ 2e-7 m.
+# seen), our golden-section lower bound for cylinders is within 2 |segment| 0.618^34 ~ 2e-7 m.
 DIST_TOL = 1e-6
 BAND = 1e-4  # m; collision_free may disagree only this close to the margin (the DIST_TOL scale x100)
 MARGIN = 0.02  # m, a typical safety margin
@@ -56,8 +56,9 @@ def _fix_pierced_boxes(m, cm, q, ours, ref):
         d.qpos[:] = q[k]
         mujoco.mj_kinematics(m, d)
         ref[k, j] = _sampled_capsule_box(m, d, g1, g2)
-        # same sdf on both sides: the samples bound the minimum from above, the kernel from below
-        assert 0.0 <= ref[k, j] - ours[k, j] < BAND, (ref[k, j], ours[k, j])
+        # the sampled sdf confirms the penetration; inside a box the kernel reports the deeper
+        # end point's sdf (or 0) minus the radius, not the depth: at most minus the radius
+        assert ref[k, j] < 0.0 and ours[k, j] <= -m.geom_size[g1, 0] + 1e-12, (ref[k, j], ours[k, j])
     return ref
 
 

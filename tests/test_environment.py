@@ -24,12 +24,12 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 TEST_B = ROOT / "configs" / "instances" / "test_b.json"
 N_CONFIGS = 1000
 MARGIN = CollisionSettings().margin_m
-# The traced kernel's box distances are golden-section lower bounds within 2.4e-5 m
-# (ENV_GOLDEN_STEPS), MuJoCo's convex solver is within ~1e-6 m (tests/test_collision.py); inside a geom the two measure depth
+# The traced kernel's box distances are exact (float64), MuJoCo's convex solver is within
+# ~1e-6 m (tests/test_collision.py); inside a geom the two measure depth
 # differently (sdf depth vs contact depth), which only moves values already below 0 < margin.
 # So verdicts must agree wherever MuJoCo's clearance is more than BAND from the margin.
 BAND = 1e-4  # m
-DIST_TOL = 3e-5  # m, distances where both sides are positive: the lower bound's 2.4e-5 m + MuJoCo's 1e-6 m
+DIST_TOL = 1e-6  # m, distances where both sides are positive: MuJoCo's convex-solver tolerance
 ROT_TOL = 1e-12  # quaternion -> matrix in float64
 VERT_TOL = 1e-9  # m, mesh vertices inside their stand-in box (float64 transforms)
 
@@ -108,7 +108,6 @@ def test_kernel_verdict_matches_mujoco_in_test_b_cell(random_cell):
     assert 0.05 < free.mean() < 0.95  # both verdicts occur in the cell
     pos = (ours > 0) & (ref > 0)
     np.testing.assert_allclose(ours[pos], ref[pos], rtol=0, atol=DIST_TOL)
-    assert np.all(ours[pos] <= ref[pos] + 1e-6)  # a lower bound: conservative
 
 
 def test_self_flag_and_no_environment(robot, cell, random_cell):
