@@ -22,16 +22,17 @@ Distances (m, negative when penetrating):
 * capsule-capsule: exact segment-segment closest points (clamped parameters,
   Ericson's scheme) minus both radii;
 * capsule-sphere: exact point-segment distance minus both radii;
-* capsule-box: exact and loop-free (:func:`_segment_box`: end points, the 12 edges, and
-  inside the box the minimum of its sdf along the segment), minus the capsule radius;
+* capsule-box: exact and loop-free outside the box (:func:`_segment_box`: end points and
+  the 12 edges), minus the capsule radius; a segment entering the box (exact slab test)
+  gets the deeper end point's sdf or 0, minus the radius: negative, not the depth;
 * capsule-cylinder: the minimum over the segment of the static
   geom's signed distance function, minus the capsule radius.  That function is
   convex along the segment, so a golden-section search with ``_GOLDEN_STEPS``
   steps brackets its minimiser; we return the best value found minus
   ``L * bracket width`` (``L`` = segment length bounds the slope), a lower bound
-  that is within 2 * L * 0.618^34 (~2e-7 m) of the exact distance outside the geom.  Inside a box
-  the signed distance is minus the depth to the nearest face, which differs from
-  MuJoCo's penetration depth: compare those only where both are positive.
+  that is within 2 * L * 0.618^34 (~2e-7 m) of the exact distance outside the geom.
+  Penetration values differ from MuJoCo's contact depths: compare distances only where
+  both are positive, verdicts everywhere.
 
 Two ways in.  :func:`collision_model` reads every world geom of an MJCF as a static
 (closed-over) geom: the robot's base, or a scene written into the model.  The instance's
@@ -483,8 +484,9 @@ def _min_terms(model, ends):
 def min_clearance(model: CollisionModel, chain: Chain, q: jax.Array) -> jax.Array:
     """Minimum surface distance over the checked pairs, ``(*batch,)`` m (negative: penetration).
 
-    Two fused loops (capsule end points, then capsule/sphere pair distances); box and
-    cylinder pairs add a 34-step golden-section loop over segments the second emits.
+    Two fused loops (capsule end points, then capsule/sphere pair distances); box pairs
+    add their loop-free distance, cylinder pairs a 34-step golden-section loop over
+    segments the second emits.
     """
     batch, cols = _flat(q)
     ends = _capsule_ends(model, chain, cols)

@@ -84,7 +84,7 @@ def optimize_orientation(evaluate: Callable, start_choice: Choice, abc0, window,
         n_out = jnp.zeros(3, dtype).at[axis].add((~inside).astype(dtype))
         steps = s.steps * jnp.exp2(-n_out)
         steps = jnp.where(improved, steps, 0.5 * steps)
-        removed = s.removed + jnp.sum(jnp.where(active, probes.n_removed, 0))
+        removed = s.removed + jnp.sum(jnp.where(active, probes.n_removed, 0)).astype(s.removed.dtype)
         return State(best, abc, steps, s.it + 1, removed)
 
     s0 = State(start_choice, abc0, steps0, jnp.zeros((), jnp.int32), jnp.asarray(start_choice.n_removed))

@@ -28,9 +28,9 @@ GOAL_TOL_POS = 1e-5  # m: the acceptance of IK (issue 3), re-checked in float64
 GOAL_TOL_ROT = 1e-4  # rad
 WINDOW_TOL = 1e-9  # rad: the window is closed; allow float rounding on its bounds
 LIMIT_TOL = 1e-9  # rad
-# m: the kernel's verdict is a lower bound within ~2e-7 m of the exact distance and MuJoCo's
-# convex solver is within ~1e-6 m (tests/test_collision.py), so a kernel-approved
-# configuration reads at least margin - CLEARANCE_TOL here
+# m: the kernel's distances are exact (capsules, boxes) or lower bounds within 2.4e-5 m
+# (cylinders), MuJoCo's convex solver is within ~1e-6 m (tests/test_collision.py), so a
+# kernel-approved configuration reads at least margin - CLEARANCE_TOL here
 CLEARANCE_TOL = 1e-5
 
 

@@ -148,7 +148,8 @@ def test_orientation_search_on_a_bowl():
     def choice(cost):
         z = jnp.zeros_like(cost)
         return Choice(cost, jnp.zeros(cost.shape + (6,)), jnp.zeros(cost.shape + (3,)),
-                      jnp.zeros(cost.shape + (2, 6)), jnp.zeros(cost.shape + (2,), bool), z.astype(jnp.int32))
+                      jnp.zeros(cost.shape + (2, 6)), jnp.zeros(cost.shape + (2,), bool), z.astype(jnp.int32),
+                      z.astype(jnp.int32))
 
     def bowl(abc):
         return jnp.sum((abc - target) ** 2, axis=-1)
@@ -169,7 +170,7 @@ def test_orientation_search_respects_window():
     def choice(cost):
         return Choice(cost, jnp.zeros(cost.shape + (6,)), jnp.zeros(cost.shape + (3,)),
                       jnp.zeros(cost.shape + (2, 6)), jnp.zeros(cost.shape + (2,), bool),
-                      jnp.zeros(cost.shape, jnp.int32))
+                      jnp.zeros(cost.shape, jnp.int32), jnp.zeros(cost.shape, jnp.int32))
 
     evaluate = lambda abc, warm: choice(jnp.sum((abc - target) ** 2, axis=-1))  # noqa: E731
     abc0 = jnp.mean(window, axis=1)
