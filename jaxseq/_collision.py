@@ -22,9 +22,9 @@ Distances (m, negative when penetrating):
 * capsule-capsule: exact segment-segment closest points (clamped parameters,
   Ericson's scheme) minus both radii;
 * capsule-sphere: exact point-segment distance minus both radii;
-* capsule-box: exact and loop-free outside the box (:func:`_segment_box`: end points and
-  the 12 edges), minus the capsule radius; a segment entering the box (exact slab test)
-  gets the deeper end point's sdf or 0, minus the radius: negative, not the depth;
+* capsule-box: exact and loop-free (:func:`_segment_box`: the squared distance along the
+  segment is piecewise quadratic between six breakpoints), minus the capsule radius; a
+  segment entering the box gets distance 0, i.e. minus the radius: negative, not the depth;
 * capsule-cylinder: the minimum over the segment of the static
   geom's signed distance function, minus the capsule radius.  That function is
   convex along the segment, so a golden-section search with ``_GOLDEN_STEPS``
@@ -271,41 +271,45 @@ def _sdf_box(x, half):
     return outside + inside
 
 
-def _segment_box(p, dvec, half):
-    """Exact signed distance from the segment ``p + t dvec``, ``t`` in [0, 1], to a box of
-    ``half``-sizes at the origin (lists of three broadcastable arrays; no loop).
+# a 12-comparator sorting network for 6 values (checked by the 0-1 principle)
+_SORT6 = ((0, 5), (1, 3), (2, 4), (1, 2), (3, 4), (0, 3), (2, 5), (0, 1), (2, 3), (4, 5), (1, 2), (3, 4))
 
-    Outside: the minimum of both end points' distances and the 12 edges' segment-segment
-    distances (a closest pair on a face interior has the segment parallel to that face,
-    so sliding along it reaches an end point or an edge at the same distance).  When the
-    segment enters the box (exact slab test): a value <= 0, the deeper end point's sdf
-    (not the penetration depth).
+
+def _segment_box(p, dvec, half):
+    """Exact distance from the segment ``p + t dvec``, ``t`` in [0, 1], to a box of
+    ``half``-sizes at the origin (lists of three broadcastable arrays; no loop); 0 when
+    the segment enters the box.
+
+    ``f(t) = sum_i max(|p_i + t d_i| - h_i, 0)^2`` is the squared distance of the point at
+    ``t``: convex, and on each interval between its six breakpoints (``p_i + t d_i = +-h_i``,
+    sorted by a sorting network) a quadratic with a fixed active set, whose minimiser
+    is closed-form.  The minimum over the seven intervals is the exact minimum.
     """
     zero = jnp.zeros_like(p[0] + dvec[0] + half[0])
-    b = [_sum(pi, di) for pi, di in zip(p, dvec)]
-    d = jnp.minimum(_box_outside(p, half), _box_outside(b, half))
-    for k in range(3):
-        i, j = (k + 1) % 3, (k + 2) % 3
-        for si in (-1.0, 1.0):
-            for sj in (-1.0, 1.0):
-                e0 = [None] * 3
-                e0[k], e0[i], e0[j] = -half[k] + zero, si * half[i] + zero, sj * half[j] + zero
-                ed = [zero, zero, zero]
-                ed[k] = 2.0 * half[k] + zero
-                d = jnp.minimum(d, _segment_segment(p, dvec, e0, ed))
-    # slab test: the parameter interval inside every slab |p_i + t d_i| <= h_i
-    lo, hi = jnp.zeros_like(zero), jnp.ones_like(zero)
+    brk = []
     for pi, di, h in zip(p, dvec, half):
         flat = jnp.abs(di) < _PARALLEL
         safe = jnp.where(flat, 1.0, di)
-        t0, t1 = (-h - pi) / safe, (h - pi) / safe
-        lo = jnp.where(flat, jnp.where(jnp.abs(pi) > h, 2.0, lo), jnp.maximum(lo, jnp.minimum(t0, t1)))
-        hi = jnp.where(flat, hi, jnp.minimum(hi, jnp.maximum(t0, t1)))
-    inside = lo <= hi
-    # entering: the deeper end point's sdf, or 0 when both ends are outside (an upper bound
-    # of the depth; the verdict "collides" is exact, the depth is not)
-    depth = jnp.minimum(jnp.minimum(_sdf_box(p, half), _sdf_box(b, half)), 0.0)
-    return jnp.where(inside, depth, d)
+        for sgn in (-1.0, 1.0):
+            brk.append(jnp.where(flat, 0.0, jnp.clip((sgn * h - pi) / safe, 0.0, 1.0)) + zero)
+    for i, j in _SORT6:
+        brk[i], brk[j] = jnp.minimum(brk[i], brk[j]), jnp.maximum(brk[i], brk[j])
+    edges = [zero, *brk, zero + 1.0]
+    best = None
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        mid = 0.5 * (lo + hi)
+        num, den, terms = 0.0, 0.0, []
+        for pi, di, h in zip(p, dvec, half):
+            x = pi + mid * di
+            c = jnp.where(x > h, h, -h)
+            w = (jnp.abs(x) > h).astype(x.dtype)  # this axis is outside its slab on the interval
+            num = num + w * di * (pi - c)
+            den = den + w * di * di
+            terms.append((w, pi - c, di))
+        t = jnp.clip(-num / jnp.where(den > 0.0, den, 1.0), lo, hi)
+        f = sum(w * (o + t * di) ** 2 for w, o, di in terms)
+        best = f if best is None else jnp.minimum(best, f)
+    return _sqrt(best)
 
 
 def _box_outside(x, half):

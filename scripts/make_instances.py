@@ -27,10 +27,11 @@ right ends, a table whose top is the body's bottom, and the floor the robot stan
 The KR 30 reaches these node points only on its front, elbow-up branches, whose two
 wrist-flip solutions differ only in the wrist: the clamps are placed where the wrist's
 drive housing hits them on one flip, near the outermost contours only, so some IK
-branches really collide and every task stays reachable collision-free (``main`` prints
-the fraction of IK solutions at the middle-window node points the check removes).
+branches really collide and every task stays reachable collision-free (``--measure``
+prints the fraction of IK solutions at middle-window node points the check removes, and
+each task's collision-free node points).
 
-Usage: ``python scripts/make_instances.py [OUT_DIR]`` (default ``configs/instances``).
+Usage: ``python scripts/make_instances.py [OUT_DIR] [--measure]`` (default ``configs/instances``).
 Files are written only after both instances load and validate.
 """
 
@@ -254,8 +255,34 @@ def to_json(inst) -> str:
     return "\n".join(lines) + "\n"
 
 
+def measure(path, n_k: int = 16) -> None:
+    """Print how many IK solutions at ``n_k`` middle-window node points per task collide."""
+    import jax.numpy as jnp
+
+    import jaxseq
+    from jaxseq._collision import CollisionArrays, env_arrays, robot_collision_free
+    from jaxseq._config import CollisionSettings
+    from jaxseq._problem import kernel_geoms, load_problem, middle_goals
+
+    robot, prob, cs = jaxseq.load_robot(), load_problem(path), CollisionSettings()
+    p, R = middle_goals(prob, n_k)
+    sol = jaxseq.ik_solve(robot, jnp.reshape(p, (-1, 3)), jnp.reshape(R, (-1, 3, 3)),
+                          jaxseq.IKConfig(include_2pi=False))
+    coll = CollisionArrays(env_arrays(kernel_geoms(prob.environment)), jnp.asarray(cs.margin_m), jnp.asarray(True))
+    valid = np.asarray(sol.valid)
+    free = valid & np.asarray(robot_collision_free(robot, sol.q, coll))
+    n, f = int(valid.sum()), int(free.sum())
+    print(f"{prob.name}: {n - f} of {n} IK solutions ({100.0 * (n - f) / n:.1f} %) at {n_k} middle-window node "
+          f"points per task collide (margin {cs.margin_m} m)")
+    per_task = free.reshape(prob.n_tasks, n_k, -1).any(-1).sum(-1)
+    print("  collision-free node points per task: "
+          + ", ".join(f"{name} {c}/{n_k}" for name, c in zip(prob.task_names, per_task)))
+
+
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    do_measure = "--measure" in argv
+    argv = [a for a in argv if a != "--measure"]
     out_dir = pathlib.Path(argv[0]) if argv else ROOT / "configs" / "instances"
     sys.path.insert(0, str(ROOT))
     from jaxseq._problem import load_problem
@@ -276,6 +303,9 @@ def main(argv=None) -> int:
             f.write(text)
         os.replace(f.name, path)
         print(f"wrote {path}")
+    if do_measure:
+        for name in texts:
+            measure(out_dir / f"{name}.json")
     return 0
 
 

@@ -56,9 +56,9 @@ def _fix_pierced_boxes(m, cm, q, ours, ref):
         d.qpos[:] = q[k]
         mujoco.mj_kinematics(m, d)
         ref[k, j] = _sampled_capsule_box(m, d, g1, g2)
-        # the sampled sdf confirms the penetration; inside a box the kernel reports the deeper
-        # end point's sdf (or 0) minus the radius, not the depth: at most minus the radius
-        assert ref[k, j] < 0.0 and ours[k, j] <= -m.geom_size[g1, 0] + 1e-12, (ref[k, j], ours[k, j])
+        # the sampled sdf confirms the penetration; inside a box the kernel reports distance 0
+        # minus the radius, not the depth
+        assert ref[k, j] < 0.0 and abs(ours[k, j] + m.geom_size[g1, 0]) < 1e-9, (ref[k, j], ours[k, j])
     return ref
 
 
