@@ -63,7 +63,7 @@ import numpy as np
 from ._kinematics import _chain_frames, _flat, _matvec, _mul, _sum, fused_outputs
 from ._robot import Chain
 
-DEFAULT_BASE_GEOMS = ("base",)  # the base cylinder written by scripts/make_model.py
+DEFAULT_BASE_GEOMS = ("base",)  # the base box written by scripts/make_model.py
 # bracket 0.618^34 ~ 8e-8 of the segment (<= 1.25 m here): error <= 2e-7 m, under the 1e-6 m tolerance
 _GOLDEN_STEPS = 34
 _PARALLEL = 1e-12  # |d1 x d2|^2 / (|d1|^2 |d2|^2) below this: segments treated as parallel

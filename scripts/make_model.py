@@ -42,6 +42,9 @@ CAPSULES = {
 }
 
 
+# The base is a box (0.6 x 0.6 x 0.35 m, the foot plate and turntable housing), not a
+# cylinder: every Stage-3 probe checks links 2-6 against it, and a box has a loop-free exact
+# capsule distance, a cylinder only the golden-section loop (5 ms of 13 ms per Stage-1 step).
 # Body pairs whose contacts are never checked (MJCF <contact><exclude>): every parent and
 # child (MuJoCo also filters those by default; explicit, so the model says it), and the
 # wrist: the flange capsule starts at the wrist centre, 0.145 m past the forearm capsule's
@@ -131,7 +134,7 @@ def build_xml() -> str:
   </custom>
   <worldbody>
     <light pos="0 0 5" dir="0 0 -1"/>
-    <geom name="base" type="cylinder" pos="0 0 0.175" size="0.3 0.175" rgba="0.2 0.2 0.2 1"/>
+    <geom name="base" type="box" pos="0 0 0.175" size="0.3 0.3 0.175" rgba="0.2 0.2 0.2 1"/>
 {body}
   </worldbody>
   <contact>

@@ -13,7 +13,7 @@
   </custom>
   <worldbody>
     <light pos="0 0 5" dir="0 0 -1"/>
-    <geom name="base" type="cylinder" pos="0 0 0.175" size="0.3 0.175" rgba="0.2 0.2 0.2 1"/>
+    <geom name="base" type="box" pos="0 0 0.175" size="0.3 0.3 0.175" rgba="0.2 0.2 0.2 1"/>
         <body name="link_1" pos="0 0 0" quat="1 0 0 0">
             <joint name="A1" axis="0 0 -1" range="-185 185"/>
             <geom name="link_1_0" type="capsule" fromto="0 0 0.35 0 0 0.62" size="0.26"/>
