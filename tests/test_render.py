@@ -7,6 +7,7 @@ import shutil
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from jaxseq import cli
@@ -53,7 +54,7 @@ def test_render_tiny_images(run_dir):
     from PIL import Image
 
     sheet = Image.open(out / "contact_sheet.png")
-    assert sheet.size[0] > 200 and len(set(sheet.convert("L").getdata())) > 10  # a picture, not a blank
+    assert sheet.size[0] > 200 and len(np.unique(np.asarray(sheet.convert("L")))) > 10  # a picture, not a blank
     gif = Image.open(out / "tour.gif")
     n = len(json.loads(DATA.read_text())["entry_points"])
     frames = sum(1 for _ in _frames(gif))
