@@ -45,6 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._collision import pad_env
 from ._entry_points import EntryPoints, ProblemArrays
 from ._orientation import OrientationState, orientation_done, orientation_result
 from ._position import (ACCEPT, CONTINUE, ROLLBACK, Probes, accept_probe, advance_probes, decide, probe_evaluations,
@@ -93,6 +94,10 @@ def stack_problems(probs: Sequence[ProblemArrays], eps: Sequence[EntryPoints], m
     n = max(int(p.tasks.coeffs.shape[0]) for p in probs)
     pieces = max(int(p.tasks.coeffs.shape[1]) for p in probs)
     padded = [pad_problem(p, e, n, pieces) for p, e in zip(probs, eps)]
+    if padded[0][0].collision is not None:  # environments of different sizes: pad to common slot counts
+        slots = [max(int(getattr(p.collision.env, f).shape[0]) for p, _ in padded) for f in ("box_p", "cyl_p")]
+        padded = [(p._replace(collision=p.collision._replace(env=pad_env(p.collision.env, *slots))), e)
+                  for p, e in padded]
     padded += [padded[0]] * (-len(padded) % multiple)
     return jax.tree.map(lambda *xs: jnp.stack(xs), *padded)
 
@@ -342,6 +347,7 @@ def run_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: Sequ
     dk = np.full(P_pad, rba.position.dk0, np.float64)
     last = [None] * P_pad
     evals = np.zeros(P_pad, np.int64)
+    removed = np.zeros(P_pad, np.int64)  # colliding joint vectors Stage 3 removed in this iteration
     mid = np.zeros(P_pad, bool)  # inside an iteration: Stage 1 has not decided yet
     need_start = np.zeros(P_pad, bool)  # its next Stage-1 probes have not started
     final_status = [None] * P
@@ -368,12 +374,13 @@ def run_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: Sequ
                                    ks_b, st_b)
                 need_start[:] = False
             st_b, done2 = advance(prob_b, eps_b, i_arr, ks_b, st_b, put(jnp.asarray(active)))
-            done2, costs, iters = jax.device_get((done2, st_b.choice.cost, st_b.it))
+            done2, costs, iters, n_rem = jax.device_get((done2, st_b.choice.cost, st_b.it, st_b.removed))
             accept = np.zeros(P_pad, bool)
             done = np.zeros(P_pad, bool)
             j_arr = np.zeros(P_pad, np.int32)
             for p in np.flatnonzero(active & done2.all(axis=1)):
                 evals[p] += probe_evaluations(iters[p])
+                removed[p] += int(n_rem[p].sum())
                 action, j, dk[p], last[p] = decide(costs[p], states[p].cost, last[p], dk[p], rba.position)
                 accept[p], j_arr[p], done[p] = action == ACCEPT, j, action in (ACCEPT, ROLLBACK)
                 need_start[p] = action == CONTINUE
@@ -391,11 +398,11 @@ def run_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: Sequ
             for p in np.flatnonzero(done):
                 new_states[p] = rba.advance(states[p], n_real[p], int(i[p]), None,
                                             None if new_costs is None else new_costs[:, p], bool(accept[p]),
-                                            int(evals[p]), wall)
+                                            int(evals[p]), wall, int(removed[p]))
                 keep[p] = new_states[p].history[-1].improved
             new_eps = _select(put(jnp.asarray(keep)), eps_acc, eps_b) if keep.any() else eps_b
             states, eps_b = new_states, new_eps  # together: an interrupt leaves both consistent
-            dk[done], evals[done], mid[done] = rba.position.dk0, 0, False
+            dk[done], evals[done], removed[done], mid[done] = rba.position.dk0, 0, 0, False
             for p in np.flatnonzero(done):
                 last[p] = None
             report()

@@ -10,28 +10,36 @@ Checked pairs (the rule, stated once):
 * robot vs environment: every robot capsule against every environment geom;
 * robot vs base: every robot capsule on link ``i >= 2`` against every base geom
   (link 1 stands on the base, a parent-child pair);
-* self-collision: capsules on links ``i < j`` with ``j - i >= 2`` (not parent and
-  child), minus what MuJoCo would exclude: bodies with the same weld body,
-  incompatible ``contype``/``conaffinity``, and ``<exclude>`` pairs; and minus
-  pairs that already penetrate at ``q = 0``, which are built-in overlaps of the
-  model (the KR 30 wrist: the flange capsule starts at the wrist centre, 0.145 m
-  past the forearm capsule's end, with radii summing to 0.17 m, so it touches
-  the forearm in every configuration).  This last part is MoveIt's "default
-  collision" rule: a pair that always touches proves nothing.
+* self-collision: capsules on different links, minus what MuJoCo would exclude:
+  parent and child bodies (MuJoCo's default ``filterparent``), bodies with the same
+  weld body, incompatible ``contype``/``conaffinity``, and ``<contact><exclude>``
+  pairs.  The shipped model lists its built-in overlaps (every parent-child pair and
+  the wrist's forearm/flange pair) as excludes (``scripts/make_model.py``), so the
+  rule is read from the model, not guessed from ``q = 0``.
 
 Distances (m, negative when penetrating):
 
 * capsule-capsule: exact segment-segment closest points (clamped parameters,
   Ericson's scheme) minus both radii;
 * capsule-sphere: exact point-segment distance minus both radii;
-* capsule-box and capsule-cylinder: the minimum over the segment of the static
+* capsule-box: exact and loop-free (:func:`_segment_box`: the squared distance along the
+  segment is piecewise quadratic between six breakpoints), minus the capsule radius; a
+  segment entering the box gets distance 0, i.e. minus the radius: negative, not the depth;
+* capsule-cylinder: the minimum over the segment of the static
   geom's signed distance function, minus the capsule radius.  That function is
   convex along the segment, so a golden-section search with ``_GOLDEN_STEPS``
   steps brackets its minimiser; we return the best value found minus
   ``L * bracket width`` (``L`` = segment length bounds the slope), a lower bound
-  that is within 2 * L * 0.618^34 (~2e-7 m) of the exact distance outside the geom.  Inside a box
-  the signed distance is minus the depth to the nearest face, which differs from
-  MuJoCo's penetration depth: compare those only where both are positive.
+  that is within 2 * L * 0.618^34 (~2e-7 m) of the exact distance outside the geom.
+  Penetration values differ from MuJoCo's contact depths: compare distances only where
+  both are positive, verdicts everywhere.
+
+Two ways in.  :func:`collision_model` reads every world geom of an MJCF as a static
+(closed-over) geom: the robot's base, or a scene written into the model.  The instance's
+environment instead is TRACED (:class:`EnvArrays` in :class:`CollisionArrays`, a field of
+``ProblemArrays``: boxes and cylinders in fixed, padded slots, padding inactive), so
+problems with different cells stack along a leading axis and share one compilation;
+:func:`robot_clearance` combines both (robot capsules stay static from the model).
 
 Everything is scalar arithmetic on lists of ``(B,)`` arrays on top of
 :func:`jaxseq._kinematics._chain_frames`, so :func:`min_clearance` is ONE fused
@@ -43,6 +51,7 @@ element-wise loop; :func:`pair_clearances` returns every pair through
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import NamedTuple, Sequence
 
@@ -54,7 +63,7 @@ import numpy as np
 from ._kinematics import _chain_frames, _flat, _matvec, _mul, _sum, fused_outputs
 from ._robot import Chain
 
-DEFAULT_BASE_GEOMS = ("base",)  # the base cylinder written by scripts/make_model.py
+DEFAULT_BASE_GEOMS = ("base",)  # the base box written by scripts/make_model.py
 # bracket 0.618^34 ~ 8e-8 of the segment (<= 1.25 m here): error <= 2e-7 m, under the 1e-6 m tolerance
 _GOLDEN_STEPS = 34
 _PARALLEL = 1e-12  # |d1 x d2|^2 / (|d1|^2 |d2|^2) below this: segments treated as parallel
@@ -183,14 +192,18 @@ def collision_model(
         capsules.append(RobotCapsule(g, link_of_body[weld], a, b, float(m.geom_size[g, 0])))
 
     excluded = {int(x) for x in m.exclude_signature}  # (body1 << 16) + body2, body1 < body2
+    filter_parent = not (m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_FILTERPARENT)
 
     def mujoco_filtered(g1, g2):
         compatible = (m.geom_contype[g1] & m.geom_conaffinity[g2]) or (
             m.geom_contype[g2] & m.geom_conaffinity[g1]
         )
-        b1, b2 = int(m.geom_bodyid[g1]), int(m.geom_bodyid[g2])
-        same_weld = m.body_weldid[b1] == m.body_weldid[b2]
-        return (not compatible) or same_weld or ((min(b1, b2) << 16) + max(b1, b2)) in excluded
+        b1, b2 = int(m.body_weldid[m.geom_bodyid[g1]]), int(m.body_weldid[m.geom_bodyid[g2]])
+        same_weld = b1 == b2
+        # MuJoCo's parent filter skips world-body parents (link 1 on the base is our rule)
+        parent = filter_parent and 0 not in (b1, b2) and (
+            m.body_parentid[b1] == b2 or m.body_parentid[b2] == b1)
+        return (not compatible) or same_weld or parent or ((min(b1, b2) << 16) + max(b1, b2)) in excluded
 
     pairs = []
     for i, c in enumerate(capsules):
@@ -201,10 +214,8 @@ def collision_model(
     for i, c1 in enumerate(capsules):
         for j in range(i + 1, len(capsules)):
             c2 = capsules[j]
-            if abs(c1.link - c2.link) < 2 or mujoco_filtered(c1.geom, c2.geom):
+            if c1.link == c2.link or mujoco_filtered(c1.geom, c2.geom):
                 continue
-            if mujoco.mj_geomDistance(m, d, c1.geom, c2.geom, 1.0, None) <= 0.0:
-                continue  # built-in overlap at q = 0 (module docstring)
             pairs.append(Pair(min(i, j), max(i, j), "self"))
     if not pairs:
         raise CollisionError("collision model: no geom pairs to check")
@@ -260,6 +271,51 @@ def _sdf_box(x, half):
     return outside + inside
 
 
+# a 12-comparator sorting network for 6 values (checked by the 0-1 principle)
+_SORT6 = ((0, 5), (1, 3), (2, 4), (1, 2), (3, 4), (0, 3), (2, 5), (0, 1), (2, 3), (4, 5), (1, 2), (3, 4))
+
+
+def _segment_box(p, dvec, half):
+    """Exact distance from the segment ``p + t dvec``, ``t`` in [0, 1], to a box of
+    ``half``-sizes at the origin (lists of three broadcastable arrays; no loop); 0 when
+    the segment enters the box.
+
+    ``f(t) = sum_i max(|p_i + t d_i| - h_i, 0)^2`` is the squared distance of the point at
+    ``t``: convex, and on each interval between its six breakpoints (``p_i + t d_i = +-h_i``,
+    sorted by a sorting network) a quadratic with a fixed active set, whose minimiser
+    is closed-form.  The minimum over the seven intervals is the exact minimum.
+    """
+    zero = jnp.zeros_like(p[0] + dvec[0] + half[0])
+    brk = []
+    for pi, di, h in zip(p, dvec, half):
+        flat = jnp.abs(di) < _PARALLEL
+        safe = jnp.where(flat, 1.0, di)
+        for sgn in (-1.0, 1.0):
+            brk.append(jnp.where(flat, 0.0, jnp.clip((sgn * h - pi) / safe, 0.0, 1.0)) + zero)
+    for i, j in _SORT6:
+        brk[i], brk[j] = jnp.minimum(brk[i], brk[j]), jnp.maximum(brk[i], brk[j])
+    edges = [zero, *brk, zero + 1.0]
+    best = None
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        mid = 0.5 * (lo + hi)
+        num, den, terms = 0.0, 0.0, []
+        for pi, di, h in zip(p, dvec, half):
+            x = pi + mid * di
+            c = jnp.where(x > h, h, -h)
+            w = (jnp.abs(x) > h).astype(x.dtype)  # this axis is outside its slab on the interval
+            num = num + w * di * (pi - c)
+            den = den + w * di * di
+            terms.append((w, pi - c, di))
+        t = jnp.clip(-num / jnp.where(den > 0.0, den, 1.0), lo, hi)
+        f = sum(w * (o + t * di) ** 2 for w, o, di in terms)
+        best = f if best is None else jnp.minimum(best, f)
+    return _sqrt(best)
+
+
+def _box_outside(x, half):
+    return _sqrt(sum(jnp.maximum(jnp.abs(xi) - h, 0.0) ** 2 for xi, h in zip(x, half)))
+
+
 def _sdf_cylinder(x, radius, half):
     dr = _sqrt(x[0] * x[0] + x[1] * x[1]) - radius
     dz = jnp.abs(x[2]) - half
@@ -270,7 +326,7 @@ def _sdf_cylinder(x, radius, half):
 _INV_PHI = (math.sqrt(5.0) - 1.0) / 2.0
 
 
-def _segment_sdf_min(sdf, p, dvec):
+def _segment_sdf_min(sdf, p, dvec, steps: int = _GOLDEN_STEPS):
     """Lower bound of ``min_t sdf(p + t dvec)``, ``t`` in [0, 1], for a convex ``sdf``.
 
     ``p``, ``dvec``: three ``(P, B)`` arrays (P pairs of one geom kind).  Golden-section
@@ -298,7 +354,7 @@ def _segment_sdf_min(sdf, p, dvec):
             jnp.where(left, f1, fn),
         )
 
-    lo, hi, x1, f1, x2, f2 = jax.lax.fori_loop(0, _GOLDEN_STEPS, step, (lo, hi, x1, at(x1), x2, at(x2)))
+    lo, hi, x1, f1, x2, f2 = jax.lax.fori_loop(0, steps, step, (lo, hi, x1, at(x1), x2, at(x2)))
     best = jnp.minimum(jnp.minimum(f1, f2), jnp.minimum(at(lo), at(hi)))
     length = _sqrt(sum(di * di for di in dvec))
     return best - length * (hi - lo)
@@ -383,11 +439,10 @@ def _sdf_distances(model: CollisionModel, seg: jax.Array):
         x = seg[rows]  # (P, 6, B)
         p, dvec = [x[:, i] for i in range(3)], [x[:, 3 + i] for i in range(3)]
         if kind == "box":
-            half = [sizes[:, i : i + 1] for i in range(3)]
-            sdf = lambda y: _sdf_box(y, half)
+            d = _segment_box(p, dvec, [sizes[:, i : i + 1] for i in range(3)]) - radii
         else:
             sdf = lambda y: _sdf_cylinder(y, sizes[:, 0:1], sizes[:, 1:2])
-        d = _segment_sdf_min(sdf, p, dvec) - radii
+            d = _segment_sdf_min(sdf, p, dvec) - radii
         out += [(i, d[j]) for j, (i, _, _, _) in enumerate(members)]
     return out
 
@@ -433,8 +488,9 @@ def _min_terms(model, ends):
 def min_clearance(model: CollisionModel, chain: Chain, q: jax.Array) -> jax.Array:
     """Minimum surface distance over the checked pairs, ``(*batch,)`` m (negative: penetration).
 
-    Two fused loops (capsule end points, then capsule/sphere pair distances); box and
-    cylinder pairs add a 34-step golden-section loop over segments the second emits.
+    Two fused loops (capsule end points, then capsule/sphere pair distances); box pairs
+    add their loop-free distance, cylinder pairs a 34-step golden-section loop over
+    segments the second emits.
     """
     batch, cols = _flat(q)
     ends = _capsule_ends(model, chain, cols)
@@ -448,3 +504,146 @@ def min_clearance(model: CollisionModel, chain: Chain, q: jax.Array) -> jax.Arra
 def collision_free(model: CollisionModel, chain: Chain, q: jax.Array, margin: float) -> jax.Array:
     """``(*batch,)`` bool: every checked pair is at least ``margin`` m apart."""
     return min_clearance(model, chain, q) >= margin
+
+
+# ---------------------------------------------------------------- traced environment
+
+# Minimum padded geom counts of EnvArrays.  Every slot costs every robot capsule one
+# distance in every Stage-3 probe (a box: 12 segment-segment distances, ~0.2 us; a
+# cylinder: the golden-section loop, whose per-iteration cost dominates small batches),
+# so by default a problem gets exactly its own geoms; a sweep that stacks problems passes
+# its maximum counts (``box_slots``/``cylinder_slots``) so that all shapes agree.
+ENV_BOX_SLOTS = 0
+ENV_CYLINDER_SLOTS = 0
+# Golden-section steps for environment cylinders: bracket 0.618^24 ~ 1e-5 of the segment
+# (<= 1.25 m), a lower bound within 2.4e-5 m of the exact distance, inside the 1e-4 m band
+# a margin verdict is tested to
+ENV_GOLDEN_STEPS = 24
+
+
+class EnvArrays(NamedTuple):
+    """Environment geoms as traced arrays of fixed lengths ``Gb``, ``Gc`` (padding: inactive).
+
+    Boxes and cylinders (axis along the geom frame's z) only: a mesh enters as its
+    stand-in box (:func:`jaxseq._problem.mesh_stand_in`).
+    """
+
+    box_R: jax.Array  # (Gb, 3, 3) R_world_geom
+    box_p: jax.Array  # (Gb, 3) m, p_world_geom
+    box_half: jax.Array  # (Gb, 3) m, half-sizes
+    box_active: jax.Array  # (Gb,) bool
+    cyl_R: jax.Array  # (Gc, 3, 3)
+    cyl_p: jax.Array  # (Gc, 3) m
+    cyl_size: jax.Array  # (Gc, 2) m, radius and half-height
+    cyl_active: jax.Array  # (Gc,) bool
+
+
+class CollisionArrays(NamedTuple):
+    """What the validity check reads from the traced problem (a field of ProblemArrays)."""
+
+    env: EnvArrays
+    margin: jax.Array  # () m: a configuration is valid when every checked pair is this far apart
+    self_check: jax.Array  # () bool: count self-collision (the model's self pairs)
+
+
+def env_arrays(geoms: Sequence[tuple], box_slots: int = ENV_BOX_SLOTS, cylinder_slots: int = ENV_CYLINDER_SLOTS,
+               dtype=None) -> EnvArrays:
+    """``geoms``: ``(kind, R_world_geom (3, 3), p_world_geom (3,), size)`` tuples, ``kind``
+    ``"box"`` (size: half-sizes) or ``"cylinder"`` (size: radius, half-height), padded to
+    at least ``box_slots`` / ``cylinder_slots`` entries (``dtype``: default JAX float)."""
+    dtype = dtype or jnp.result_type(float)
+    by = {"box": [], "cylinder": []}
+    for g, (k, R_g, p_g, s_g) in enumerate(geoms):
+        if k not in by:
+            raise CollisionError(f"environment geom {g}: kind {k!r} (expected 'box' or 'cylinder')")
+        by[k].append((R_g, p_g, np.asarray(s_g, np.float64)[: 3 if k == "box" else 2]))
+
+    def pack(items, slots, n_size):
+        G = max(slots, len(items))
+        R, p, size, active = np.tile(np.eye(3), (G, 1, 1)), np.zeros((G, 3)), np.ones((G, n_size)), np.zeros(G, bool)
+        for g, (R_g, p_g, s_g) in enumerate(items):
+            R[g], p[g], size[g], active[g] = R_g, p_g, s_g, True
+        return jnp.asarray(R, dtype), jnp.asarray(p, dtype), jnp.asarray(size, dtype), jnp.asarray(active)
+
+    return EnvArrays(*pack(by["box"], box_slots, 3), *pack(by["cylinder"], cylinder_slots, 2))
+
+
+def pad_env(env: EnvArrays, box_slots: int, cylinder_slots: int) -> EnvArrays:
+    """``env`` with inactive slots appended up to ``box_slots`` / ``cylinder_slots``, so
+    that problems with different environments stack along a batch axis."""
+    def pad(R, p, size, active, slots):
+        extra = slots - int(p.shape[0])
+        if extra <= 0:
+            return R, p, size, active
+        return (jnp.concatenate([R, jnp.broadcast_to(jnp.eye(3, dtype=R.dtype), (extra, 3, 3))]),
+                jnp.concatenate([p, jnp.zeros((extra, 3), p.dtype)]),
+                jnp.concatenate([size, jnp.ones((extra, size.shape[1]), size.dtype)]),
+                jnp.concatenate([active, jnp.zeros(extra, bool)]))
+
+    return EnvArrays(*pad(env.box_R, env.box_p, env.box_half, env.box_active, box_slots),
+                     *pad(env.cyl_R, env.cyl_p, env.cyl_size, env.cyl_active, cylinder_slots))
+
+
+@functools.lru_cache(maxsize=16)
+def robot_collision_model(robot) -> CollisionModel:
+    """The robot's own collision model (capsules, base, self pairs), cached per robot object."""
+    return collision_model(robot.mj_model, robot.chain)
+
+
+def _self_static_terms(model: CollisionModel, ends):
+    """``[min over self pairs, min over analytic static pairs, *sdf segment terms]``."""
+    analytic, sdf = _pair_terms(model, ends)
+    m_self = m_static = float("inf")
+    for i, t in zip(_analytic_index(model), analytic):
+        if model.pairs[i].kind == "self":
+            m_self = jnp.minimum(m_self, t)
+        else:
+            m_static = jnp.minimum(m_static, t)
+    return [jnp.broadcast_to(m_self, ends[0][0].shape), jnp.broadcast_to(m_static, ends[0][0].shape), *sdf]
+
+
+def _env_clearance(model: CollisionModel, ends, env: EnvArrays):
+    """Minimum over robot capsules x active environment geoms, ``(B,)`` m.
+
+    Broadcast ``(C, G, B)`` element-wise per geom kind: each capsule segment into each
+    geom's frame, then the exact box distance, or for cylinders the golden-section sdf
+    search of the module docstring with ``ENV_GOLDEN_STEPS`` steps."""
+    col = lambda t: jnp.stack([e[t] for e in ends])[:, None, :]  # (C, 1, B)
+    a, dvec = [col(t) for t in range(3)], [col(3 + t) for t in range(3)]
+    radii = jnp.asarray([c.radius for c in model.capsules], env.box_p.dtype)[:, None, None]
+
+    def kind_min(R, p, active, dist):
+        if active.shape[0] == 0:  # no slots of this kind: nothing to compute
+            return jnp.full(a[0].shape[-1:], jnp.inf, a[0].dtype)
+        R, p = R[None, :, :, :, None], p[None, :, :, None]  # (1, G, 3, 3, 1), (1, G, 3, 1)
+        rel = [a[j] - p[:, :, j] for j in range(3)]
+        x = [sum(R[:, :, j, i] * rel[j] for j in range(3)) for i in range(3)]  # R^T (a - p)
+        dx = [sum(R[:, :, j, i] * dvec[j] for j in range(3)) for i in range(3)]
+        d = dist(x, dx) - radii
+        return jnp.min(jnp.where(active[None, :, None], d, jnp.inf), axis=(0, 1))
+
+    half = [env.box_half[None, :, i, None] for i in range(3)]
+    m = kind_min(env.box_R, env.box_p, env.box_active, lambda x, dx: _segment_box(x, dx, half))
+    r, h = env.cyl_size[None, :, 0, None], env.cyl_size[None, :, 1, None]
+    cyl = lambda x, dx: _segment_sdf_min(lambda y: _sdf_cylinder(y, r, h), x, dx, ENV_GOLDEN_STEPS)
+    return jnp.minimum(m, kind_min(env.cyl_R, env.cyl_p, env.cyl_active, cyl))
+
+
+def robot_clearance(model: CollisionModel, chain: Chain, q: jax.Array, coll: CollisionArrays) -> jax.Array:
+    """Minimum clearance ``(*batch,)`` m of ``q (*batch, 6)``: the robot's static pairs of
+    ``model`` (self pairs only when ``coll.self_check``; base pairs too) and every robot
+    capsule against the traced environment ``coll.env``.  ``model`` static, ``coll`` traced."""
+    batch, cols = _flat(q)
+    ends = _capsule_ends(model, chain, cols)
+    out = fused_outputs(lambda e: _self_static_terms(model, _split(e)), _join(ends))
+    m_self, m = out[0], out[1]
+    for _, d in _sdf_distances(model, out[2:]):
+        m = jnp.minimum(m, d)
+    m = jnp.minimum(m, jnp.where(coll.self_check, m_self, jnp.inf))
+    m = jnp.minimum(m, _env_clearance(model, ends, coll.env))
+    return m.reshape(batch)
+
+
+def robot_collision_free(robot, q: jax.Array, coll: CollisionArrays) -> jax.Array:
+    """``(*batch,)`` bool: ``q (*batch, 6)`` keeps :func:`robot_clearance` ``>= coll.margin``."""
+    return robot_clearance(robot_collision_model(robot), robot.chain, q, coll) >= coll.margin

@@ -22,6 +22,9 @@ class ProblemArrays(NamedTuple):
     instances of different sizes by padding each to a common ``n`` (tasks
     ``n_tasks..n-1`` repeat the last real one, see :mod:`jaxseq._batch`); moves to
     and from padded tasks weigh zero and the tour closes at task ``n_tasks - 1``.
+    ``collision``: :class:`jaxseq._collision.CollisionArrays` (environment padded to a
+    fixed geom count, margin, self flag; traced, so problems stack), or None for no
+    collision check (a different pytree structure: its own compilation).
     """
 
     tasks: object  # jaxseq._contour.Tasks
@@ -32,6 +35,7 @@ class ProblemArrays(NamedTuple):
     v_max: jax.Array  # (6,) rad/s
     a_max: jax.Array  # (6,) rad/s^2
     n_tasks: jax.Array  # () int32, real tasks (<= the arrays' n)
+    collision: object = None  # jaxseq._collision.CollisionArrays | None
 
 
 class EntryPoints(NamedTuple):

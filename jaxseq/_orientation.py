@@ -40,6 +40,7 @@ class OrientationResult(NamedTuple):
     choice: Choice
     abc: jax.Array  # (3,) rad
     iterations: jax.Array  # () int
+    n_removed: jax.Array  # () int, colliding joint vectors removed over every evaluated probe
 
 
 class OrientationState(NamedTuple):
@@ -49,12 +50,14 @@ class OrientationState(NamedTuple):
     abc: jax.Array  # (3,) rad, its angles
     steps: jax.Array  # (3,) rad, current step per angle
     it: jax.Array  # () int32, iterations done
+    removed: jax.Array  # () int, colliding joint vectors removed over every evaluated probe
 
 
 def orientation_init(start_choice: Choice, abc0, window) -> OrientationState:
     """The state before the first iteration: ``abc0 (3,)`` rad with Stage-3 result
     ``start_choice``, steps half the widths of ``window (3, 2)`` rad."""
-    return OrientationState(start_choice, abc0, 0.5 * (window[:, 1] - window[:, 0]), jnp.zeros((), jnp.int32))
+    return OrientationState(start_choice, abc0, 0.5 * (window[:, 1] - window[:, 0]), jnp.zeros((), jnp.int32),
+                            jnp.asarray(start_choice.n_removed))
 
 
 def orientation_done(s: OrientationState, settings: OrientationSettings):
@@ -87,7 +90,8 @@ def orientation_step(evaluate: Callable, s: OrientationState, window, settings: 
     n_out = jnp.zeros(3, dtype).at[axis].add((~inside).astype(dtype))
     steps = s.steps * jnp.exp2(-n_out)
     steps = jnp.where(improved, steps, 0.5 * steps)
-    return OrientationState(best, abc, steps, s.it + 1)
+    removed = s.removed + jnp.sum(jnp.where(active, probes.n_removed, 0)).astype(s.removed.dtype)
+    return OrientationState(best, abc, steps, s.it + 1, removed)
 
 
 def orientation_run(evaluate: Callable, s: OrientationState, window, settings: OrientationSettings,
@@ -106,7 +110,7 @@ def orientation_run(evaluate: Callable, s: OrientationState, window, settings: O
 
 
 def orientation_result(s: OrientationState) -> OrientationResult:
-    return OrientationResult(s.choice, s.abc, s.it)
+    return OrientationResult(s.choice, s.abc, s.it, s.removed)
 
 
 def optimize_orientation(evaluate: Callable, start_choice: Choice, abc0, window, settings: OrientationSettings

@@ -26,7 +26,7 @@ The rubber band moves one entry point at a time along a pattern; this moves all 
   ``max_steps``.
 * **Never worse, never invalid.**  Every iterate's exact objective is recomputed and its
   joint vectors re-validated (forward kinematics within the IK acceptance of the goal,
-  joint limits, finite); the best valid iterate over all steps and restarts is returned
+  joint limits, finite, collision-free when the problem has the check); the best valid iterate over all steps and restarts is returned
   only if it beats the input's exact objective, else the input is returned unchanged.
 
 Static: ``robot``, ``ik_config``, the objectives and :class:`PolishSettings` (jit
@@ -46,6 +46,7 @@ import optax
 
 from . import _ik
 from ._configuration import base_config
+from ._collision import robot_collision_free
 from ._contour import frame_terms, gather_pieces
 from ._entry_points import EntryPoints, ProblemArrays, tour_cost
 from ._goal import goal_terms
@@ -143,9 +144,11 @@ def _follow_jvp(robot, ik_config, primals, tangents):
     return q, dq
 
 
-def reached(robot, ik_config: _ik.IKConfig, q, p, R):
-    """``(n,)`` bool: ``q`` is finite, inside the joint limits and its FK within the IK
-    acceptance (``tol_pos`` m, ``tol_rot`` rad) of the goal ``(p, R)``."""
+def reached(robot, ik_config: _ik.IKConfig, q, p, R, collision=None):
+    """``(n,)`` bool: ``q`` is finite, inside the joint limits, its FK within the IK
+    acceptance (``tol_pos`` m, ``tol_rot`` rad) of the goal ``(p, R)``, and, with
+    ``collision`` (``ProblemArrays.collision``), collision-free: the polish moves the
+    joint vectors continuously and may slide a branch into an obstacle."""
     p_q, R_q = fk(robot, q)
     pos_err = jnp.sqrt(jnp.sum((p_q - p) ** 2, axis=-1))
     # rotation angle of R_q^T R from its trace, clipped: acos is steep near 1, so use
@@ -155,8 +158,11 @@ def reached(robot, ik_config: _ik.IKConfig, q, p, R):
     lo = jnp.asarray(robot.q_lower, q.dtype)
     hi = jnp.asarray(robot.q_upper, q.dtype)
     in_lim = jnp.all((q >= lo) & (q <= hi), axis=-1)
-    return (jnp.all(jnp.isfinite(q), axis=-1) & in_lim & (pos_err <= ik_config.tol_pos)
-            & (rot_err <= ik_config.tol_rot))
+    ok = (jnp.all(jnp.isfinite(q), axis=-1) & in_lim & (pos_err <= ik_config.tol_pos)
+          & (rot_err <= ik_config.tol_rot))
+    if collision is not None:
+        ok = ok & robot_collision_free(robot, q, collision)
+    return ok
 
 
 # ------------------------------------------------------------------ variables, projection
@@ -218,7 +224,7 @@ def _one_cost(robot, ik_config, smooth: Objective, exact: Objective, prob, eps, 
     cost = tour_cost(prob, tour, smooth.pair_cost(prob))
     q_s, p_s, R_s = jax.lax.stop_gradient((q, p, R))
     exact_cost = tour_cost(prob, _tour(prob, eps, k, abc, q_s, p_s), exact.pair_cost(prob))
-    valid = jnp.all(reached(robot, ik_config, q_s, p_s, R_s))
+    valid = jnp.all(reached(robot, ik_config, q_s, p_s, R_s, prob.collision))
     return cost, (q_s, jax.lax.stop_gradient(exact_cost), valid)
 
 
@@ -282,7 +288,7 @@ def _finish(robot, ik_config, prob, eps, k, abc, q):
     k = k - jnp.floor(k)
     p, R = probe_goal(prob, jnp.arange(n, dtype=jnp.int32), k, abc)
     base = _ik.ik_refine(robot, p, R, eps.branches, eps.branch_valid, base_config(ik_config))
-    ok = jnp.all(reached(robot, ik_config, q, p, R))
+    ok = jnp.all(reached(robot, ik_config, q, p, R, prob.collision))
     return EntryPoints(k, abc, q, p, base.q, base.valid), ok
 
 

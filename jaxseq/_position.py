@@ -130,6 +130,7 @@ class PositionOutcome(NamedTuple):
     improved: bool
     steps: int  # Stage-1 steps (jitted calls) taken
     evaluations: int  # Stage-3 probes evaluated
+    removed: int = 0  # colliding candidate joint vectors the Stage-3 probes removed
 
 
 ACCEPT, ROLLBACK, CONTINUE = "accept", "rollback", "continue"
@@ -167,15 +168,18 @@ def optimize_position(step, prob: ProblemArrays, eps: EntryPoints, i: int, cost_
     """Alg. 2 around the jitted ``step(prob, eps, i, dk) -> Probes``.  Never raises the cost."""
     dk = settings.dk0
     last = None
-    n_steps = n_evals = 0
+    n_steps = n_evals = n_removed = 0
     i_arr = jnp.asarray(i, jnp.int32)
     while True:
         probes = step(prob, eps, i_arr, jnp.asarray(dk, eps.k.dtype))
         n_steps += 1
-        costs, iters = jax.device_get((probes.result.choice.cost, probes.result.iterations))
+        costs, iters, removed = jax.device_get(
+            (probes.result.choice.cost, probes.result.iterations, probes.result.n_removed))
         n_evals += probe_evaluations(iters)
+        n_removed += int(removed.sum())
         action, j, dk, last = decide(costs, cost_cur, last, dk, settings)
         if action == ACCEPT:
-            return PositionOutcome(_accept(eps, i_arr, probes, jnp.asarray(j, jnp.int32)), float(costs[j]), True, n_steps, n_evals)
+            return PositionOutcome(_accept(eps, i_arr, probes, jnp.asarray(j, jnp.int32)), float(costs[j]), True,
+                                   n_steps, n_evals, n_removed)
         if action == ROLLBACK:
-            return PositionOutcome(eps, cost_cur, False, n_steps, n_evals)  # EP_i unchanged
+            return PositionOutcome(eps, cost_cur, False, n_steps, n_evals, n_removed)  # EP_i unchanged

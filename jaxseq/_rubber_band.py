@@ -56,6 +56,7 @@ class RBAState(NamedTuple):
     history: tuple  # of HistoryRow
     evaluations: int  # Stage-3 probes evaluated so far
     status: Status
+    removed: int = 0  # colliding candidate joint vectors Stage 3 removed so far
 
 
 @functools.partial(jax.jit, static_argnames=("objective",))
@@ -93,7 +94,7 @@ class RubberBand:
         return RBAState(eps, row.objective, 0, row.objective, t_start, (row,), 0, Status.RUNNING)
 
     def advance(self, state: RBAState, n: int, i: int, eps_new, costs_new, improved: bool,
-                evaluations: int, wall: float) -> RBAState:
+                evaluations: int, wall: float, removed: int = 0) -> RBAState:
         """Book one finished iteration on task ``i`` of ``n``: the rule of record.
 
         ``eps_new`` is Stage 1's result, ``costs_new`` its exact recomputed
@@ -103,6 +104,7 @@ class RubberBand:
         The new state's last history row tells whether ``eps_new`` was kept
         (``improved``).  Shared by :meth:`step` and :func:`jaxseq._batch.run_batch`
         (which passes ``eps=None`` and keeps the entry points stacked itself).
+        ``evaluations`` / ``removed``: Stage-3 probes and colliding joint vectors of it.
         """
         it = state.iteration + 1
         if improved and float(costs_new[0]) < state.cost:
@@ -121,7 +123,7 @@ class RubberBand:
             sweep_start = cost
         return state._replace(eps=eps, cost=cost, iteration=it, sweep_start_cost=sweep_start,
                               history=state.history + (row,), evaluations=state.evaluations + evaluations,
-                              status=status)
+                              status=status, removed=state.removed + removed)
 
     def step(self, robot, prob: ProblemArrays, state: RBAState, step_fn: Optional[Callable] = None) -> RBAState:
         """One iteration: Stage 1 on tour position ``iteration mod n``."""
@@ -130,7 +132,7 @@ class RubberBand:
         out = optimize_position(step_fn or self.step_fn(robot), prob, state.eps, i, state.cost, self.position)
         wall = time.perf_counter() - state.t_start
         costs = _costs(self.objective, prob, out.eps) if out.improved else None
-        return self.advance(state, n, i, out.eps, costs, out.improved, out.evaluations, wall)
+        return self.advance(state, n, i, out.eps, costs, out.improved, out.evaluations, wall, out.removed)
 
     def terminate(self, state: RBAState, now: Optional[float] = None) -> Status:
         if state.status is not Status.RUNNING:

@@ -113,6 +113,12 @@ class SweepConfig:
 
         return OptimizerSettings.from_table(self.base.optimizer, str(self.base.path))
 
+    @property
+    def collision(self):
+        """The base's collision settings when its check is on, else None."""
+        c = self.base.collision
+        return c if c.enabled else None
+
     def rubber_band(self, metric: str):
         return self.settings().rubber_band(metric, self.base.ik_config(), self.base.stop)
 
@@ -198,7 +204,7 @@ def seeded_start(robot, rba, prob, eps0, seed: int):
         return eps0
     import jax.numpy as jnp
 
-    from ._optimize import _initial_entry_points, _goals
+    from ._optimize import _free, _goals, _initial_entry_points
     from . import _ik
     from ._configuration import base_config
 
@@ -209,10 +215,13 @@ def seeded_start(robot, rba, prob, eps0, seed: int):
     k = np.mod(np.asarray(eps0.k, np.float64) + rng.uniform(-SEED_DK, SEED_DK, n), 1.0)
     abc = win[:, :, 0] + rng.uniform(0.0, 1.0, (n, 3)) * (win[:, :, 1] - win[:, :, 0])
     p, R = _goals(prob, jnp.asarray(k, dtype), jnp.asarray(abc, dtype))
-    reach = np.asarray(_ik.ik_solve(robot, p, R, base_config(rba.ik)).valid.any(-1))
+    base = _ik.ik_solve(robot, p, R, base_config(rba.ik))
+    valid = base.valid if prob.collision is None else base.valid & _free(robot, base.q, prob.collision)
+    reach = np.asarray(valid.any(-1))  # reachable AND collision-free
     k = np.where(reach, k, np.asarray(eps0.k, np.float64))
     abc = np.where(reach[:, None], abc, np.asarray(eps0.abc, np.float64))
-    return _initial_entry_points(robot, rba.ik, rba.objective, prob, jnp.asarray(k, dtype), jnp.asarray(abc, dtype))
+    return _initial_entry_points(robot, rba.ik, rba.objective, prob, jnp.asarray(k, dtype),
+                                 jnp.asarray(abc, dtype))[0]
 
 
 def _start_key(cell: Cell, rba, settings) -> tuple:
@@ -242,10 +251,10 @@ def cell_starts(sweep: SweepConfig, robot, cells, problems: Optional[dict] = Non
         key = _start_key(c, rba, settings)
         t0 = time.perf_counter()
         if key not in cache:
-            order, _, eps0, _, _ = start(robot, problem, rba, settings)
-            cache[key] = (order, eps0)
+            st = start(robot, problem, rba, settings, sweep.collision)
+            cache[key] = (st.order, st.eps0)
         order, eps0 = cache[key]
-        prob = problem_arrays(problem, robot, order)
+        prob = problem_arrays(problem, robot, order, sweep.collision)
         eps = jax.block_until_ready(seeded_start(robot, rba, prob, eps0, c.seed))
         yield order, prob, eps, time.perf_counter() - t0
 
@@ -334,7 +343,8 @@ def run_sweep(sweep: SweepConfig, out_dir=None, *, robot=None, fresh: bool = Fal
         if g["final"] is not None:
             continue
         rba = sweep.rubber_band(metric)
-        probs = [problem_arrays(problems[c.index], robot, ck["starts"][c.index]["order"]) for c in cells]
+        probs = [problem_arrays(problems[c.index], robot, ck["starts"][c.index]["order"], sweep.collision)
+                 for c in cells]
         snap = g["snapshot"]
         eps = list(snap.eps) if snap is not None else [ck["starts"][c.index]["eps0"] for c in cells]
         if progress:
@@ -412,11 +422,12 @@ def _outputs(sweep: SweepConfig, robot, problems: dict, ck: dict):
         rba = sweep.rubber_band(c.metric)
         hist = state.history
         res = Result(problem=problem, objective=rba.objective, order=st["order"],
-                     prob=problem_arrays(problem, robot, st["order"]),
+                     prob=problem_arrays(problem, robot, st["order"], sweep.collision),
                      initial_eps=jax.tree.map(jnp.asarray, st["eps0"]), final_eps=jax.tree.map(jnp.asarray, eps),
                      initial=_metrics_dict(hist[0]), final=_metrics_dict(hist[-1]), history=hist,
                      status=state.status, iterations=state.iteration, wall_time_s=hist[-1].wall_s,
-                     compile_time_s=0.0, init_time_s=st["init_s"], evaluations=state.evaluations)
+                     compile_time_s=0.0, init_time_s=st["init_s"], evaluations=state.evaluations,
+                     collision=sweep.base.collision, removed_stage3=state.removed)
         axes = c.axes()
         summary, _ = result_summary(res, robot, extra=dict(sweep=sweep.name, cell=axes))
         summaries.append(summary)

@@ -10,9 +10,9 @@ from jaxseq._collision import CollisionError, collision_free, collision_model, m
 
 N_CONFIGS = 1000
 DISTMAX = 1.0  # m; mj_geomDistance returns distmax for pairs farther than this
-# Both sides are exact float64 geometry for capsule/sphere pairs (~1e-15 m seen); MuJoCo's
+# Both sides are exact float64 geometry for capsule/sphere/box pairs (~1e-15 m seen); MuJoCo's
 # cylinder/box distances come from its convex solver (ccd_tolerance 1e-6 by default, ~1e-10 m
-# seen), our golden-section lower bound is within 2 |segment| 0.618^34 ~ 2e-7 m.
+# seen), our golden-section lower bound for cylinders is within 2 |segment| 0.618^34 ~ 2e-7 m.
 DIST_TOL = 1e-6
 BAND = 1e-4  # m; collision_free may disagree only this close to the margin (the DIST_TOL scale x100)
 MARGIN = 0.02  # m, a typical safety margin
@@ -56,8 +56,9 @@ def _fix_pierced_boxes(m, cm, q, ours, ref):
         d.qpos[:] = q[k]
         mujoco.mj_kinematics(m, d)
         ref[k, j] = _sampled_capsule_box(m, d, g1, g2)
-        # same sdf on both sides: the samples bound the minimum from above, the kernel from below
-        assert 0.0 <= ref[k, j] - ours[k, j] < BAND, (ref[k, j], ours[k, j])
+        # the sampled sdf confirms the penetration; inside a box the kernel reports distance 0
+        # minus the radius, not the depth
+        assert ref[k, j] < 0.0 and abs(ours[k, j] + m.geom_size[g1, 0]) < 1e-9, (ref[k, j], ours[k, j])
     return ref
 
 
@@ -173,3 +174,24 @@ def test_bad_models(robot, tmp_path):
     m = mujoco.MjModel.from_xml_string(xml)  # MJX cannot load it (no cylinder-box), so no load_robot
     with pytest.raises(CollisionError, match="robot geom 'tool' must be a capsule"):
         collision_model(m, robot.chain)
+
+
+def test_make_model_regenerates_the_shipped_model(robot):
+    import sys
+
+    sys.path.insert(0, str(robot.path.parents[2] / "scripts"))
+    try:
+        import make_model
+    finally:
+        sys.path.pop(0)
+    assert make_model.build_xml() == make_model.MODEL_PATH.read_text()
+    assert make_model.MODEL_PATH.resolve() == robot.path.resolve()
+    # every excluded body pair is in the model, and no checked self pair touches at q = 0
+    m = robot.mj_model
+    assert len(m.exclude_signature) == len(make_model.EXCLUDES)
+    cm = collision_model(m, robot.chain)
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)
+    for p, (g1, g2) in zip(cm.pairs, cm.pair_geoms()):
+        if p.kind == "self":
+            assert mujoco.mj_geomDistance(m, d, g1, g2, DISTMAX, None) > 0, (m.geom(g1).name, m.geom(g2).name)
