@@ -76,21 +76,38 @@ def main() -> None:
             cfg = jaxseq.load_config(ROOT / "configs" / fname)
             cases.append((f"test_{name}", cfg, cfg.load_problem(), iters, not args.cold))
     tmp = pathlib.Path(tempfile.mkdtemp(prefix="jaxseq_quality_"))
-    for seed, n in enumerate(_random_sizes(args.random)):
+
+    def random_case(seed, n):
         path = write_instance(tmp / f"bench_{seed}.json", benchmark_instance(seed, n))
-        cases.append((f"random_{seed}", cfg_b, jaxseq.load_problem(path), 6 * n, False))
+        return (f"random_{seed}", cfg_b, jaxseq.load_problem(path), 6 * n, False)
+
+    for seed, n in enumerate(_random_sizes(args.random)):
+        cases.append(random_case(seed, n))
 
     head = (f"{'instance':<11}{'n':>3}{'iter':>5}{'paper T':>9}{'paper C':>9}{'paper s':>9}"
             f"{'jaxseq T':>10}{'jaxseq C':>10}{'jaxseq s':>10}{'T ratio':>9}{'C ratio':>9}")
     print(head, flush=True)
-    rows = []
-    for label, cfg, problem, iters, warm in cases:
+    rows, skipped = [], []
+    queue = list(cases)
+    while queue:
+        label, cfg, problem, iters, warm = queue.pop(0)
         row = dict(instance=label, n=len(problem.task_names), iterations=iters, warm=warm)
-        for pipeline in ("paper", "jaxseq"):
-            r = _run(problem, cfg, robot, pipeline, iters)
-            if warm:
-                r = dict(_run(problem, cfg, robot, pipeline, iters), cold_wall_s=r["wall_s"])
-            row[pipeline] = r
+        try:
+            for pipeline in ("paper", "jaxseq"):
+                r = _run(problem, cfg, robot, pipeline, iters)
+                if warm:
+                    r = dict(_run(problem, cfg, robot, pipeline, iters), cold_wall_s=r["wall_s"])
+                row[pipeline] = r
+        except jaxseq.ProblemError as e:
+            # a generated instance the paper's start cannot begin (a task with no collision-free
+            # window-middle goal): reported, and replaced by a fresh draw of the same size
+            if not label.startswith("random"):
+                raise
+            print(f"{label:<11}{row['n']:>3} skipped: {e}", flush=True)
+            skipped.append(dict(instance=label, n=row["n"], reason=str(e)))
+            seed = int(label.split("_")[1]) + 100
+            queue.insert(0, random_case(seed, row["n"]))
+            continue
         row["time_ratio"] = row["jaxseq"]["time"] / row["paper"]["time"]
         row["cspace_ratio"] = row["jaxseq"]["cspace"] / row["paper"]["cspace"]
         rows.append(row)
@@ -114,7 +131,7 @@ def main() -> None:
         print(f"test B jaxseq end to end{' (warm)' if b[0]['warm'] else ''}: {j['wall_s']:.2f} s "
               f"(initial solution incl. grid DP {j['init_s']:.2f} s, RBA + polish {j['loop_s']:.2f} s, "
               f"polish {j['polish_s']:.2f} s)")
-    out = dict(machine=platform.machine(), jax=jax.__version__, rows=rows, summary=summary)
+    out = dict(machine=platform.machine(), jax=jax.__version__, rows=rows, summary=summary, skipped=skipped)
     pathlib.Path(args.json).write_text(json.dumps(out, indent=1))
     print(f"wrote {args.json}")
 
