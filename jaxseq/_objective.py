@@ -13,8 +13,10 @@ Two optional terms change what the searches see, never what is reported:
   may use it for its inner searches.
 
 The reported metrics (:func:`tour_metrics`) are always the exact, unweighted ones, and
-:meth:`Objective.exact` is the objective with the surrogate switched off, the one that
-decides whether a change is accepted.
+:meth:`Objective.exact` is the objective with the surrogate switched off.  With a
+surrogate the rubber band's cost of record (its history's ``objective``) is the
+surrogate's, and a step is kept only if it also leaves the exact objective
+(:meth:`Objective.exact_value`) no higher; the polish accepts on the exact objective.
 """
 
 from __future__ import annotations
@@ -48,8 +50,12 @@ class Objective(NamedTuple):
         """The same objective with the log-sum-exp surrogate at ``temperature`` (s)."""
         return self._replace(temperature=float(temperature))
 
+    def exact_value(self, tspace: float, cspace: float, time: float) -> float:
+        """The exact objective of a tour from its exact metrics (m, rad, s)."""
+        return {"tspace": tspace, "cspace": cspace, "time": time}[self.metric] + self.cspace_weight * cspace
+
     def describe(self) -> str:
-        """``'time + 0.01 x cspace (lse T=0.005 s)'``: the printed name of the objective."""
+        """``'time + 0.01 x cspace (log-sum-exp, T = 0.005 s)'``: the printed name of the objective."""
         s = self.metric
         if self.cspace_weight:
             s += f" + {self.cspace_weight:g} x cspace"

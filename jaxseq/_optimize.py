@@ -378,12 +378,14 @@ def optimize(problem: Problem, config: Optional[Config] = None, *, robot=None, r
     hist, status, iterations = run_state.history, run_state.status, run_state.iteration
     evaluations, eps, removed_stage3 = run_state.evaluations, run_state.eps, run_state.removed
     polish_infos, polish_s = [], 0.0
-    if settings.polish and rba.max_iterations > 0 and status is not Status.INTERRUPTED:
+    if settings.polish and rba.max_iterations > 0 and status not in (Status.INTERRUPTED, Status.TIME_LIMIT):
         from ._polish import polish
 
         n = int(eps.k.shape[0])
-        sweep = dataclasses.replace(rba, max_iterations=n, max_time_s=math.inf, rel_tol=0.0)
         for _ in range(settings.polish_rounds):
+            if hist[-1].wall_s >= rba.max_time_s:  # the stop rule's clock covers the polish rounds too
+                status = Status.TIME_LIMIT
+                break
             try:
                 eps_p, info = polish(robot, prob, eps, rba.objective, rba.ik, settings.polish_settings(),
                                      return_info=True)
@@ -396,8 +398,10 @@ def optimize(problem: Problem, config: Optional[Config] = None, *, robot=None, r
             if not info.improved:
                 break
             # the polished tour, then one sweep: Stage 3 may switch branches where polish cannot
-            sw = sweep.run(robot, prob, eps_p, step_fn=compiled)
             offset = hist[-1].wall_s + info.wall_s
+            sweep = dataclasses.replace(rba, max_iterations=n, max_time_s=max(rba.max_time_s - offset, 0.0),
+                                        rel_tol=0.0)
+            sw = sweep.run(robot, prob, eps_p, step_fn=compiled)
             rows = [r._replace(iteration=r.iteration + iterations, wall_s=r.wall_s + offset) for r in sw.history]
             hist = hist + (rows[0]._replace(task=-2, improved=True),) + tuple(rows[1:])
             iterations += sw.iteration
@@ -405,7 +409,7 @@ def optimize(problem: Problem, config: Optional[Config] = None, *, robot=None, r
             removed_stage3 += sw.removed
             gained = sw.cost < sw.history[0].objective
             eps = sw.eps
-            if sw.status is Status.INTERRUPTED:
+            if sw.status in (Status.INTERRUPTED, Status.TIME_LIMIT):
                 status = sw.status
                 break
             if not gained:

@@ -107,6 +107,10 @@ class RubberBand:
         ``evaluations`` / ``removed``: Stage-3 probes and colliding joint vectors of it.
         """
         it = state.iteration + 1
+        if improved and self.objective.temperature > 0:
+            # a lower surrogate cost must not buy a higher exact one
+            improved = (self.objective.exact_value(*(float(x) for x in costs_new[1:4]))
+                        <= self.objective.exact_value(*state.history[-1][3:6]))
         if improved and float(costs_new[0]) < state.cost:
             c = [float(x) for x in costs_new]
             row = HistoryRow(it, i, c[0], c[1], c[2], c[3], wall, True)

@@ -4,7 +4,8 @@ A sweep file (TOML) names a base experiment (:mod:`jaxseq._config`: instance, st
 rule, IK, robot, optimizer) and a grid of axes; every combination is one *cell*::
 
     name = "sweep_windows"          # default: the file's stem
-    base = "test_b.toml"            # REQUIRED, relative to this file; its optimizer.polish must be off
+    base = "test_b.toml"            # REQUIRED, relative to this file; its optimizer.polish must be off;
+                                    # its stop.max_time_s counts the whole batch's wall clock
 
     [grid]                          # every axis optional; a missing one takes the base's value
     a_half_width_deg = [0, 30, 60]  # a in [90 - h, 90 + h], h in [0, 90]
@@ -63,7 +64,7 @@ from ._metrics import METRICS
 SWEEP_KEYS = {"name", "base", "grid", "output"}
 GRID_KEYS = ("a_half_width_deg", "b_half_width_deg", "c_range_deg", "tool_length", "metric", "instance", "seed")
 CHECKPOINT = "checkpoint.pkl"
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2  # 2: starts carry the collision check's removed count and paper metrics
 CHECKPOINT_EVERY_S = 5.0  # a killed sweep redoes at most this much of a batch; Ctrl-C redoes nothing
 SEED_DK = 0.1  # seeded start: k offsets are uniform in [-SEED_DK, SEED_DK)
 
@@ -103,9 +104,14 @@ class SweepConfig:
     output_dir: pathlib.Path
 
     def fingerprint(self) -> str:
-        """Identifies the sweep's work (base file's text and every cell), for resuming."""
+        """Identifies the sweep's work, for resuming: the base file's text, every cell, the
+        bytes of every instance file and the collision settings (a checkpoint whose starts
+        were computed for other geometry or another check is refused, not reused)."""
         h = hashlib.sha256(self.base.path.read_bytes())
         h.update(repr([dataclasses.astuple(c) for c in self.cells]).encode())
+        for inst in sorted({c.instance for c in self.cells}):
+            h.update(pathlib.Path(inst).read_bytes())
+        h.update(repr(self.base.collision).encode())
         return h.hexdigest()
 
     def settings(self):
@@ -235,7 +241,8 @@ def _start_key(cell: Cell, rba, settings) -> tuple:
 
 
 def cell_starts(sweep: SweepConfig, robot, cells, problems: Optional[dict] = None):
-    """Yield ``(order, prob, eps0, seconds)`` of each cell in ``cells``: the paper's
+    """Yield ``(order, prob, eps0, seconds, info)`` of each cell in ``cells``
+    (``info``: the start's ``removed`` count and ``paper_initial`` metrics): the pipeline's
     start (:func:`jaxseq._optimize.start`, computed once per :func:`_start_key`), then
     the cell's seed (:func:`seeded_start`).  ``problems``: ``{index: Problem}`` already
     loaded."""
@@ -252,11 +259,11 @@ def cell_starts(sweep: SweepConfig, robot, cells, problems: Optional[dict] = Non
         t0 = time.perf_counter()
         if key not in cache:
             st = start(robot, problem, rba, settings, sweep.collision)
-            cache[key] = (st.order, st.eps0)
-        order, eps0 = cache[key]
+            cache[key] = (st.order, st.eps0, dict(removed=st.removed, paper_initial=st.paper_initial))
+        order, eps0, info = cache[key]
         prob = problem_arrays(problem, robot, order, sweep.collision)
         eps = jax.block_until_ready(seeded_start(robot, rba, prob, eps0, c.seed))
-        yield order, prob, eps, time.perf_counter() - t0
+        yield order, prob, eps, time.perf_counter() - t0, info
 
 
 # ----------------------------------------------------------------------------- checkpoint
@@ -330,8 +337,8 @@ def run_sweep(sweep: SweepConfig, out_dir=None, *, robot=None, fresh: bool = Fal
     missing = [c for c in sweep.cells if c.index not in ck["starts"]]
     if missing:
         it = tqdm(missing, desc="starts", unit="cell", file=sys.stderr, dynamic_ncols=True) if progress else missing
-        for c, (order, prob, eps, init_s) in zip(it, cell_starts(sweep, robot, missing, problems)):
-            ck["starts"][c.index] = dict(order=np.asarray(order), eps0=_to_numpy(eps), init_s=init_s)
+        for c, (order, prob, eps, init_s, info) in zip(it, cell_starts(sweep, robot, missing, problems)):
+            ck["starts"][c.index] = dict(order=np.asarray(order), eps0=_to_numpy(eps), init_s=init_s, **info)
             save()
 
     groups = {}
@@ -427,6 +434,8 @@ def _outputs(sweep: SweepConfig, robot, problems: dict, ck: dict):
                      initial=_metrics_dict(hist[0]), final=_metrics_dict(hist[-1]), history=hist,
                      status=state.status, iterations=state.iteration, wall_time_s=hist[-1].wall_s,
                      compile_time_s=0.0, init_time_s=st["init_s"], evaluations=state.evaluations,
+                     pipeline=sweep.settings().pipeline, paper_initial=st.get("paper_initial"),
+                     removed_initial=st.get("removed", 0),
                      collision=sweep.base.collision, removed_stage3=state.removed)
         axes = c.axes()
         summary, _ = result_summary(res, robot, extra=dict(sweep=sweep.name, cell=axes))

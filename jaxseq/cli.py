@@ -120,7 +120,7 @@ def _collision_line(res) -> str:
         return "off"
     return (f"margin {c.margin_m:g} m, self {'on' if c.self_check else 'off'}, "
             f"{len(res.problem.environment)} environment objects; removed {res.removed_initial} candidate "
-            f"solutions in the initial DP, {res.removed_stage3} in Stage 3 probes")
+            f"solutions in the paper's initial DP, {res.removed_stage3} in Stage 3 probes")
 
 
 def cmd_init(args) -> int:
@@ -137,7 +137,8 @@ def cmd_init(args) -> int:
 
     res = optimize(problem, cfg, robot=robot, rba=dataclasses.replace(rba, max_iterations=0), settings=settings)
     out = pathlib.Path(args.out) if args.out else cfg.output_dir.with_name(cfg.output_dir.name + "_init")
-    write_outputs(out, result_files(res, robot, f"{problem.name}: initial solution (CIH + 2-opt + DP)"))
+    how = "CIH + 2-opt + DP" if settings.pipeline == "paper" else "CIH + 2-opt, then the grid DP"
+    write_outputs(out, result_files(res, robot, f"{problem.name}: initial solution ({how})"))
     m = res.initial
     print(f"initial solution of {problem.name}: tspace {m['tspace']:.4f} m, cspace {m['cspace']:.4f} rad, "
           f"time {m['time']:.4f} s ({res.init_time_s:.2f} s) -> {out}")

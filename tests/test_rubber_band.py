@@ -94,6 +94,18 @@ def test_other_metrics(robot, rba, tmp_path, metric, first_result):
     assert np.all(np.diff(cost) <= COST_RTOL * cost[0])
 
 
+def test_surrogate_search_never_raises_the_exact_objective(robot, rba, tmp_path, first_result):
+    """With the log-sum-exp surrogate (a large T, so it disagrees with the max often) the
+    rubber band keeps a step only if the exact objective does not rise either."""
+    obj = jaxseq.Objective("time", cspace_weight=0.01, temperature=0.05)
+    res = jaxseq.optimize(_problem(tmp_path, 1), robot=robot,
+                          rba=dataclasses.replace(rba, objective=obj, max_iterations=4))
+    exact = np.array([obj.exact_value(h.tspace, h.cspace, h.time) for h in res.history])
+    assert np.all(np.diff(exact) <= COST_RTOL * exact[0]), exact
+    surrogate = np.array([h.objective for h in res.history])
+    assert np.all(np.diff(surrogate) <= COST_RTOL * surrogate[0]), surrogate
+
+
 def test_interrupt_keeps_best(robot, rba, tmp_path, first_result):
     calls = []
 
