@@ -12,6 +12,10 @@ import os as _os
 # (XLA failures that matter still raise Python exceptions).  Effective when jaxseq is
 # imported before jax, as in the `jaxseq` command.
 _os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+# MuJoCo picks its OpenGL backend from MUJOCO_GL once, when it is first imported (here,
+# through _robot): headless EGL unless the user chose, so `jaxseq render` works without a
+# display.  A missing EGL library only disables rendering (MuJoCo catches the ImportError).
+_os.environ.setdefault("MUJOCO_GL", "egl")
 
 from ._batch import run_batch
 from ._config import CollisionSettings, Config, ConfigError, load_config

@@ -10,7 +10,7 @@ collision).  Writes into the run folder (or ``--out``):
   written with Pillow (matplotlib's own dependency).
 
 OpenGL: MuJoCo picks its backend from ``MUJOCO_GL`` when it is first imported; the
-``jaxseq`` command sets ``MUJOCO_GL=egl`` unless the variable is set (headless EGL;
+``jaxseq`` package sets ``MUJOCO_GL=egl`` unless the variable is set (headless EGL;
 ``osmesa`` is the software alternative).  ``scripts/setup_render.sh`` installs the Debian
 packages.  Without a working backend :func:`render_run` raises :class:`RenderError`
 with one line (the CLI exits 2); ``JAXSEQ_NO_GL=1`` forces that path (tests).

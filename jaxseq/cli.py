@@ -164,8 +164,6 @@ def cmd_sweep(args) -> int:
 
 
 def main(argv=None) -> int:
-    # MuJoCo reads MUJOCO_GL when first imported: headless EGL unless the user chose (jaxseq render)
-    os.environ.setdefault("MUJOCO_GL", "egl")
     ap = argparse.ArgumentParser(prog="jaxseq", description="Improve robotic task sequences with freedom of execution.")
     sub = ap.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="optimise an experiment (default: configs/default.toml, test B, time)")

@@ -41,8 +41,10 @@ def test_not_a_run_folder(tmp_path, capsys):
 
 
 def test_render_tiny_images(run_dir):
-    """In a subprocess: MuJoCo picks its GL backend at import, so MUJOCO_GL must be set first."""
-    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    """In a subprocess without MUJOCO_GL: MuJoCo picks its GL backend when first imported,
+    so this checks that the `jaxseq` package chooses EGL before that happens."""
+    env = dict(os.environ)
+    env.pop("MUJOCO_GL", None)
     env.pop("JAXSEQ_NO_GL", None)
     out = run_dir / "pics"
     p = subprocess.run([sys.executable, "-m", "jaxseq.cli", "render", str(run_dir), "--out", str(out),
