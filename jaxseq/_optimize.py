@@ -270,7 +270,7 @@ def initial_solution(robot, problem: Problem, rba: RubberBand, samples: int = 64
     cih = cih_tour(cands, problem.sequence)
     order = np.asarray(cih.order)
     k = np.array([idx[t][cih.entry_idx[t]] for t in order], np.float64) / samples
-    prob = problem_arrays(problem, robot, order, collision)
+    prob = problem_arrays(problem, robot, order)._replace(collision=coll)  # coll: built once, above
     mid = window_middle(prob.tasks)
     eps, removed = _initial_entry_points(robot, rba.ik, rba.objective, prob, jnp.asarray(k, dtype), mid)
     return (order, prob, eps, removed) if return_removed else (order, prob, eps)
@@ -287,13 +287,12 @@ def _initial_entry_points(robot, ik_config, objective, prob, k, abc):
     p, R = _goals(prob, k, abc)
     base = _ik.ik_solve(robot, p, R, base_config(ik_config))
     variants = lambda b: _ik.add_2pi_variants(robot, b, ik_config.max_solutions) if ik_config.include_2pi else b
-    removed = 0
     checked = base
     if prob.collision is not None:
         # the 2pi variants share their base branch's geometry: check the base branches only
         checked = base._replace(valid=base.valid & _free(robot, base.q, prob.collision))
-        removed = int(jnp.sum(variants(base).valid)) - int(jnp.sum(variants(checked).valid))
     sols = variants(checked)
+    removed = 0 if prob.collision is None else int(jnp.sum(variants(base).valid)) - int(jnp.sum(sols.valid))
     if not bool(jnp.all(jnp.any(sols.valid, axis=-1))):
         raise ProblemError(f"initial solution: entry point {int(jnp.argmin(jnp.any(sols.valid, -1)))} "
                            "has no collision-free IK solution")
