@@ -8,11 +8,12 @@ Stage-1 pieces of :mod:`jaxseq._position` under ``jax.vmap`` (Stage 1/2/3 have o
 implementation): :func:`batched_start` starts new Stage-1 probes (the IK discovery of
 :func:`jaxseq._position.start_probes`) for the problems that need it only, gathered
 into a few bucket sizes; :func:`batched_advance` runs at most ``stage2_chunk``
-Stage-2 iterations (:func:`jaxseq._position.advance_probes`) of every running problem,
-carrying each one's :class:`jaxseq._orientation.OrientationState` across calls.  A
-vmapped ``while_loop`` runs every lane until the slowest is done, so a short chunk
-keeps the lanes that finished early from idling for long: they decide and start their
-next step in the next call.
+Stage-2 iterations (:func:`jaxseq._position.advance_probes`) of the running problems,
+gathered the same way, carrying each one's :class:`jaxseq._orientation.OrientationState`
+across calls.  A vmapped ``while_loop`` runs every lane until the slowest is done, so a
+short chunk keeps the lanes that finished early from idling for long (they decide and
+start their next step in the next call), and the gathering keeps problems that have
+stopped off the lanes: a sweep's cells differ in work, and its last ones run alone.
 
 The Python loop decides, for each problem whose two probes are done, with the same
 :func:`jaxseq._position.decide` as :func:`jaxseq._position.optimize_position`; problem
@@ -132,56 +133,84 @@ def _start_one(robot, ik_config, objective, orientation):
     return functools.partial(start_probes, robot, ik_config, objective, orientation)
 
 
+def _rows(idx, P: int):
+    """``(take, put, real)`` for the rows ``idx (B,)`` of a ``(P, ...)`` batch, padded
+    with ``P``: ``take(x)`` gathers them, ``put(full, part)`` writes ``part`` back into
+    the real rows only, ``real (B,)`` marks them.  With ``B == P`` (the full bucket)
+    ``idx`` is in place (``idx[p]`` is ``p`` or ``P``): nothing is gathered, so a batch
+    sharded over devices stays where it is."""
+    real = idx < P
+    if idx.shape[0] == P:
+        def put(full, part):
+            return jnp.where(real.reshape((P,) + (1,) * (full.ndim - 1)), part, full)
+
+        return (lambda x: x), put, real
+    return (lambda x: jnp.take(x, idx, axis=0, mode="clip"),
+            lambda full, part: full.at[idx].set(part, mode="drop"), real)
+
+
 @functools.partial(jax.jit, static_argnames=_STATIC)
 def batched_start(robot, ik_config, objective, orientation, prob: ProblemArrays, eps: EntryPoints, idx, i, dk,
                   ks, state: OrientationState):
     """Start a new Stage-1 step (:func:`start_probes`: the IK discovery) of the problems
-    ``idx (B,)`` int32 only, padded with ``P`` (dropped); ``i``, ``dk (P,)``; returns
+    ``idx (B,)`` int32 only (see :func:`_rows`); ``i``, ``dk (P,)``; returns
     ``(ks (P, 2), state (P, 2, ...))`` with those rows replaced.  Static as there.
 
     Gathering the problems that need it keeps the expensive discovery off the lanes
     that are still inside their Stage 2 (``B`` comes from a few bucket sizes)."""
-    def take(x):
-        return jnp.take(x, idx, axis=0, mode="clip")
-
+    take, put, _ = _rows(idx, eps.k.shape[0])
     ks_b, state_b = jax.vmap(_start_one(robot, ik_config, objective, orientation))(
         *jax.tree.map(take, (prob, eps, i, dk)))
-
-    def put(full, part):
-        return full.at[idx].set(part, mode="drop")
-
     return put(ks, ks_b), jax.tree.map(put, state, state_b)
 
 
 @functools.partial(jax.jit, static_argnames=_STATIC + ("n_iters",))
 def batched_advance(robot, ik_config, objective, orientation, n_iters: int, prob: ProblemArrays, eps: EntryPoints,
-                    i, ks, state: OrientationState, run):
-    """At most ``n_iters`` (static) more Stage-2 iterations of both probes of every problem
-    with ``run (P,)`` (:func:`advance_probes`); returns ``(state, done (P, 2) bool)``.
+                    idx, i, ks, state: OrientationState):
+    """At most ``n_iters`` (static) more Stage-2 iterations of both probes of the problems
+    ``idx (B,)`` int32 only (see :func:`_rows`; :func:`advance_probes`); returns
+    ``(state (P, 2, ...) with those rows replaced, done (P, 2) bool)``.
 
-    The vmapped ``while_loop`` runs until every lane is done or ``n_iters``: a short
-    chunk bounds the work that lanes already done waste on the slowest lane."""
+    The vmapped ``while_loop`` runs every gathered lane until the slowest is done or
+    ``n_iters``: gathering the running problems keeps the finished ones (a sweep's tail)
+    off the lanes, and a short chunk bounds what lanes done early waste on the slowest."""
+    take, put, real = _rows(idx, eps.k.shape[0])
+
     def one(p, e, i, k, s, r):
-        # a lane that does not run enters as done: the batched loop holds it
+        # a padding lane enters as done: the batched loop holds it
         s_in = s._replace(it=jnp.where(r, s.it, jnp.maximum(s.it, orientation.max_iters)))
-        new = advance_probes(robot, ik_config, objective, orientation, p, e, i, k, s_in, n_iters)
-        new = jax.tree.map(lambda a, b: jnp.where(r, a, b), new, s)
-        return new, jax.vmap(lambda x: orientation_done(x, orientation))(new)
+        return advance_probes(robot, ik_config, objective, orientation, p, e, i, k, s_in, n_iters)
 
-    return jax.vmap(one)(prob, eps, i, ks, state, run)
+    state = jax.tree.map(put, state, jax.vmap(one)(*jax.tree.map(take, (prob, eps, i, ks, state)), real))
+    return state, jax.vmap(jax.vmap(lambda x: orientation_done(x, orientation)))(state)
 
 
-def _start_buckets(P_pad: int, multiple: int) -> list:
-    """Row counts of :func:`batched_start` calls: all, and a quarter and a sixteenth of
-    the problems where that is at least 8 (each a multiple of the device count), so a
-    few compilations serve every call.
+def _buckets(P_pad: int, n_devices: int) -> list:
+    """Row counts of the gathered calls (:func:`batched_start`, :func:`batched_advance`):
+    all problems, and a quarter and a sixteenth of them where that is at least 4, so a
+    few compilations serve every call and a sweep's tail (few problems still running)
+    runs on few lanes.  Sharded over several devices: all problems only (a gather
+    across devices would move the batch).
 
-    A start call's row count can change its compiled reductions' rounding (last ulp);
-    with one bucket (up to 31 problems) a problem's results do not depend on which
-    others started with it, so an interrupted and resumed batch ends bit for bit where
-    an uninterrupted one ends."""
-    sizes = {P_pad} | {P_pad // d for d in (4, 16) if P_pad // d >= 8}
-    return sorted({-(-s // multiple) * multiple for s in sizes})
+    A call's row count can change its compiled reductions' rounding (last ulp); with one
+    bucket (up to 15 problems) a problem's results do not depend on which others ran
+    with it, so an interrupted and resumed batch ends bit for bit where an
+    uninterrupted one ends."""
+    if n_devices > 1:
+        return [P_pad]
+    return sorted({P_pad} | {P_pad // d for d in (4, 16) if P_pad // d >= 4})
+
+
+def _gather_index(rows, buckets, P_pad: int) -> jax.Array:
+    """``rows`` as the ``idx`` of :func:`_rows`: padded with ``P_pad`` to the smallest
+    bucket, in place for the full one."""
+    b = next(b for b in buckets if b >= len(rows))
+    idx = np.full(b, P_pad, np.int32)
+    if b == P_pad:
+        idx[rows] = rows
+    else:
+        idx[:len(rows)] = rows
+    return jnp.asarray(idx)
 
 
 def _empty_probes(robot, rba: RubberBand, prob, eps):
@@ -217,7 +246,7 @@ def batched_costs(objective, prob, eps):
 
 # ----------------------------------------------------------------------------- Alg. 1, batched
 
-STAGE2_CHUNK = 8  # Stage-2 iterations per batched call: 4 and 8 measured alike on bench_sweep (README)
+STAGE2_CHUNK = 4  # Stage-2 iterations per batched call: 4 measured best of 2, 4, 8 on bench_sweep (README)
 
 
 def _kernels(robot, rba: RubberBand, stage2_chunk: int):
@@ -244,9 +273,11 @@ def compile_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: 
 
     def once():
         out = []
-        for b in _start_buckets(P, len(devices)):
-            out.append(start(prob_b, eps_b, jnp.full(b, P, jnp.int32), i, dk, ks, state))
-        st, _ = advance(prob_b, eps_b, i, ks, state, mask)
+        for b in _buckets(P, len(devices)):
+            none = jnp.full(b, P, jnp.int32)  # every row padding: compiles the bucket, changes nothing
+            out.append(start(prob_b, eps_b, none, i, dk, ks, state))
+            out.append(advance(prob_b, eps_b, none, i, ks, state))
+        st = state
         eps = _accept_masked(eps_b, i, Probes(ks, orientation_result(st)), put(jnp.zeros(P, jnp.int32)), mask)
         return jax.block_until_ready((out, batched_costs(rba.objective, prob_b, _select(mask, eps, eps_b))))
 
@@ -293,7 +324,7 @@ def run_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: Sequ
     booked iterations, the running ones marked INTERRUPTED; a resumed run redoes only
     the iterations that were under way (Stage 1 of an iteration depends on the booked
     state only, so they end the same; with 32 problems or more, to the last ulp, see
-    :func:`_start_buckets`).
+    :func:`_buckets`).
     """
     devices = list(jax.devices() if devices is None else devices)
     put = _placer(devices)
@@ -335,14 +366,14 @@ def run_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: Sequ
             callback(tuple(states))
 
     # Stage 1 of every problem, its Stage 2 carried across batched calls: each call runs
-    # at most `stage2_chunk` Stage-2 iterations of every running problem; a problem
+    # at most `stage2_chunk` Stage-2 iterations of the running problems (gathered); a problem
     # whose two probes are done decides (its Stage-1 step is over) and, on CONTINUE or a
     # new iteration, gets its next probes' start (the IK discovery) in a call over the
     # problems that need one only.  So nobody waits for the slowest halving or the
     # slowest Stage 2 (measured on 64 cells of test B: the slowest of 128 Stage-2
     # searches ran 28 iterations per step on average, the mean lane ~7).
     P_pad = int(eps_b.k.shape[0])
-    buckets = _start_buckets(P_pad, len(devices))
+    buckets = _buckets(P_pad, len(devices))
     ks_b, st_b = put(_empty_probes(robot, rba, prob_b, eps_b))
     dk = np.full(P_pad, rba.position.dk0, np.float64)
     last = [None] * P_pad
@@ -367,13 +398,11 @@ def run_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: Sequ
             i = np.array([s.iteration % n for s, n in zip(states, n_real)] + [0] * (P_pad - P), np.int32)
             i_arr = put(jnp.asarray(i))
             if need_start.any():
-                rows = np.flatnonzero(need_start)
-                idx = np.full(next(b for b in buckets if b >= len(rows)), P_pad, np.int32)
-                idx[:len(rows)] = rows
-                ks_b, st_b = start(prob_b, eps_b, jnp.asarray(idx), i_arr, put(jnp.asarray(dk, eps_b.k.dtype)),
-                                   ks_b, st_b)
+                ks_b, st_b = start(prob_b, eps_b, _gather_index(np.flatnonzero(need_start), buckets, P_pad), i_arr,
+                                   put(jnp.asarray(dk, eps_b.k.dtype)), ks_b, st_b)
                 need_start[:] = False
-            st_b, done2 = advance(prob_b, eps_b, i_arr, ks_b, st_b, put(jnp.asarray(active)))
+            st_b, done2 = advance(prob_b, eps_b, _gather_index(np.flatnonzero(active), buckets, P_pad), i_arr, ks_b,
+                                  st_b)
             done2, costs, iters, n_rem = jax.device_get((done2, st_b.choice.cost, st_b.it, st_b.removed))
             accept = np.zeros(P_pad, bool)
             done = np.zeros(P_pad, bool)

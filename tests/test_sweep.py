@@ -163,6 +163,41 @@ def test_interrupt_and_resume(robot, done, tmp_path, monkeypatch):
     assert seen == [] and [r["final_time"] for r in third.rows] == [r["final_time"] for r in done.rows]
 
 
+def test_gathered_calls_same_finals(robot, done, sweep_dir, tmp_path, monkeypatch):
+    """Calls that gather the running problems into a smaller bucket end every cell where
+    calls over all 8 rows (the fixture: one bucket) end it.
+
+    With 8 cells a batch uses one bucket; calls of 4 rows are forced here, and used: by
+    the Stage-1 starts (a few problems need one at a time) and by Stage 2 once half the
+    cells have finished.  Tolerance: a call's row count may change the rounding of its
+    batched reductions, as between a batch and a run alone (SAME_RTOL)."""
+    from jaxseq import _batch
+
+    out = tmp_path / "gathered"
+    out.mkdir()
+    full = pickle.loads((sweep_dir / "out" / _sweep.CHECKPOINT).read_bytes())
+    sweep = _sweep.load_sweep(sweep_dir / "sweep.toml")
+    (out / _sweep.CHECKPOINT).write_bytes(pickle.dumps(dict(  # the fixture's starts: no initial solutions
+        version=_sweep.CHECKPOINT_VERSION, fingerprint=sweep.fingerprint(), starts=full["starts"], groups={})))
+    sizes = {"start": set(), "advance": set()}
+
+    def recording(name, kernel):
+        def call(*a):
+            sizes[name].add(int(a[6 if name == "start" else 7].shape[0]))
+            return kernel(*a)
+        return call
+
+    monkeypatch.setattr(_batch, "_buckets", lambda P, n_devices: sorted({P, P // 2}))
+    monkeypatch.setattr(_batch, "batched_start", recording("start", _batch.batched_start))
+    monkeypatch.setattr(_batch, "batched_advance", recording("advance", _batch.batched_advance))
+    res = _sweep.run_sweep(sweep, out, robot=robot)
+    assert sizes == {"start": {4, 8}, "advance": {4, 8}}, sizes
+    for a, b in zip(res.rows, done.rows):
+        assert a["iterations"] == b["iterations"]
+        for m in ("tspace", "cspace", "time"):
+            np.testing.assert_allclose(a[f"final_{m}"], b[f"final_{m}"], rtol=SAME_RTOL, err_msg=str(a))
+
+
 _TWO_DEVICES = r"""
 import sys, json
 sys.path.insert(0, {tests!r})
