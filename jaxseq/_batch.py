@@ -277,8 +277,7 @@ def compile_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: 
             none = jnp.full(b, P, jnp.int32)  # every row padding: compiles the bucket, changes nothing
             out.append(start(prob_b, eps_b, none, i, dk, ks, state))
             out.append(advance(prob_b, eps_b, none, i, ks, state))
-        st = state
-        eps = _accept_masked(eps_b, i, Probes(ks, orientation_result(st)), put(jnp.zeros(P, jnp.int32)), mask)
+        eps = _accept_masked(eps_b, i, Probes(ks, orientation_result(state)), put(jnp.zeros(P, jnp.int32)), mask)
         return jax.block_until_ready((out, batched_costs(rba.objective, prob_b, _select(mask, eps, eps_b))))
 
     t0 = time.perf_counter()
@@ -323,7 +322,7 @@ def run_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: Sequ
     (or a ``KeyboardInterrupt`` from a callback) returns the states of the last
     booked iterations, the running ones marked INTERRUPTED; a resumed run redoes only
     the iterations that were under way (Stage 1 of an iteration depends on the booked
-    state only, so they end the same; with 32 problems or more, to the last ulp, see
+    state only, so they end the same; with 16 problems or more, to the last ulp, see
     :func:`_buckets`).
     """
     devices = list(jax.devices() if devices is None else devices)

@@ -13,7 +13,12 @@ compilation excluded, the initial solution's included unless the run is warm.  T
 shipped instances run twice (the warm run counts, ``--cold`` skips it); random
 instances run once (each has its own shapes, so every run compiles).
 
-    python scripts/bench_quality.py [--random 10] [--json quality.json] [--cold]
+``--thorough`` adds a third run per instance: the jaxseq pipeline with five times the
+iterations, a finer global grid (48 k x 5 a x 5 b x 3 c, one coarse-to-fine round) and
+twice the polish restarts and rounds (:data:`THOROUGH`), to see how far the default
+budget is from what more search finds.
+
+    python scripts/bench_quality.py [--random 10] [--json quality.json] [--cold] [--thorough]
 """
 
 from __future__ import annotations
@@ -29,13 +34,21 @@ import time
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SHIPPED = (("A", "test_a.toml", 30), ("B", "test_b.toml", 100))
+# --thorough: the jaxseq pipeline with more of everything (iterations x THOROUGH_ITERATIONS)
+THOROUGH = dict(grid_n_k=48, grid_n_a=5, grid_n_b=5, grid_n_c=3, grid_coarse_to_fine=1, polish_restarts=16,
+                polish_rounds=6)
+THOROUGH_ITERATIONS = 5
 
 
 def _run(problem, cfg, robot, pipeline: str, iterations: int):
     import jaxseq
     from jaxseq._optimize import OptimizerSettings
 
-    settings = OptimizerSettings.for_pipeline(pipeline)
+    if pipeline == "thorough":
+        settings = OptimizerSettings.for_pipeline("jaxseq", **THOROUGH)
+        iterations *= THOROUGH_ITERATIONS
+    else:
+        settings = OptimizerSettings.for_pipeline(pipeline)
     rba = settings.rubber_band("time", cfg.ik_config(), cfg.stop)
     rba = dataclasses.replace(rba, max_iterations=iterations, max_time_s=float("inf"), rel_tol=0.0)
     t0 = time.perf_counter()
@@ -60,6 +73,7 @@ def main() -> None:
     ap.add_argument("--json", default="bench_quality.json")
     ap.add_argument("--cold", action="store_true", help="shipped instances once (no warm rerun)")
     ap.add_argument("--skip-shipped", action="store_true")
+    ap.add_argument("--thorough", action="store_true", help="also the jaxseq pipeline with more search (THOROUGH)")
     args = ap.parse_args()
     import jax
 
@@ -85,7 +99,8 @@ def main() -> None:
         cases.append(random_case(seed, n))
 
     head = (f"{'instance':<11}{'n':>3}{'iter':>5}{'paper T':>9}{'paper C':>9}{'paper s':>9}"
-            f"{'jaxseq T':>10}{'jaxseq C':>10}{'jaxseq s':>10}{'T ratio':>9}{'C ratio':>9}")
+            f"{'jaxseq T':>10}{'jaxseq C':>10}{'jaxseq s':>10}{'T ratio':>9}{'C ratio':>9}"
+            + (f"{'thor. T':>9}{'thor. s':>9}{'ratio':>7}" if args.thorough else ""))
     print(head, flush=True)
     rows, skipped = [], []
     queue = list(cases)
@@ -93,7 +108,7 @@ def main() -> None:
         label, cfg, problem, iters, warm = queue.pop(0)
         row = dict(instance=label, n=len(problem.task_names), iterations=iters, warm=warm)
         try:
-            for pipeline in ("paper", "jaxseq"):
+            for pipeline in ("paper", "jaxseq") + (("thorough",) if args.thorough else ()):
                 r = _run(problem, cfg, robot, pipeline, iters)
                 if warm:
                     r = dict(_run(problem, cfg, robot, pipeline, iters), cold_wall_s=r["wall_s"])
@@ -110,11 +125,15 @@ def main() -> None:
             continue
         row["time_ratio"] = row["jaxseq"]["time"] / row["paper"]["time"]
         row["cspace_ratio"] = row["jaxseq"]["cspace"] / row["paper"]["cspace"]
+        if args.thorough:
+            row["thorough_time_ratio"] = row["thorough"]["time"] / row["paper"]["time"]
         rows.append(row)
         p, j = row["paper"], row["jaxseq"]
         print(f"{label:<11}{row['n']:>3}{iters:>5}{p['time']:>9.3f}{p['cspace']:>9.3f}{p['wall_s']:>9.2f}"
               f"{j['time']:>10.3f}{j['cspace']:>10.3f}{j['wall_s']:>10.2f}{row['time_ratio']:>9.3f}"
-              f"{row['cspace_ratio']:>9.3f}", flush=True)
+              f"{row['cspace_ratio']:>9.3f}"
+              + (f"{row['thorough']['time']:>9.3f}{row['thorough']['wall_s']:>9.1f}{row['thorough_time_ratio']:>7.3f}"
+                 if args.thorough else ""), flush=True)
     rnd = [r for r in rows if r["instance"].startswith("random")]
     summary = {}
     for name, sel in (("random", rnd), ("all", rows)):
@@ -122,9 +141,12 @@ def main() -> None:
             summary[name] = dict(median_time_ratio=statistics.median(r["time_ratio"] for r in sel),
                                  median_cspace_ratio=statistics.median(r["cspace_ratio"] for r in sel),
                                  count=len(sel))
+            if args.thorough:
+                summary[name]["median_thorough_time_ratio"] = statistics.median(r["thorough_time_ratio"] for r in sel)
             s = summary[name]
             print(f"median jaxseq/paper over {name} ({s['count']}): time {s['median_time_ratio']:.3f}, "
-                  f"C-space {s['median_cspace_ratio']:.3f}")
+                  f"C-space {s['median_cspace_ratio']:.3f}"
+                  + (f", thorough time {s['median_thorough_time_ratio']:.3f}" if args.thorough else ""))
     b = [r for r in rows if r["instance"] == "test_B"]
     if b:
         j = b[0]["jaxseq"]
