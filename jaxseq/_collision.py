@@ -271,45 +271,45 @@ def _sdf_box(x, half):
     return outside + inside
 
 
-# a 12-comparator sorting network for 6 values (checked by the 0-1 principle)
-_SORT6 = ((0, 5), (1, 3), (2, 4), (1, 2), (3, 4), (0, 3), (2, 5), (0, 1), (2, 3), (4, 5), (1, 2), (3, 4))
-
-
 def _segment_box(p, dvec, half):
     """Exact distance from the segment ``p + t dvec``, ``t`` in [0, 1], to a box of
     ``half``-sizes at the origin (lists of three broadcastable arrays; no loop); 0 when
     the segment enters the box.
 
     ``f(t) = sum_i max(|p_i + t d_i| - h_i, 0)^2`` is the squared distance of the point at
-    ``t``: convex, and on each interval between its six breakpoints (``p_i + t d_i = +-h_i``,
-    sorted by a sorting network) a quadratic with a fixed active set, whose minimiser
-    is closed-form.  The minimum over the seven intervals is the exact minimum.
+    ``t``: convex, and between its breakpoints (``p_i + t d_i = +-h_i``, clipped to [0, 1])
+    a quadratic with a fixed active set.  Its slope ``g(t) = f'(t) / 2 = sum_i d_i (x_i -
+    clip(x_i, -h_i, h_i))`` is non-decreasing, so the minimiser lies between the largest
+    breakpoint (or 0) with ``g <= 0`` and the smallest (or 1) with ``g > 0``: no breakpoint
+    lies between those two, and on that one interval the closed-form minimiser of the
+    quadratic is exact.  No sort is needed: six slope evaluations and one solve.
     """
     zero = jnp.zeros_like(p[0] + dvec[0] + half[0])
-    brk = []
+
+    def slope(t):
+        return sum(di * ((pi + t * di) - jnp.clip(pi + t * di, -h, h)) for pi, di, h in zip(p, dvec, half))
+
+    lo, hi = zero, zero + 1.0  # g(0) > 0: every breakpoint lowers hi to 0; g(1) <= 0: hi stays 1
     for pi, di, h in zip(p, dvec, half):
         flat = jnp.abs(di) < _PARALLEL
         safe = jnp.where(flat, 1.0, di)
         for sgn in (-1.0, 1.0):
-            brk.append(jnp.where(flat, 0.0, jnp.clip((sgn * h - pi) / safe, 0.0, 1.0)) + zero)
-    for i, j in _SORT6:
-        brk[i], brk[j] = jnp.minimum(brk[i], brk[j]), jnp.maximum(brk[i], brk[j])
-    edges = [zero, *brk, zero + 1.0]
-    best = None
-    for lo, hi in zip(edges[:-1], edges[1:]):
-        mid = 0.5 * (lo + hi)
-        num, den, terms = 0.0, 0.0, []
-        for pi, di, h in zip(p, dvec, half):
-            x = pi + mid * di
-            c = jnp.where(x > h, h, -h)
-            w = (jnp.abs(x) > h).astype(x.dtype)  # this axis is outside its slab on the interval
-            num = num + w * di * (pi - c)
-            den = den + w * di * di
-            terms.append((w, pi - c, di))
-        t = jnp.clip(-num / jnp.where(den > 0.0, den, 1.0), lo, hi)
-        f = sum(w * (o + t * di) ** 2 for w, o, di in terms)
-        best = f if best is None else jnp.minimum(best, f)
-    return _sqrt(best)
+            b = jnp.where(flat, 0.0, jnp.clip((sgn * h - pi) / safe, 0.0, 1.0))
+            down = slope(b) <= 0.0
+            lo = jnp.where(down, jnp.maximum(lo, b), lo)
+            hi = jnp.where(down, hi, jnp.minimum(hi, b))
+    hi = jnp.maximum(hi, lo)  # rounding can break the slope's monotonicity by an ulp
+    mid = 0.5 * (lo + hi)
+    num, den, terms = 0.0, 0.0, []
+    for pi, di, h in zip(p, dvec, half):
+        x = pi + mid * di
+        c = jnp.where(x > h, h, -h)
+        w = (jnp.abs(x) > h).astype(x.dtype)  # this axis is outside its slab on the interval
+        num = num + w * di * (pi - c)
+        den = den + w * di * di
+        terms.append((w, pi - c, di))
+    t = jnp.clip(-num / jnp.where(den > 0.0, den, 1.0), lo, hi)
+    return _sqrt(sum(w * (o + t * di) ** 2 for w, o, di in terms))
 
 
 def _box_outside(x, half):

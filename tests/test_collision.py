@@ -195,3 +195,34 @@ def test_make_model_regenerates_the_shipped_model(robot):
     for p, (g1, g2) in zip(cm.pairs, cm.pair_geoms()):
         if p.kind == "self":
             assert mujoco.mj_geomDistance(m, d, g1, g2, DISTMAX, None) > 0, (m.geom(g1).name, m.geom(g2).name)
+
+
+N_SAMPLES = 2001  # points along each segment for the sampled reference
+
+
+def test_segment_box_is_the_minimum_along_the_segment():
+    """The closed-form segment-box distance equals the minimum of the point-box distance
+    sampled densely along the segment (float64): never above it (it is the exact
+    minimum), below it by at most the sampling's error: the point-box distance is
+    1-Lipschitz in the point, so a sample lies within half a spacing, ``|d| / (2 (N - 1))``
+    m, of the minimiser's distance; points, axis-parallel segments and segments through the
+    box included."""
+    import jax.numpy as jnp
+
+    from jaxseq._collision import _segment_box
+
+    rng = np.random.default_rng(7)
+    n = 3000
+    p = rng.normal(size=(3, n)) * 0.6
+    d = rng.normal(size=(3, n)) * rng.choice([0.01, 0.5, 2.0], size=n)
+    d[:, :300] = 0.0  # points
+    d[0, 300:600] = 0.0  # parallel to a face
+    h = np.abs(rng.normal(size=(3, n))) * 0.3 + 0.01
+    got = np.asarray(_segment_box(*([jnp.asarray(x) for x in a] for a in (p, d, h))))
+    t = np.linspace(0.0, 1.0, N_SAMPLES)[:, None]
+    x = p[:, None, :] + t[None] * d[:, None, :]
+    sampled = np.sqrt((np.maximum(np.abs(x) - h[:, None, :], 0.0) ** 2).sum(0)).min(0)
+    assert (sampled == 0).sum() > 100  # some segments enter their box
+    assert np.all(got <= sampled + 1e-12)  # 1e-12 m: float64 rounding of the sampled distances
+    half_spacing = np.linalg.norm(d, axis=0) / (2 * (N_SAMPLES - 1))
+    assert np.all(got >= sampled - half_spacing - 1e-12)
