@@ -11,25 +11,20 @@ The tour in ``RUN_DIR/summary.json`` (written by ``jaxseq run``) becomes
 * ``csv``: ``joint_targets.csv``, one row per target in tour order (HOME first, index 0, when
   the run has one; entry points 1..n), joints in degrees and radians.
 
-**Joint convention: jaxseq's q are NOT KUKA axis values.**  The shipped MJCF (from the DH
-of DESIGN.md §3) has its zero in KUKA's mastering pose (upper arm vertical, forearm
-horizontal) and A4/A6 turning about the outward forearm/flange axis, while a KUKA controller's
-axis values are zero with the arm stretched out horizontally and turn A1, A4, A6 about the
-downward/inward axes (KUKA's $MAMES mastering position is A2 = -90, A3 = +90; ROS-Industrial's
-``kuka_experimental`` URDFs, whose joint values are the KRC's axis values in radians, show the same
-axes).  So, per axis, :data:`KUKA_SIGN` and :data:`KUKA_OFFSET_DEG`::
+**Joint convention: jaxseq's joint vector is the KUKA axis vector.**  The shipped MJCF carries
+the controller's convention (DESIGN.md §3): its joint values are A1..A6 as a KRC shows them and a
+KRL ``E6AXIS`` takes them (KUKA's mastering pose, upper arm vertical and forearm horizontal, is
+A = (0, -90, 90, 0, 0, 0) deg), so the export converts radians to degrees and nothing else.  A
+summary says so with ``"joint_convention": "kuka"``; a summary without that key was written by an
+older jaxseq whose joint vector was not the axis vector, and is refused.
 
-    A1 = q1,  A2 = q2 - 90,  A3 = q3 + 90,  A4 = -q4,  A5 = q5,  A6 = -q6     (deg)
-
-``tests/test_export.py`` holds this to an independent KUKA-convention kinematic chain: the
-parsed ``.dat`` angles put the flange on every ``goal`` of the summary.  The program's angles are
-checked against the KR 30 L16-2 axis ranges (:data:`KUKA_LIMITS_DEG`, the datasheet's, which are
-in KUKA's convention).  The MJCF's own ``range`` attributes carry the same numbers on its q,
-i.e. shifted by 90 deg on A2/A3; a run can therefore hold a configuration the real robot cannot
-take, which the export refuses with an error naming the entry point.  External axes E1..E6 are
-written as 0.0.  Joint targets do not depend on ``$TOOL``/``$BASE``.  (The model's flange
-frame is KUKA's ``$FLANGE`` turned 180 deg about its z axis: irrelevant to joint targets, but
-mind it before sending the summary's ``goal`` frames as Cartesian targets.)
+``tests/test_export.py`` holds the convention to an independent KUKA-convention kinematic chain:
+the parsed ``.dat`` angles put the flange on every ``goal`` of the summary.  The program's angles
+are checked against the KR 30 L16-2 axis ranges (:data:`KUKA_LIMITS_DEG`, the datasheet's), which
+are also the MJCF's joint ranges, so every run's configuration is one the real robot can take.
+External axes E1..E6 are written as 0.0.  Joint targets do not depend on ``$TOOL``/``$BASE``.  (The
+model's flange frame is KUKA's ``$FLANGE`` turned 180 deg about its z axis: irrelevant to joint
+targets, but mind it before sending the summary's ``goal`` frames as Cartesian targets.)
 
 **Precision.** Angles are written with 6 decimals (5e-7°).  KRL ``REAL`` is 32-bit, so the
 controller keeps about 3e-5° at 350°: far below the 1e-3° the export is tested to.
@@ -63,9 +58,7 @@ CSV_NAME = "joint_targets.csv"
 DOF = 6
 AXES = tuple(f"A{j + 1}" for j in range(DOF))
 EXTERNAL_AXES = tuple(f"E{j + 1}" for j in range(6))
-# KUKA axis angle = sign * jaxseq joint angle + offset, per axis (module docstring)
-KUKA_SIGN = np.array([1.0, 1.0, 1.0, -1.0, 1.0, -1.0])
-KUKA_OFFSET_DEG = np.array([0.0, -90.0, 90.0, 0.0, 0.0, 0.0])
+JOINT_CONVENTION = "kuka"  # summary.json's "joint_convention": q is the KUKA axis vector A1..A6
 # KR 30 L16-2 axis ranges, KUKA convention (datasheet; DESIGN.md §3)
 KUKA_LIMITS_DEG = np.array([[-185.0, 185.0], [-135.0, 35.0], [-120.0, 158.0],
                             [-350.0, 350.0], [-130.0, 130.0], [-350.0, 350.0]])
@@ -91,8 +84,7 @@ EXPORT_DESCRIPTION = (
     "instance name), PTP moves to E6AXIS joint targets in degrees, HOME first and last if the "
     "run has one, else the tour closes on its first entry point. --format csv: "
     f"{CSV_NAME}, one row per target in tour order, KUKA axis angles in degrees and "
-    "jaxseq's joint angles in radians. jaxseq's q are converted to KUKA's axis convention "
-    "(A2 = q2 - 90, A3 = q3 + 90, A4 = -q4, A6 = -q6). The summary is validated first (keys, "
+    "radians (jaxseq's joint vector is the KUKA axis vector A1..A6). The summary is validated first (keys, "
     "finite numbers, KR 30 L16 axis ranges, FK against the recorded goals); nothing is "
     "written half-way."
 )
@@ -103,13 +95,11 @@ class ExportError(ResultError):
 
 
 def kuka_axes_deg(q):
-    """KUKA axis angles ``(*batch, 6)`` in deg of jaxseq joint angles ``q`` ``(*batch, 6)`` in rad."""
-    return KUKA_SIGN * np.degrees(np.asarray(q, np.float64)) + KUKA_OFFSET_DEG
+    """KUKA axis angles ``(*batch, 6)`` in deg of jaxseq joint vectors ``q`` ``(*batch, 6)`` in rad.
 
-
-def model_q_from_kuka(a_deg):
-    """Inverse of :func:`kuka_axes_deg`: jaxseq joint angles (rad) of KUKA axis angles (deg)."""
-    return np.radians((np.asarray(a_deg, np.float64) - KUKA_OFFSET_DEG) * KUKA_SIGN)
+    The identity up to units: jaxseq's joint vector is the KUKA axis vector (module docstring).
+    """
+    return np.degrees(np.asarray(q, np.float64))
 
 
 class Target(NamedTuple):
@@ -183,8 +173,7 @@ def _kuka_checked(q: np.ndarray, key: str, fail) -> np.ndarray:
     for j in range(DOF):
         lo, hi = KUKA_LIMITS_DEG[j]
         if not (lo - LIMIT_TOL_DEG <= axes[j] <= hi + LIMIT_TOL_DEG):
-            fail(f"{key}[{j}]", f"{AXES[j]} = {axes[j]:.6f} deg (KUKA convention, from q = "
-                               f"{math.degrees(q[j]):.6f} deg) outside the KR 30 L16-2 range [{lo:g}, {hi:g}]")
+            fail(f"{key}[{j}]", f"{AXES[j]} = {axes[j]:.6f} deg outside the KR 30 L16-2 range [{lo:g}, {hi:g}]")
     return axes
 
 
@@ -223,7 +212,7 @@ def load_tour(run_dir: str | pathlib.Path, robot=None) -> Tour:
     """Read and validate ``RUN_DIR/summary.json`` into a :class:`Tour`.
 
     ``robot``: the :class:`~jaxseq._robot.Robot` whose MuJoCo FK checks each entry point's
-    ``goal`` (default: the shipped KR 30 L16, the model the KUKA conversion is for).
+    ``goal`` (default: the shipped KR 30 L16, whose ranges the KUKA check uses).
     Raises :class:`ExportError` naming the file and key.
     """
     path, data = _read_summary(pathlib.Path(run_dir))
@@ -231,6 +220,10 @@ def load_tour(run_dir: str | pathlib.Path, robot=None) -> Tour:
     def fail(key: str, msg: str):
         raise ExportError(f"{path}: {key}: {msg}")
 
+    convention = data.get("joint_convention")
+    if convention != JOINT_CONVENTION:
+        fail("joint_convention", f"expected {JOINT_CONVENTION!r}, got {_show(convention)}: a summary of an older "
+                                 "jaxseq whose joint vector was not the KUKA axis vector; rerun `jaxseq run`")
     for key in ("instance", "sequence", "home", "entry_points"):
         if key not in data:
             fail(key, "missing")

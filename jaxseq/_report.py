@@ -317,6 +317,8 @@ def result_summary(result, robot, extra: dict | None = None):
         sequence=names,
         tool_length=result.problem.tool_length,
         robot_model=str(robot.path),
+        # q, home and every joint vector: the KUKA axis vector A1..A6 in rad (the export relies on it)
+        joint_convention="kuka",
         home=None if result.problem.home is None else np.asarray(result.problem.home).tolist(),
         collision=dict(enabled=result.collision.enabled, margin_m=result.collision.margin_m,
                        self=result.collision.self_check,

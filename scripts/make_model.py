@@ -21,8 +21,10 @@ import numpy as np
 D = [0.815, 0.0, 0.0, 1.545, 0.0, 0.158]
 A = [0.350, 1.2, 0.145, 0.0, 0.0, 0.0]
 ALPHA_DEG = [-90.0, 0.0, -90.0, 90.0, -90.0, 0.0]
-THETA_SIGN = [-1.0, 1.0, 1.0, 1.0, 1.0, 1.0]  # theta_i = sign_i * q_i + offset_i
-THETA_OFFSET_DEG = [0.0, -90.0, 0.0, 0.0, 0.0, 0.0]
+# KUKA axis convention (the controller's A1..A6, DESIGN.md section 3): theta_i = sign_i * A_i + offset_i,
+# so the MJCF joint values ARE the axis values a KRC shows, and the datasheet ranges apply to them.
+THETA_SIGN = [-1.0, 1.0, 1.0, -1.0, 1.0, -1.0]
+THETA_OFFSET_DEG = [0.0, 0.0, -90.0, 0.0, 0.0, 0.0]
 LIMITS_DEG = [(-185, 185), (-135, 35), (-120, 158), (-350, 350), (-130, 130), (-350, 350)]
 VMAX_DEG_S = [100.0, 80.0, 80.0, 230.0, 165.0, 249.0]
 ACCEL_TIME_S = 0.1  # a_max = v_max / 0.1 s: not published, overridable in configs

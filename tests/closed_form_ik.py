@@ -2,8 +2,8 @@
 
 Derived from the public standard-DH data in DESIGN.md section 3, NOT from jaxseq:
 ``d = [0.815, 0, 0, 1.545, 0, 0.158]``, ``a = [0.350, 1.2, 0.145, 0, 0, 0]``,
-``alpha = [-90, 0, -90, 90, -90, 0] deg``, ``theta = [-q1, q2 - 90 deg, q3, q4, q5, q6]``;
-DH frame 6 is the flange.  Plain NumPy, one pose at a time (the benchmark's baseline loop).
+``alpha = [-90, 0, -90, 90, -90, 0] deg``, ``theta = [-A1, A2, A3 - 90 deg, -A4, A5, -A6]`` on the
+KUKA axis vector ``A`` (the controller's convention, datasheet ranges); DH frame 6 is the flange.  Plain NumPy, one pose at a time (the benchmark's baseline loop).
 
 Derivation (theta_i are the DH angles):
 * wrist centre ``w = p - d6 * z_flange``;
@@ -32,7 +32,7 @@ _EPS_SING = 1e-12  # sin(th5) below this: wrist singular, q4 + q6 only is define
 
 
 def _dh_theta(q):
-    return np.array([-q[0], q[1] - np.pi / 2, q[2], q[3], q[4], q[5]])
+    return np.array([-q[0], q[1], q[2] - np.pi / 2, -q[3], q[4], -q[5]])
 
 
 def _dh(theta, i):
@@ -91,7 +91,7 @@ def base_solutions(p, R):
                 else:
                     th4 = np.arctan2(flip * M[1, 2], flip * M[0, 2])
                     th6 = np.arctan2(flip * M[2, 1], -flip * M[2, 0])
-                q = np.array([-th1, th2 + np.pi / 2, th3, th4, -b, th6])
+                q = np.array([-th1, th2, th3 + np.pi / 2, -th4, -b, -th6])
                 q[list(WRAPPED)] = _wrap(q[list(WRAPPED)])
                 q[1:3] = _wrap(q[1:3])
                 q[4] = _wrap(q[4])

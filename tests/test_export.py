@@ -67,12 +67,6 @@ def kuka_fk(a_deg):
     return p + R @ _P_FLANGE_ZERO, R @ _R_FLANGE_ZERO
 
 
-def kuka_from_q(q):
-    """KUKA axis angles (deg) of jaxseq joint angles (rad), written out by hand."""
-    d = np.degrees(q)
-    return np.array([d[0], d[1] - 90.0, d[2] + 90.0, -d[3], d[4], -d[5]])
-
-
 _E6AXIS = re.compile(r"^\s*DECL\s+E6AXIS\s+([A-Za-z_]\w*)\s*=\s*\{([^}]*)\}", re.I | re.M)
 _PTP = re.compile(r"^\s*PTP\s+([A-Za-z_]\w*)\s*$", re.I | re.M)
 
@@ -119,7 +113,7 @@ def synthetic_summary(robot, n, home, seed=0):
     rng = np.random.default_rng(seed)
     lim = _export.KUKA_LIMITS_DEG
     kuka = rng.uniform(lim[:, 0] + 5.0, lim[:, 1] - 5.0, size=(n + 1, 6))
-    q = np.radians((kuka - [0, -90, 90, 0, 0, 0]) * [1, 1, 1, -1, 1, -1])
+    q = np.radians(kuka)  # jaxseq's joint vector is the KUKA axis vector
     names = [f"slot_{i}x{10 + i}" for i in range(n)]
     eps = []
     for i in range(n):
@@ -128,7 +122,7 @@ def synthetic_summary(robot, n, home, seed=0):
                         b_deg=float(rng.uniform(-15, 15)), c_deg=float(rng.uniform(0, 10)),
                         q=q[i].tolist(), node_frame=np.eye(4).tolist(), goal=T.tolist(),
                         goal_error_m=0.0, goal_error_rad=0.0))
-    return dict(instance="synth-cell 01", metric="time", final={"tspace": 1.0, "cspace": 2.0, "time": 3.0},
+    return dict(instance="synth-cell 01", joint_convention="kuka", metric="time", final={"tspace": 1.0, "cspace": 2.0, "time": 3.0},
                 sequence=names, tool_length=0.25, home=q[n].tolist() if home else None, entry_points=eps)
 
 
@@ -181,7 +175,7 @@ def _check_krl(run, summary, robot, out=None):
         got = points[point]
         assert all(got[f"E{j + 1}"] == 0.0 for j in range(6))
         a = _axes(got)
-        np.testing.assert_allclose(a, kuka_from_q(np.array(q)), rtol=0, atol=KRL_ANGLE_TOL_DEG)
+        np.testing.assert_allclose(a, np.degrees(np.array(q)), rtol=0, atol=KRL_ANGLE_TOL_DEG)
         if ep is None:
             continue
         # the program's joint targets, run through KUKA's own kinematics, reach the goals
@@ -204,19 +198,23 @@ def _check_krl(run, summary, robot, out=None):
 
 
 def test_axis_convention_known_poses(robot):
-    """KUKA's mastering pose {0, -90, 90, 0, 0, 0} is jaxseq's q = 0 (upper arm up, forearm
-    forward); KUKA's all-zero is the arm stretched forward; and both kinematics agree."""
-    np.testing.assert_allclose(_export.kuka_axes_deg(np.zeros(6)), [0, -90, 90, 0, 0, 0], atol=1e-12)
-    T = _fk(robot, np.radians([0, 90, -90, 0, 0, 0]))
-    np.testing.assert_allclose(_export.kuka_axes_deg(np.radians([0, 90, -90, 0, 0, 0])), np.zeros(6), atol=1e-12)
-    np.testing.assert_allclose(T[:3, 3], _P_FLANGE_ZERO, atol=1e-9)
+    """jaxseq's joint vector is the KUKA axis vector: KUKA's mastering pose A = (0, -90, 90, 0,
+    0, 0) deg puts the flange at (2.053, 0, 2.160) m (upper arm up, forearm forward), A = 0 is the
+    arm stretched forward, the MJCF's ranges are the datasheet's, and the model's FK equals the
+    independent KUKA chain on random axis vectors inside those ranges."""
+    np.testing.assert_allclose(_fk(robot, np.radians([0, -90, 90, 0, 0, 0]))[:3, 3], [2.053, 0.0, 2.160], atol=1e-9)
+    np.testing.assert_allclose(_fk(robot, np.zeros(6))[:3, 3], _P_FLANGE_ZERO, atol=1e-9)
+    np.testing.assert_allclose(np.degrees(robot.q_lower), _export.KUKA_LIMITS_DEG[:, 0], atol=1e-9)
+    np.testing.assert_allclose(np.degrees(robot.q_upper), _export.KUKA_LIMITS_DEG[:, 1], atol=1e-9)
+    np.testing.assert_allclose(_export.kuka_axes_deg(np.radians([10, -20, 30, -40, 50, -60])),
+                               [10, -20, 30, -40, 50, -60], atol=1e-12)
     rng = np.random.default_rng(3)
-    for q in rng.uniform(-2.5, 2.5, size=(20, 6)):
-        p, R = kuka_fk(_export.kuka_axes_deg(q))
+    lim = np.radians(_export.KUKA_LIMITS_DEG)
+    for q in rng.uniform(lim[:, 0], lim[:, 1], size=(20, 6)):
+        p, R = kuka_fk(np.degrees(q))
         T = _fk(robot, q)
         np.testing.assert_allclose(p, T[:3, 3], atol=1e-9)
         np.testing.assert_allclose(R, T[:3, :3], atol=1e-9)
-        np.testing.assert_allclose(_export.model_q_from_kuka(_export.kuka_axes_deg(q)), q, atol=1e-12)
 
 
 def test_krl_synthetic(synth_run, robot):
@@ -253,7 +251,7 @@ def test_csv_round_trip(which, synth_run, real_run, robot):
         q = [float(row[f"q{j + 1}_rad"]) for j in range(6)]
         assert q == ep["q"]  # exact: shortest-repr floats
         a = np.array([float(row[f"A{j + 1}_deg"]) for j in range(6)])
-        np.testing.assert_allclose(a, kuka_from_q(np.array(q)), rtol=0, atol=CSV_DEG_TOL)
+        np.testing.assert_allclose(a, np.degrees(np.array(q)), rtol=0, atol=CSV_DEG_TOL)
         fields = ("k", "a_deg", "b_deg", "c_deg")
         assert [float(row[k]) for k in fields] == [ep[k] for k in fields]
 
@@ -328,9 +326,11 @@ def _mutations():
         ("sequence", wrong_seq, "entry_points[2].task"),
         ("goal_shape", ep(1, "goal", [[1, 0, 0, 0]] * 3), "entry_points[1].goal"),
         ("goal_missed", far_goal, "entry_points[3].goal"),
-        # inside the MJCF's range (-135..35 on q2) but A2 = -190 deg: beyond the real axis
-        ("a2_beyond_kuka", q_at(6, 1, math.radians(-100.0)), "entry_points[6].q[1]"),
-        ("a3_beyond_kuka", q_at(0, 2, math.radians(80.0)), "entry_points[0].q[2]"),
+        # just beyond the KR 30 L16-2 axis ranges (A2 -135/+35, A3 -120/+158 deg)
+        ("a2_beyond_kuka", q_at(6, 1, math.radians(-135.5)), "entry_points[6].q[1]"),
+        ("a3_beyond_kuka", q_at(0, 2, math.radians(158.5)), "entry_points[0].q[2]"),
+        # a summary of the older jaxseq whose q was not the KUKA axis vector
+        ("old_convention", drop("joint_convention"), "joint_convention"),
         ("empty", ep(0, "q", []), "entry_points[0].q"),
     ]
 

@@ -55,7 +55,7 @@ def cases():
     q_sing[:, 4] = 0.0
     q_stretch = q_sing.copy()
     q_stretch[:, 4] = 0.3
-    q_stretch[:, 2] = np.arctan2(cf.A[2], cf.D[3]) - np.pi / 2  # a3 and d4 in line with a2
+    q_stretch[:, 2] = np.arctan2(cf.A[2], cf.D[3])  # A3 - 90 deg = theta3: a3 and d4 in line with a2
     q_bound = np.array([cf.Q_LOWER, cf.Q_UPPER, np.where(np.arange(6) % 2, cf.Q_LOWER, cf.Q_UPPER)])
     q_special = np.concatenate([q_sing, q_stretch, q_bound])
     poses = [cf.dh_fk(x) for x in np.concatenate([q, q_special])]

@@ -37,9 +37,10 @@ def _mj_reference(robot, q):
 
 
 def test_home_pose(robot):
-    p, R = fk(robot, jnp.zeros(6))
+    """KUKA's mastering pose A = (0, -90, 90, 0, 0, 0) deg: upper arm vertical, forearm forward."""
+    p, R = fk(robot, jnp.asarray(np.radians([0.0, -90.0, 90.0, 0.0, 0.0, 0.0])))
     np.testing.assert_allclose(p, [2.053, 0.0, 2.160], atol=TOL_F64)
-    # flange z axis points forward along world x at q = 0
+    # flange z axis points forward along world x there
     np.testing.assert_allclose(R[:, 2], [1.0, 0.0, 0.0], atol=TOL_F64)
 
 

@@ -18,23 +18,23 @@
             <joint name="A1" axis="0 0 -1" range="-185 185"/>
             <geom name="link_1_0" type="capsule" fromto="0 0 0.35 0 0 0.62" size="0.26"/>
             <geom name="link_1_1" type="capsule" fromto="0 0 0.815 0.35 0 0.815" size="0.2"/>
-            <body name="link_2" pos="0.35 0 0.815" quat="0.5 -0.5 -0.5 -0.5">
+            <body name="link_2" pos="0.35 0 0.815" quat="0.707106781187 -0.707106781187 0 0">
                 <joint name="A2" axis="0 0 1" range="-135 35"/>
                 <geom name="link_2_0" type="capsule" fromto="0 0 -0.18 0 0 0.18" size="0.19"/>
                 <geom name="link_2_1" type="capsule" fromto="0 0 0 1.2 0 0" size="0.13"/>
-                <body name="link_3" pos="1.2 0 0" quat="1 0 0 0">
+                <body name="link_3" pos="1.2 0 0" quat="0.707106781187 0 0 -0.707106781187">
                     <joint name="A3" axis="0 0 1" range="-120 158"/>
                     <geom name="link_3_0" type="capsule" fromto="0 0 -0.15 0 0 0.15" size="0.16"/>
                     <geom name="link_3_1" type="capsule" fromto="0 -0.25 0 0.145 0.15 0" size="0.14"/>
                     <body name="link_4" pos="0.145 0 0" quat="0.707106781187 -0.707106781187 0 0">
-                        <joint name="A4" axis="0 0 1" range="-350 350"/>
+                        <joint name="A4" axis="0 0 -1" range="-350 350"/>
                         <geom name="link_4_0" type="capsule" fromto="0 0 0.25 0 0 1.4" size="0.1"/>
                         <geom name="link_4_1" type="capsule" fromto="0 0.16 1.3 0 0.16 1.5" size="0.07"/>
                         <body name="link_5" pos="0 0 1.545" quat="0.707106781187 0.707106781187 0 0">
                             <joint name="A5" axis="0 0 1" range="-130 130"/>
                             <geom name="link_5_0" type="capsule" fromto="0 0 -0.08 0 0 0.08" size="0.085"/>
                             <body name="link_6" pos="0 0 0" quat="0.707106781187 -0.707106781187 0 0">
-                                <joint name="A6" axis="0 0 1" range="-350 350"/>
+                                <joint name="A6" axis="0 0 -1" range="-350 350"/>
                                 <geom name="link_6_0" type="capsule" fromto="0 0 0 0 0 0.13" size="0.07"/>
                                 <site name="flange" pos="0 0 0.158" quat="1 0 0 0" size="0.02"/>
                             </body>
