@@ -26,6 +26,7 @@ from ._kinematics import fk, fk_jacobian
 from ._objective import Objective
 from ._optimize import OptimizerSettings, Result, optimize
 from ._orientation import OrientationSettings
+from ._part import Contour, ContourError, part_instance, pose_matrix, read_contours
 from ._polish import PolishSettings, polish
 from ._position import PositionSettings
 from ._problem import Problem, ProblemError, load_problem
@@ -34,10 +35,11 @@ from ._robot import ModelError, Robot, load_robot
 from ._rubber_band import RubberBand, Status
 
 __all__ = [
-    "CollisionSettings", "Config", "ConfigError", "EntryPoints", "IKConfig", "IKSolutions", "ModelError", "Objective",
+    "CollisionSettings", "Config", "ConfigError", "Contour", "ContourError", "EntryPoints", "IKConfig", "IKSolutions",
+    "ModelError", "Objective",
     "OptimizerSettings", "OrientationSettings", "PolishSettings", "PositionSettings", "Problem", "ProblemArrays",
     "ProblemError", "Result", "ResultError", "Robot", "RubberBand", "Status", "add_2pi_variants",
     "fk", "fk_jacobian", "get_goal", "ik_refine", "ik_solve", "load_config", "load_problem",
-    "load_robot", "optimize", "polish", "run_batch",
+    "load_robot", "optimize", "part_instance", "polish", "pose_matrix", "read_contours", "run_batch",
 ]
 __version__ = "0.1.0"

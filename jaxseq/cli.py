@@ -1,5 +1,6 @@
 """The ``jaxseq`` command line: ``jaxseq run [CONFIG] [--out DIR] [--compare]``, ``jaxseq init CONFIG``,
-``jaxseq sweep CONFIG``, ``jaxseq export RUN_DIR``, ``jaxseq render RUN_DIR``."""
+``jaxseq sweep CONFIG``, ``jaxseq export RUN_DIR``, ``jaxseq render RUN_DIR``,
+``jaxseq contours SOURCE --out INSTANCE``."""
 
 from __future__ import annotations
 
@@ -203,6 +204,12 @@ def main(argv=None) -> int:
     g.add_argument("--frames", type=int, default=10, help="animation frames per PTP move")
     g.add_argument("--no-animation", action="store_true", help="contact sheet only")
     g.set_defaults(fn=render_cli)
+    from jaxseq._part import CONTOURS_DESCRIPTION, CONTOURS_HELP, add_arguments
+    from jaxseq._part import run_cli as contours_cli
+
+    c = sub.add_parser("contours", help=CONTOURS_HELP, description=CONTOURS_DESCRIPTION)
+    add_arguments(c)
+    c.set_defaults(fn=contours_cli)
     args = ap.parse_args(argv)
     _setup_jax()
     from jaxseq._config import ConfigError
