@@ -281,9 +281,21 @@ def check_clearance(robot, problem, collision, task_names, q, records=None) -> n
 
 
 def environment_record(problem) -> list:
-    """The instance's environment as plain data for ``summary.json``."""
-    return [dict(name=g.name, kind=g.kind, pos=list(g.pos), quat=list(g.quat), size=list(g.size),
-                 mesh=None if g.mesh is None else str(g.mesh)) for g in problem.environment]
+    """The instance's environment as plain data for ``summary.json``, with the instance's
+    keys: ``half_size`` (box), ``radius`` and ``half_height`` (cylinder), ``file`` (absolute)
+    and ``scale`` (mesh); ``quat`` (w, x, y, z) whichever rotation the instance gave.
+    (Summaries before this wrote the three numbers of every kind as ``size``.)"""
+    out = []
+    for g in problem.environment:
+        r = dict(name=g.name, kind=g.kind, pos=list(g.pos), quat=list(g.quat))
+        if g.kind == "box":
+            r["half_size"] = list(g.size)
+        elif g.kind == "cylinder":
+            r["radius"], r["half_height"] = g.size[0], g.size[1]
+        else:
+            r["file"], r["scale"] = str(g.mesh), list(g.size)
+        out.append(r)
+    return out
 
 
 def result_summary(result, robot, extra: dict | None = None):

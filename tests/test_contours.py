@@ -18,6 +18,7 @@ import jaxseq
 from jaxseq import cli
 from jaxseq._part import vector_area
 from jaxseq._problem import load_problem
+from jaxseq._report import environment_record
 
 CELL = 0.01  # m, the plate's grid
 RECT = (0.05, 0.05, 0.15, 0.10)  # x0, y0, x1, y1 of the rectangular cut-out
@@ -236,3 +237,29 @@ def test_cli_error_is_one_line(tmp_path, capsys):
     assert cli.main(["contours", str(tmp_path / "nope.stl"), "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert err.strip() == f"jaxseq: error: {tmp_path / 'nope.stl'}: mesh file not found" and not out.exists()
+
+
+def test_environment_record_uses_the_instance_keys(tmp_path):
+    """summary.json's environment has the instance's names: fed back as an instance, the same cell."""
+    pts, normal = _ellipse()
+    mesh_file = tmp_path / "block.stl"
+    trimesh.creation.box((0.2, 0.1, 0.05)).export(mesh_file)
+    inst = {"tool_length": 0.25, "window_deg": {"a": [30, 150], "b": [-15, 15], "c": [0, 10]},
+            "tasks": [{"name": "t", "points": (pts * 0.001).tolist(), "normals": [normal.tolist()] * len(pts)}],
+            "environment": {
+                "boxes": [{"name": "table", "pos": [1.5, 0, 0.3], "half_size": [0.5, 0.4, 0.3],
+                           "euler_deg": [0, 0, 20]}],
+                "cylinders": [{"name": "post", "pos": [1, 1, 0.5], "radius": 0.1, "half_height": 0.4}],
+                "meshes": [{"name": "block", "pos": [1, -1, 0.2], "file": "block.stl", "scale": [1, 2, 1]}]}}
+    (tmp_path / "a.json").write_text(json.dumps(inst))
+    prob = load_problem(tmp_path / "a.json")
+    rec = environment_record(prob)
+    assert "size" not in json.dumps(rec).replace("half_size", "")
+    back = {"boxes": [], "cylinders": [], "meshes": []}
+    for r in rec:
+        back[{"box": "boxes", "cylinder": "cylinders", "mesh": "meshes"}[r.pop("kind")]].append(r)
+    (tmp_path / "b.json").write_text(json.dumps({**inst, "environment": back}))
+    env = load_problem(tmp_path / "b.json").environment
+    assert [(g.name, g.kind, g.mesh) for g in env] == [(g.name, g.kind, g.mesh) for g in prob.environment]
+    for g, h in zip(env, prob.environment):
+        np.testing.assert_allclose(g.pos + g.quat + g.size, h.pos + h.quat + h.size, atol=1e-12)
