@@ -525,14 +525,16 @@ def part_instance(source, out, pose=None, *, name: str | None = None, scale: flo
     try:
         with os.fdopen(fd, "w") as f:
             f.write(_json_text(data))
-        try:
+        what = "the instance does not load"
+        try:  # messages name the source, not the temporary file
             problem = load_problem(tmp)
             if robot is not None:
                 from ._problem import check_reachable
 
+                what = "placed by this pose, the robot cannot reach a task"
                 check_reachable(problem, robot)
-        except ProblemError as e:  # name the source, not the temporary file
-            fail(f"the instance does not load: {str(e).removeprefix(f'{tmp}: ')}")
+        except ProblemError as e:
+            fail(f"{what}: {str(e).removeprefix(f'{tmp}: ')}")
         os.replace(tmp, out)
     finally:
         if os.path.exists(tmp):

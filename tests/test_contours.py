@@ -212,6 +212,8 @@ def _closed_box(path):
     ("three.csv", "contour,x,y,z\nt,0,0,0\nt,1,0,0\nt,0,1,0\nt,0,0,0\n", {},
      "contour 't' (line 2): a closed contour needs at least 4 distinct points, got 3"),
     ("split.csv", "contour,x,y,z\na,0,0,0\nb,1,0,0\na,0,1,0\n", {}, "line 4: contour 'a' continues after contour 'b'"),
+    ("along.csv", "x,y,z,nx,ny,nz\n0,0,0,1,0,0\n1,0,0,1,0,0\n2,0,0,1,0,0\n2,1,0,1,0,0\n0,1,0,1,0,0\n", {},
+     "the instance does not load: tasks[0] ('along').normals[1]: (nearly) parallel to the contour"),
     ("coarse.stl", "plate", {"spacing": 0.1}, "m long): 2 points at spacing 0.1 m, a closed contour needs at least 4"),
     ("badwin.stl", "plate", {"task_windows": {"hole_1": [[0, 190], [0, 0], [0, 0]]}}, "leaves [0, 180]"),
     ("nohole.stl", "plate", {"task_windows": {"hole_7": [[0, 90], [0, 0], [0, 0]]}}, "no such contour"),
