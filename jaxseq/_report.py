@@ -5,8 +5,8 @@ joints inside their limits, FK(q) by MuJoCo's C kinematics in float64 within 1e-
 and 1e-4 rad of the goal, no NaN, and (collision check on) every chosen configuration
 keeps the margin from the environment (and itself) by MuJoCo's C distances,
 :func:`jaxseq._scene.min_clearances`, within ``CLEARANCE_TOL``.  Files are rendered in memory, written into a
-temporary folder beside the output folder, and moved in only when all succeeded,
-so a failed run writes nothing half-way.
+complete new folder beside the output folder and swapped in with one rename
+(:func:`jaxseq._outdir.write_outputs`), so a failed or killed run writes nothing half-way.
 """
 
 from __future__ import annotations
@@ -15,14 +15,12 @@ import csv
 import io
 import json
 import math
-import os
-import pathlib
-import shutil
-import tempfile
 from typing import Sequence
 
 import mujoco
 import numpy as np
+
+from ._outdir import write_outputs  # noqa: F401  (the home of output writing)
 
 GOAL_TOL_POS = 1e-5  # m: the acceptance of IK (issue 3), re-checked in float64
 GOAL_TOL_ROT = 1e-4  # rad
@@ -205,23 +203,6 @@ def convergence_png(history, objective: str, title: str) -> bytes:
     ax.legend()
     ax.set_title(title, fontsize=10)
     return _png(fig)
-
-
-def write_outputs(out_dir: pathlib.Path, files: dict) -> None:
-    """Write ``{name: bytes | str}`` into ``out_dir`` all-or-nothing."""
-    out_dir = pathlib.Path(out_dir)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
-    try:
-        for name, data in files.items():
-            mode = "wb" if isinstance(data, bytes) else "w"
-            with open(tmp / name, mode) as f:
-                f.write(data)
-        out_dir.mkdir(exist_ok=True)
-        for name in files:
-            os.replace(tmp / name, out_dir / name)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def summary_json(summary: dict) -> str:

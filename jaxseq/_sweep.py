@@ -60,6 +60,7 @@ import numpy as np
 
 from ._config import Config, ConfigError, _Reader, _type_name, load_config
 from ._metrics import METRICS
+from ._outdir import claim_output, write_file_atomic, write_outputs
 
 SWEEP_KEYS = {"name", "base", "grid", "output"}
 GRID_KEYS = ("a_half_width_deg", "b_half_width_deg", "c_range_deg", "tool_length", "metric", "instance", "seed")
@@ -268,15 +269,6 @@ def cell_starts(sweep: SweepConfig, robot, cells, problems: Optional[dict] = Non
 
 # ----------------------------------------------------------------------------- checkpoint
 
-def _write_atomic(path: pathlib.Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def _to_numpy(tree):
     import jax
 
@@ -293,6 +285,7 @@ class SweepOutcome:
     interrupted: bool
     out_dir: pathlib.Path
     files: dict
+    removed: list = dataclasses.field(default_factory=list)  # files of an earlier run the outputs replaced
 
 
 def run_sweep(sweep: SweepConfig, out_dir=None, *, robot=None, fresh: bool = False, progress: bool = False,
@@ -302,15 +295,19 @@ def run_sweep(sweep: SweepConfig, out_dir=None, *, robot=None, fresh: bool = Fal
     ``callback(states)``: whenever a cell of a batch has finished an iteration (see
     :func:`jaxseq._batch.run_batch`); a ``KeyboardInterrupt`` from it (or Ctrl-C) stops
     the sweep with the checkpoint of the booked iterations and nothing else written
-    (``interrupted=True``).  On success the outputs are written.
+    (``interrupted=True``).  On success the outputs are written.  The output folder is
+    checked and locked before anything is computed (:func:`jaxseq._outdir.claim_output`).
     """
-    import jax
+    out_dir = pathlib.Path(out_dir) if out_dir is not None else sweep.output_dir
+    with claim_output(out_dir):
+        return _run_sweep(sweep, out_dir, robot, fresh, progress, callback, devices)
 
+
+def _run_sweep(sweep, out_dir, robot, fresh, progress, callback, devices) -> SweepOutcome:
     from ._batch import compile_batch, run_batch
     from ._optimize import problem_arrays
     from ._rubber_band import Status
 
-    out_dir = pathlib.Path(out_dir) if out_dir is not None else sweep.output_dir
     robot = robot if robot is not None else sweep.base.load_robot()
     settings = sweep.settings()
     ck_path = out_dir / CHECKPOINT
@@ -328,7 +325,7 @@ def run_sweep(sweep: SweepConfig, out_dir=None, *, robot=None, fresh: bool = Fal
 
     def save():
         out_dir.mkdir(parents=True, exist_ok=True)
-        _write_atomic(ck_path, pickle.dumps(ck, protocol=pickle.HIGHEST_PROTOCOL))
+        write_file_atomic(ck_path, pickle.dumps(ck, protocol=pickle.HIGHEST_PROTOCOL))
 
     # initial solutions: one per distinct start, seeds drawn per cell
     problems = {c.index: c.problem() for c in sweep.cells}
@@ -395,10 +392,8 @@ def run_sweep(sweep: SweepConfig, out_dir=None, *, robot=None, fresh: bool = Fal
     if interrupted:
         return SweepOutcome(sweep, [], [], True, out_dir, {})
     rows, summaries, files = _outputs(sweep, robot, problems, ck)
-    from ._report import write_outputs
-
-    write_outputs(out_dir, files)
-    return SweepOutcome(sweep, rows, summaries, False, out_dir, files)
+    removed = write_outputs(out_dir, files, keep={CHECKPOINT})
+    return SweepOutcome(sweep, rows, summaries, False, out_dir, files, removed)
 
 
 # ----------------------------------------------------------------------------- outputs

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import pathlib
 import sys
@@ -52,6 +53,28 @@ def _progress(total: int, quiet: bool):
     return holder, callback
 
 
+def _note_removed(out, removed) -> None:
+    from jaxseq._outdir import removed_note
+
+    note = removed_note(out, removed)
+    if note:
+        print(note, file=sys.stderr)
+
+
+def _claimed(*folders):
+    """Check and lock every output folder of a command before it computes anything."""
+    from jaxseq._outdir import claim_output
+
+    stack = contextlib.ExitStack()
+    try:
+        for f in folders:
+            stack.enter_context(claim_output(f))
+    except BaseException:
+        stack.close()
+        raise
+    return stack
+
+
 def _run_one(cfg, robot, problem, settings, out, quiet):
     from jaxseq._optimize import optimize
     from jaxseq._report import result_files, write_outputs
@@ -68,7 +91,7 @@ def _run_one(cfg, robot, problem, settings, out, quiet):
         if holder and "bar" in holder:
             holder["bar"].close()
     title = f"{problem.name}: min {cfg.metric} ({settings.pipeline} pipeline)"
-    write_outputs(out, result_files(res, robot, title))
+    _note_removed(out, write_outputs(out, result_files(res, robot, title), keep=()))
     return res
 
 
@@ -79,14 +102,21 @@ _PAPER_KEYS = ("samples_per_contour", "dk0", "dk_min", "stall_rtol", "orientatio
 def cmd_run(args) -> int:
     import jaxseq
     from jaxseq._optimize import OptimizerSettings
-    from jaxseq._report import table_compare, table_one
-    from jaxseq._rubber_band import Status
 
     cfg = jaxseq.load_config(args.config or _default_config())
     robot = cfg.load_robot()
     problem = cfg.load_problem()
     settings = OptimizerSettings.from_table(cfg.optimizer, str(cfg.path))
     out = pathlib.Path(args.out) if args.out else cfg.output_dir
+    with _claimed(*((out / "paper", out / "jaxseq") if args.compare else (out,))):
+        return _run_claimed(args, cfg, robot, problem, settings, out)
+
+
+def _run_claimed(args, cfg, robot, problem, settings, out) -> int:
+    from jaxseq._optimize import OptimizerSettings
+    from jaxseq._report import table_compare, table_one
+    from jaxseq._rubber_band import Status
+
     if args.compare:
         paper_table = {k: v for k, v in cfg.optimizer.items() if k in _PAPER_KEYS}
         paper_table["pipeline"] = "paper"
@@ -135,10 +165,12 @@ def cmd_init(args) -> int:
     rba = settings.rubber_band(cfg.metric, cfg.ik_config(), cfg.stop)
     import dataclasses
 
-    res = optimize(problem, cfg, robot=robot, rba=dataclasses.replace(rba, max_iterations=0), settings=settings)
     out = pathlib.Path(args.out) if args.out else cfg.output_dir.with_name(cfg.output_dir.name + "_init")
-    how = "CIH + 2-opt + DP" if settings.pipeline == "paper" else "CIH + 2-opt, then the grid DP"
-    write_outputs(out, result_files(res, robot, f"{problem.name}: initial solution ({how})"))
+    with _claimed(out):
+        res = optimize(problem, cfg, robot=robot, rba=dataclasses.replace(rba, max_iterations=0), settings=settings)
+        how = "CIH + 2-opt + DP" if settings.pipeline == "paper" else "CIH + 2-opt, then the grid DP"
+        files = result_files(res, robot, f"{problem.name}: initial solution ({how})")
+        _note_removed(out, write_outputs(out, files, keep=()))
     m = res.initial
     print(f"initial solution of {problem.name}: tspace {m['tspace']:.4f} m, cspace {m['cspace']:.4f} rad, "
           f"time {m['time']:.4f} s ({res.init_time_s:.2f} s) -> {out}")
@@ -146,18 +178,25 @@ def cmd_init(args) -> int:
 
 
 def cmd_sweep(args) -> int:
-    from jaxseq._sweep import load_sweep, run_sweep, table
+    from jaxseq._sweep import CHECKPOINT, load_sweep, run_sweep, table
 
     sweep = load_sweep(args.config)
     out = pathlib.Path(args.out) if args.out else sweep.output_dir
     if not args.quiet:
         print(f"jaxseq sweep {sweep.name}: {len(sweep.cells)} cells from {sweep.base.path.name} -> {out}",
               file=sys.stderr)
-    res = run_sweep(sweep, out, fresh=args.fresh, progress=not args.quiet)
+    resume = f"jaxseq: sweep interrupted; run the same command again to resume from {out / CHECKPOINT}"
+    try:
+        res = run_sweep(sweep, out, fresh=args.fresh, progress=not args.quiet)
+    except KeyboardInterrupt:  # before its first batch iteration: the starts may be checkpointed already
+        if (out / CHECKPOINT).is_file():
+            print(resume, file=sys.stderr)
+            return 130
+        raise
     if res.interrupted:
-        print(f"jaxseq: sweep interrupted; run the same command again to resume from {out / 'checkpoint.pkl'}",
-              file=sys.stderr)
+        print(resume, file=sys.stderr)
         return 130
+    _note_removed(out, res.removed)
     print(table(res.rows))
     print(f"Results: {out} (sweep.csv, sweep.png, sweep.json)")
     return 0
@@ -206,6 +245,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     _setup_jax()
     from jaxseq._config import ConfigError
+    from jaxseq._outdir import OutputError
     from jaxseq._problem import ProblemError
     from jaxseq._render import RenderError
     from jaxseq._report import ResultError
@@ -213,7 +253,8 @@ def main(argv=None) -> int:
 
     try:
         return args.fn(args)
-    except (ConfigError, ProblemError, ModelError, ResultError, RenderError, FileNotFoundError) as e:
+    except (ConfigError, OutputError, ProblemError, ModelError, ResultError, RenderError,
+            FileNotFoundError) as e:
         print(f"jaxseq: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:  # before the sweep started (during the sweep the best tour is written)

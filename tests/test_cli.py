@@ -1,6 +1,8 @@
 """`jaxseq run` / `jaxseq init` end to end on a small instance, and their one-line errors."""
 
 import json
+import os
+import pathlib
 
 import numpy as np
 import pytest
@@ -31,8 +33,14 @@ dir = "{tmp_path / 'out'}"
 def test_run_writes_results_and_table(tmp_path, capsys):
     cfg = _config(tmp_path)
     out = tmp_path / "run"
+    out.mkdir()  # an earlier run's folder, with the robot programs `jaxseq export` added to it
+    for name in ("summary.json", "T.src", "T.dat"):
+        (out / name).write_text("earlier")
     assert cli.main(["run", str(cfg), "--out", str(out), "--quiet"]) == 0
-    text = capsys.readouterr().out
+    captured = capsys.readouterr()
+    text = captured.out
+    # the run owns its folder: the earlier programs are gone, named in a one-line note
+    assert f"removed 2 file(s) of an earlier run from {out}: T.dat, T.src" in captured.err
     for row in ("T-space (m)", "Time (s)", "C-space (rad)", "Number of iterations: 4", "Calculation time"):
         assert row in text
     s = json.loads((out / "summary.json").read_text())
@@ -133,3 +141,116 @@ def test_run_refuses_a_colliding_result(tmp_path):
     with pytest.raises(ResultError, match=r"entry point 1 \(task '.*'\): the chosen configuration collides"):
         write_outputs(out, result_files(bad, robot, "x"))
     assert not out.exists()
+
+
+def _one_error_line(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    return err[0]
+
+
+def _unreachable(tmp_path):
+    """A config whose optimisation would fail with "no reachable" as soon as it started: an
+    output error reported instead proves the output folder was checked before any compute."""
+    data = random_instance(12)
+    for p in data["tasks"][2]["points"]:
+        p[0] += 5.0
+    return _config(tmp_path, instance=data)
+
+
+def _sweep_file(tmp_path, cfg):
+    path = tmp_path / "sweep.toml"
+    path.write_text(f'base = "{cfg.name}"\n[grid]\na_half_width_deg = [60]\nb_half_width_deg = [15]\n'
+                    f'c_range_deg = [[0, 10]]\n')
+    return path
+
+
+@pytest.mark.parametrize("command", ["run", "init", "sweep"])
+@pytest.mark.parametrize("where, expect", [
+    ("file", "exists and is a file, not a folder"),
+    ("under_file", "is a file, not a folder"),
+    ("foreign", "not empty and holds no jaxseq results (notes.txt)"),
+])
+def test_impossible_output_is_one_line_before_compute(tmp_path, capsys, command, where, expect):
+    cfg = _unreachable(tmp_path)
+    (tmp_path / "f").write_text("x")
+    out = {"file": tmp_path / "f", "under_file": tmp_path / "f" / "run"}.get(where, tmp_path / "mine")
+    if where == "foreign":
+        out.mkdir()
+        (out / "notes.txt").write_text("mine")
+    target = str(_sweep_file(tmp_path, cfg) if command == "sweep" else cfg)
+    argv = [command, target, "--out", str(out)] + (["--quiet"] if command != "init" else [])
+    assert cli.main(argv) == 2
+    line = _one_error_line(capsys)
+    assert str(out) in line and expect in line, line
+    assert (tmp_path / "f").read_text() == "x"
+    assert where != "foreign" or sorted(p.name for p in out.iterdir()) == ["notes.txt"]
+
+
+HOLDER = """
+import sys, time
+from jaxseq._outdir import claim_output
+with claim_output(sys.argv[1]):
+    print("locked", flush=True)
+    time.sleep(120)
+"""
+
+
+@pytest.mark.parametrize("compare", [False, True])
+def test_second_run_into_a_locked_folder_is_refused(tmp_path, capsys, compare):
+    """Another process holds the folder (as a running `jaxseq run` does): refused in one line
+    naming the folder and that process, before any compute; the folder is untouched.
+    ``--compare`` writes OUT/paper and OUT/jaxseq, and each is locked."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "run"
+    held = out / "paper" if compare else out
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
+    holder = subprocess.Popen([sys.executable, "-c", HOLDER, str(held)], stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        argv = ["run", str(_unreachable(tmp_path)), "--out", str(out), "--quiet"] + (["--compare"] if compare else [])
+        assert cli.main(argv) == 2
+        line = _one_error_line(capsys)
+        assert str(held) in line and f"another jaxseq process (pid {holder.pid})" in line, line
+        assert not held.exists()
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+NOBODY = """
+import os, sys
+import jaxseq, jaxseq.cli, jaxseq._optimize, jaxseq._sweep, jaxseq._export, jaxseq._render, jaxseq._outdir
+os.setgid(65534)
+os.setuid(65534)
+sys.exit(jaxseq.cli.main(sys.argv[1:]))
+"""
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="drops to uid 65534 (nobody), which needs root")
+@pytest.mark.parametrize("command", ["run", "sweep"])
+def test_folder_without_write_permission_is_one_line(command):
+    """As a user without write permission on the output's parent: exit 2, one line, before
+    any compute (the instance is unreachable, as in the tests above)."""
+    import shutil
+    import subprocess
+    import sys
+    import tempfile
+
+    d = pathlib.Path(tempfile.mkdtemp(prefix="jaxseq_perm_"))  # under /tmp, not the root-only pytest folder
+    try:
+        d.chmod(0o755)
+        cfg = _unreachable(d)
+        target = _sweep_file(d, cfg) if command == "sweep" else cfg
+        (d / "locked").mkdir(mode=0o755)  # owned by root: nobody may not write into it
+        out = d / "locked" / "run"
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path), JAXSEQ_CACHE_DIR="")
+        p = subprocess.run([sys.executable, "-c", NOBODY, command, str(target), "--out", str(out), "--quiet"],
+                           capture_output=True, text=True, env=env, timeout=300)
+        err = p.stderr.strip().splitlines()
+        assert p.returncode == 2 and len(err) == 1, p.stderr
+        assert str(out) in err[0] and "cannot write into" in err[0] and "ermission denied" in err[0], err
+    finally:
+        shutil.rmtree(d)
