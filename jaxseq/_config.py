@@ -16,7 +16,7 @@ TOML file, except ``output.dir``, which is relative to the working directory)::
     max_time_s = 600.0           # wall clock, > 0
     rel_tol = 0.0                # a sweep improving the cost by less than this fraction, >= 0
 
-    [ik]                         # fields of jaxseq._ik.IKConfig; omitted ones keep their defaults
+    [ik]                         # fields of jaxseq._ik.IKConfig (ranges: IK_SPECS); omitted ones keep their defaults
 
     [robot]
     model = "path/to/robot.xml"  # MJCF; default: the shipped KR 30 L16
@@ -32,7 +32,7 @@ TOML file, except ``output.dir``, which is relative to the working directory)::
     margin_m = 0.01              # clearance every checked pair must keep, m, >= 0
     self = true                  # count self-collision between non-adjacent links
 
-    [optimizer]                  # free-form table, read by the optimiser
+    [optimizer]                  # jaxseq.OptimizerSettings, checked by its from_table (OPTIMIZER_SPECS)
 
 Every problem is a :class:`ConfigError` whose one-line message names the file and
 the key.
@@ -136,8 +136,39 @@ OUTPUT_KEYS = {"dir"}
 
 
 def _type_name(x) -> str:
+    if x == "":
+        return "an empty string"
     return {bool: "a boolean", int: "an integer", float: "a number", str: "a string",
             list: "an array", dict: "a table"}.get(type(x), type(x).__name__)
+
+
+@dataclasses.dataclass(frozen=True)
+class Spec:
+    """What one scalar key accepts: the schema entry :meth:`_Reader.value` checks, so that
+    every key of every section fails in the same one-line form (``KEY: expected ..., got
+    ...`` for a wrong type, ``KEY: must be ..., got ...`` out of range)."""
+
+    kind: str  # "integer" | "number" | "boolean" | "string"
+    lo: float | None = None
+    lo_open: bool = False
+    hi: float | None = None  # closed
+    multiple_of: int | None = None
+    choices: tuple | None = None  # strings only
+
+
+# [ik]: fields of jaxseq._ik.IKConfig.  The ranges are what the solver can use: DLS needs at
+# least one iteration (0 makes every pose "unreachable"), seeds come in whole arm patterns of 8
+IK_SPECS = {
+    "n_seeds": Spec("integer", lo=8, multiple_of=8),
+    "max_iters": Spec("integer", lo=1),
+    "refine_iters": Spec("integer", lo=1),  # the warm start's only DLS steps
+    "tol_pos": Spec("number", lo=0.0, lo_open=True),
+    "tol_rot": Spec("number", lo=0.0, lo_open=True),
+    "max_branches": Spec("integer", lo=1),
+    "include_2pi": Spec("boolean"),
+    "max_solutions": Spec("integer", lo=1),
+    "n_wrist_seeds": Spec("integer", lo=1),
+}
 
 
 class _Reader:
@@ -174,6 +205,30 @@ class _Reader:
             self.fail(f"{key}: expected a non-empty string, got {_type_name(x)}")
         return x
 
+    def value(self, x, key: str, spec: Spec):
+        """``x`` checked against ``spec`` (see :class:`Spec`)."""
+        if spec.kind == "boolean":
+            if not isinstance(x, bool):
+                self.fail(f"{key}: expected a boolean, got {_type_name(x)}")
+            return x
+        if spec.kind == "string":
+            if spec.choices is not None and not isinstance(x, str):
+                self.fail(f"{key}: expected one of {', '.join(spec.choices)}, got {_type_name(x)}")
+            x = self.string(x, key)
+            if spec.choices is not None and x not in spec.choices:
+                self.fail(f"{key}: expected one of {', '.join(spec.choices)}, got {x!r}")
+            return x
+        if spec.kind == "integer":
+            x = self.integer(x, key, lo=-math.inf if spec.lo is None else spec.lo)
+        else:
+            x = self.number(x, key, lo=spec.lo, lo_open=spec.lo_open)
+        if spec.hi is not None and x > spec.hi:
+            low = "" if spec.lo is None else f"{'(' if spec.lo_open else '['}{spec.lo:g}, "
+            self.fail(f"{key}: must be {'in ' + low if low else '<= '}{spec.hi:g}{']' if low else ''}, got {x:g}")
+        if spec.multiple_of and x % spec.multiple_of:
+            self.fail(f"{key}: must be a multiple of {spec.multiple_of}, got {x}")
+        return x
+
     def number(self, x, key: str, lo=None, lo_open=False) -> float:
         if not isinstance(x, (int, float)) or isinstance(x, bool):
             self.fail(f"{key}: expected a number, got {_type_name(x)}")
@@ -187,12 +242,13 @@ class _Reader:
         if not isinstance(x, int) or isinstance(x, bool):
             self.fail(f"{key}: expected an integer, got {_type_name(x)}")
         if x < lo:
-            self.fail(f"{key}: must be >= {lo}, got {x}")
+            self.fail(f"{key}: must be >= {lo:g}, got {x}")
         return x
 
     def positive_vector(self, x, key: str, n: int) -> tuple[float, ...]:
         if not isinstance(x, list) or len(x) != n:
-            self.fail(f"{key}: expected an array of {n} numbers")
+            got = f"an array of {len(x)}" if isinstance(x, list) else _type_name(x)
+            self.fail(f"{key}: expected an array of {n} numbers, got {got}")
         return tuple(self.number(v, f"{key}[{i}]", lo=0.0, lo_open=True) for i, v in enumerate(x))
 
     def file(self, x, key: str) -> pathlib.Path:
@@ -209,7 +265,7 @@ def _make_ik_config(cls, overrides: dict):
 
 
 def _ik_overrides(r: _Reader, table: dict) -> dict:
-    """Validate ``[ik]`` against the fields and default types of ``IKConfig``."""
+    """Validate ``[ik]`` against :data:`IK_SPECS` (a field without one: its default's type)."""
     if not table:
         return {}
     from ._ik import IKConfig
@@ -222,9 +278,10 @@ def _ik_overrides(r: _Reader, table: dict) -> dict:
             r.fail(f"ik.{key}: unknown key (expected {', '.join(sorted(fields))})")
         ref = fields[key]
         where = f"ik.{key}"
-        if isinstance(ref, bool):
-            if not isinstance(value, bool):
-                r.fail(f"{where}: expected a boolean, got {_type_name(value)}")
+        if key in IK_SPECS:
+            value = r.value(value, where, IK_SPECS[key])
+        elif isinstance(ref, bool):
+            value = r.value(value, where, Spec("boolean"))
         elif isinstance(ref, int):
             value = r.integer(value, where, lo=0)
         elif isinstance(ref, float):
@@ -260,9 +317,7 @@ def load_config(path) -> Config:
     r = _Reader(path)
     data = r.toml("config", SECTIONS | TOP_SCALARS)
     name = r.string(data.get("name", path.stem), "name")
-    metric = r.string(data.get("metric", "time"), "metric")
-    if metric not in METRICS:
-        r.fail(f"metric: expected one of {', '.join(METRICS)}, got {metric!r}")
+    metric = r.value(data.get("metric", "time"), "metric", Spec("string", choices=tuple(METRICS)))
     seed = r.integer(data.get("seed", 0), "seed", lo=0)
 
     inst = r.table(data, "instance", INSTANCE_KEYS)
@@ -308,8 +363,8 @@ def load_config(path) -> Config:
 
     co = r.table(data, "collision", COLLISION_KEYS)
     for key in ("enabled", "self"):
-        if key in co and not isinstance(co[key], bool):
-            r.fail(f"collision.{key}: expected a boolean, got {_type_name(co[key])}")
+        if key in co:
+            r.value(co[key], f"collision.{key}", Spec("boolean"))
     collision = CollisionSettings(
         enabled=co.get("enabled", CollisionSettings.enabled),
         margin_m=r.number(co["margin_m"], "collision.margin_m", lo=0.0) if "margin_m" in co
@@ -345,4 +400,4 @@ def _raise_plain(msg: str):
     raise _PlainError(msg)
 
 
-__all__ = ["CollisionSettings", "Config", "ConfigError", "RobotSettings", "StopRule", "load_config"]
+__all__ = ["CollisionSettings", "Config", "ConfigError", "RobotSettings", "Spec", "StopRule", "load_config"]

@@ -30,7 +30,7 @@ import numpy as np
 from . import _ik
 from ._cih import cih_tour
 from ._collision import CollisionArrays, env_arrays, robot_collision_free
-from ._config import CollisionSettings, Config, ConfigError
+from ._config import CollisionSettings, Config, ConfigError, Spec, _Reader
 from ._configuration import base_config, probe_goal
 from ._contour import positions, window_middle
 from ._entry_points import EntryPoints, ProblemArrays
@@ -49,6 +49,35 @@ PIPELINES = ("paper", "jaxseq")
 PIPELINE_DEFAULTS = {
     "paper": {},
     "jaxseq": {"cspace_weight": 0.01, "orientation_start": "current", "polish": True},
+}
+
+
+_POS = dict(lo=0.0, lo_open=True)
+# [optimizer]: every key of OptimizerSettings, checked by _config._Reader.value
+OPTIMIZER_SPECS = {
+    "pipeline": Spec("string", choices=PIPELINES),
+    "samples_per_contour": Spec("integer", lo=3),
+    "dk0": Spec("number", **_POS, hi=1.0),
+    "dk_min": Spec("number", **_POS),
+    "stall_rtol": Spec("number", lo=0.0),
+    "orientation_tol_deg": Spec("number", **_POS),
+    "orientation_max_iters": Spec("integer", lo=1),
+    "orientation_start": Spec("string", choices=("middle", "current")),
+    "cspace_weight": Spec("number", lo=0.0),
+    "surrogate_temperature": Spec("number", lo=0.0),
+    "grid_n_k": Spec("integer", lo=1),
+    "grid_n_a": Spec("integer", lo=1),
+    "grid_n_b": Spec("integer", lo=1),
+    "grid_n_c": Spec("integer", lo=1),
+    "grid_coarse_to_fine": Spec("integer", lo=0),
+    "grid_ik_chunk": Spec("integer", lo=1),
+    "polish": Spec("boolean"),
+    "polish_rounds": Spec("integer", lo=1),
+    "polish_restarts": Spec("integer", lo=1),
+    "polish_max_steps": Spec("integer", lo=1),
+    "polish_learning_rate": Spec("number", **_POS),
+    "polish_temperature": Spec("number", **_POS),
+    "polish_seed": Spec("integer", lo=0),
 }
 
 
@@ -91,50 +120,23 @@ class OptimizerSettings:
 
     @classmethod
     def from_table(cls, table: Mapping[str, Any], where: str) -> "OptimizerSettings":
+        """Settings from a config's ``[optimizer]`` table, every key checked against
+        :data:`OPTIMIZER_SPECS` in the one-line form of the rest of the file (``where``:
+        the file)."""
         fields = {f.name: f for f in dataclasses.fields(cls)}
+        r = _Reader(where)
         kw = {}
         for key, val in table.items():
             if key not in fields:
-                raise ConfigError(f"{where}: optimizer.{key}: unknown key (expected {', '.join(fields)})")
-            default = fields[key].default
-            if isinstance(default, bool):
-                ok = isinstance(val, bool)
-            elif isinstance(default, str):
-                ok = isinstance(val, str)
-            elif isinstance(default, int) and not isinstance(default, bool):
-                ok = isinstance(val, int) and not isinstance(val, bool)
-            else:
-                ok = isinstance(val, (int, float)) and not isinstance(val, bool) and math.isfinite(val)
-            if not ok:
-                raise ConfigError(f"{where}: optimizer.{key}: expected {type(default).__name__}, got {val!r}")
-            kw[key] = type(default)(val)
+                r.fail(f"optimizer.{key}: unknown key (expected {', '.join(fields)})")
+            val = r.value(val, f"optimizer.{key}", OPTIMIZER_SPECS[key])
+            kw[key] = type(fields[key].default)(val)
         pipeline = kw.get("pipeline", cls.pipeline)
         for key, val in PIPELINE_DEFAULTS.get(pipeline, {}).items():
             kw.setdefault(key, val)
         s = cls(**kw)
-        checks = [
-            (s.pipeline in PIPELINES, "pipeline", f"one of {PIPELINES}"),
-            (s.samples_per_contour >= 3, "samples_per_contour", ">= 3"),
-            (0 < s.dk0 <= 1, "dk0", "in (0, 1]"),
-            (0 < s.dk_min <= s.dk0, "dk_min", "in (0, dk0]"),
-            (s.stall_rtol >= 0, "stall_rtol", ">= 0"),
-            (s.orientation_tol_deg > 0, "orientation_tol_deg", "> 0"),
-            (s.orientation_max_iters >= 1, "orientation_max_iters", ">= 1"),
-            (s.orientation_start in ("middle", "current"), "orientation_start", "'middle' or 'current'"),
-            (s.cspace_weight >= 0, "cspace_weight", ">= 0"),
-            (min(s.grid_n_k, s.grid_n_a, s.grid_n_b, s.grid_n_c) >= 1, "grid_n_k/a/b/c", ">= 1"),
-            (s.grid_coarse_to_fine >= 0, "grid_coarse_to_fine", ">= 0"),
-            (s.grid_ik_chunk >= 1, "grid_ik_chunk", ">= 1"),
-            (s.surrogate_temperature >= 0, "surrogate_temperature", ">= 0"),
-            (s.polish_rounds >= 1, "polish_rounds", ">= 1"),
-            (s.polish_restarts >= 1, "polish_restarts", ">= 1"),
-            (s.polish_max_steps >= 1, "polish_max_steps", ">= 1"),
-            (s.polish_learning_rate > 0, "polish_learning_rate", "> 0"),
-            (s.polish_temperature > 0, "polish_temperature", "> 0"),
-        ]
-        for ok, key, want in checks:
-            if not ok:
-                raise ConfigError(f"{where}: optimizer.{key}: must be {want}, got {getattr(s, key)!r}")
+        if s.dk_min > s.dk0:
+            r.fail(f"optimizer.dk_min: must be in (0, dk0 = {s.dk0:g}], got {s.dk_min:g}")
         return s
 
     def grid(self):

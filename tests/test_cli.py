@@ -66,7 +66,7 @@ def test_init_writes_initial_solution(tmp_path, capsys):
 @pytest.mark.parametrize("extra, key", [
     ("[optimizer]\nbogus = 1", "optimizer.bogus: unknown key"),
     ("[optimizer]\ndk0 = 2.0", "optimizer.dk0: must be in (0, 1]"),
-    ("[optimizer]\norientation_start = 3", "optimizer.orientation_start: expected str"),
+    ("[optimizer]\norientation_start = 3", "optimizer.orientation_start: expected one of middle, current, got an integer"),
 ])
 def test_bad_optimizer_keys_are_one_line_errors(tmp_path, capsys, extra, key):
     cfg = _config(tmp_path, extra)

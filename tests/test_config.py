@@ -117,7 +117,7 @@ BAD_CASES = [
     ("unknown ik key", MINIMAL + "[ik]\nseeds = 3\n", r"^ik\.seeds: unknown key"),
     ("unknown robot key", MINIMAL + "[robot]\nspeed = 1\n", r"^robot\.speed: unknown key"),
     ("section not a table", "stop = 3\n" + MINIMAL, r"^stop: expected a table"),
-    ("metric type", "metric = 3\n" + MINIMAL, r"^metric: expected a non-empty string"),
+    ("metric type", "metric = 3\n" + MINIMAL, r"^metric: expected one of tspace, cspace, time, got an integer"),
     ("metric name", "metric = 'energy'\n" + MINIMAL, r"^metric: expected one of tspace, cspace, time"),
     ("seed type", "seed = 1.5\n" + MINIMAL, r"^seed: expected an integer"),
     ("seed negative", "seed = -1\n" + MINIMAL, r"^seed: must be >= 0"),
@@ -130,7 +130,7 @@ BAD_CASES = [
     ("ik type", MINIMAL + "[ik]\nn_seeds = 2.5\n", r"^ik\.n_seeds: expected an integer"),
     ("ik bool type", MINIMAL + "[ik]\ninclude_2pi = 1\n", r"^ik\.include_2pi: expected a boolean"),
     ("ik nan", MINIMAL + "[ik]\ntol_pos = nan\n", r"^ik\.tol_pos: expected a finite number"),
-    ("ik invalid value", MINIMAL + "[ik]\ntol_pos = 0.0\n", r"^ik: .*tol_pos"),
+    ("ik invalid value", MINIMAL + "[ik]\ntol_pos = 0.0\n", r"^ik\.tol_pos: must be > 0"),
     ("missing instance path", "[instance]\n", r"^instance\.path: missing"),
     ("missing instance file", '[instance]\npath = "nowhere.json"\n', r"^instance\.path: file not found"),
     ("missing model file", MINIMAL + '[robot]\nmodel = "no.xml"\n', r"^robot\.model: file not found"),
@@ -148,6 +148,7 @@ BAD_CASES = [
     ("accel both", MINIMAL + "[robot]\naccel_time_s = 0.1\na_max_deg_s2 = [1, 1, 1, 1, 1, 1]\n",
      r"^robot\.accel_time_s: give robot\.a_max_deg_s2 or robot\.accel_time_s, not both"),
     ("output type", MINIMAL + "[output]\ndir = 3\n", r"^output\.dir: expected a non-empty string"),
+    ("output empty", MINIMAL + "[output]\ndir = ''\n", r"^output\.dir: expected a non-empty string, got an empty string$"),
     ("optimizer not a table", "optimizer = 1\n" + MINIMAL, r"^optimizer: expected a table"),
     ("invalid toml", "metric = \n" + MINIMAL, r"^not valid TOML"),
     ("collision unknown key", MINIMAL + "[collision]\nmargin = 0.01\n", r"^collision\.margin: unknown key"),
@@ -174,3 +175,117 @@ def test_invalid_config_one_line_error(tmp_path, case):
 def test_missing_config_file(tmp_path):
     with pytest.raises(ConfigError, match=r"none\.toml: config file not found"):
         load_config(tmp_path / "none.toml")
+
+
+# Every key of the schema: (a value of the wrong type, [values out of its range]).  Written
+# here, not derived from the validator's tables, so a range the validator forgets fails.
+SCHEMA_BAD = {
+    "name": (1, [""]),
+    "metric": (1, ["energy"]),
+    "seed": ("0", [-1]),
+    "instance.path": (1, ["nowhere.json"]),
+    "instance.window_deg": ("wide", [{"a": [0, 190], "b": [0, 0], "c": [0, 0]}]),
+    "stop.max_iterations": (1.5, [0]),
+    "stop.max_time_s": ("1", [0, -1]),
+    "stop.rel_tol": ("0", [-0.1]),
+    "robot.model": (1, ["no.xml"]),
+    "robot.v_max_deg_s": ("fast", [[1, 2, 3], [1, 2, 3, 4, 5, 0]]),
+    "robot.a_max_deg_s2": ("fast", [[1, 1, 1, 1, 1, -1]]),
+    "robot.accel_time_s": ("0.1", [0]),
+    "output.dir": (3, [""]),
+    "collision.enabled": ("yes", []),
+    "collision.margin_m": ("0", [-0.01]),
+    "collision.self": (1, []),
+    "ik.n_seeds": (2.5, [0, 5, 12, -8]),
+    "ik.max_iters": (1.5, [0]),
+    "ik.refine_iters": ("3", [0]),
+    "ik.tol_pos": ("1e-5", [0.0, -1e-5]),
+    "ik.tol_rot": (True, [0.0]),
+    "ik.max_branches": (8.0, [0]),
+    "ik.include_2pi": (1, []),
+    "ik.max_solutions": ("48", [0]),
+    "ik.n_wrist_seeds": (2.5, [0]),
+    "optimizer.pipeline": (1, ["fast"]),
+    "optimizer.samples_per_contour": (64.5, [2]),
+    "optimizer.dk0": ("0.25", [0, 1.5]),
+    "optimizer.dk_min": ("1e-4", [0, 0.5]),  # 0.5 > the default dk0 0.25
+    "optimizer.stall_rtol": ("0", [-1e-3]),
+    "optimizer.orientation_tol_deg": ("1", [0]),
+    "optimizer.orientation_max_iters": (2.5, [0]),
+    "optimizer.orientation_start": (1, ["left"]),
+    "optimizer.cspace_weight": ("0", [-0.01]),
+    "optimizer.surrogate_temperature": ("0", [-1]),
+    "optimizer.grid_n_k": ("24", [0]),
+    "optimizer.grid_n_a": (3.0, [0]),
+    "optimizer.grid_n_b": (True, [-1]),
+    "optimizer.grid_n_c": ([2], [0]),
+    "optimizer.grid_coarse_to_fine": (1.5, [-1]),
+    "optimizer.grid_ik_chunk": ("2048", [0]),
+    "optimizer.polish": (1, []),
+    "optimizer.polish_rounds": (3.5, [0]),
+    "optimizer.polish_restarts": ("8", [0]),
+    "optimizer.polish_max_steps": (300.5, [0]),
+    "optimizer.polish_learning_rate": ("0.003", [0, -0.1]),
+    "optimizer.polish_temperature": ("0.005", [0]),
+    "optimizer.polish_seed": (0.5, [-1]),
+}
+
+
+def _schema_keys() -> set:
+    import dataclasses
+
+    from jaxseq._config import (COLLISION_KEYS, INSTANCE_KEYS, OUTPUT_KEYS, ROBOT_KEYS, STOP_KEYS,
+                                TOP_SCALARS)
+    from jaxseq._ik import IKConfig
+    from jaxseq._optimize import OptimizerSettings
+
+    sections = dict(instance=INSTANCE_KEYS, stop=STOP_KEYS, robot=ROBOT_KEYS, output=OUTPUT_KEYS,
+                    collision=COLLISION_KEYS, ik=IKConfig._fields,
+                    optimizer=[f.name for f in dataclasses.fields(OptimizerSettings)])
+    return set(TOP_SCALARS) | {f"{s}.{k}" for s, keys in sections.items() for k in keys}
+
+
+def _toml(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v + '"'
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k} = {_toml(x)}" for k, x in v.items()) + "}"
+    return repr(v)
+
+
+def _config_with(key: str, value) -> str:
+    sections = {"instance": {"path": str(INSTANCE_A)}}
+    section, _, name = key.rpartition(".")
+    top = "" if section else f"{name} = {_toml(value)}\n"
+    if section:
+        sections.setdefault(section, {})[name] = value
+    return top + "".join(f"[{s}]\n" + "".join(f"{k} = {_toml(v)}\n" for k, v in t.items())
+                         for s, t in sections.items())
+
+
+def test_schema_walk_covers_every_key():
+    assert set(SCHEMA_BAD) == _schema_keys()
+
+
+@pytest.mark.parametrize("key", sorted(SCHEMA_BAD))
+def test_schema_walk_every_key_wrong_type_and_out_of_range(tmp_path, key):
+    """Each bad value of each key is a ConfigError of one line that starts with the file and
+    the key (the way `jaxseq run` reads a config: load_config, then the [optimizer] table)."""
+    from jaxseq._optimize import OptimizerSettings
+
+    wrong, out_of_range = SCHEMA_BAD[key]
+    for kind, value in [("type", wrong)] + [("range", v) for v in out_of_range]:
+        path = _write(tmp_path, _config_with(key, value))
+        with pytest.raises(ConfigError) as err:
+            cfg = load_config(path)
+            OptimizerSettings.from_table(cfg.optimizer, str(cfg.path))
+        msg = str(err.value)
+        assert "\n" not in msg and msg.startswith(f"{path}: {key}"), (kind, value, msg)
+        rest = msg[len(f"{path}: {key}"):]
+        assert rest[0] in ":[." and "unknown key" not in rest, (kind, value, msg)
+        if kind == "type":
+            assert "expected" in rest, msg

@@ -16,7 +16,7 @@ def test_pipeline_defaults_and_overrides():
     ours = OptimizerSettings.for_pipeline("jaxseq")
     assert ours.cspace_weight == 0.01 and ours.polish and ours.orientation_start == "current"
     assert OptimizerSettings.for_pipeline("jaxseq", cspace_weight=0.05, polish=False).cspace_weight == 0.05
-    with pytest.raises(ConfigError, match="optimizer.polish: expected bool"):
+    with pytest.raises(ConfigError, match="optimizer.polish: expected a boolean"):
         OptimizerSettings.from_table({"polish": 1}, "x.toml")
     with pytest.raises(ConfigError, match="optimizer.polish_restarts: must be >= 1"):
         OptimizerSettings.from_table({"polish_restarts": 0}, "x.toml")
