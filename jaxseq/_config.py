@@ -255,6 +255,8 @@ class _Reader:
         p = pathlib.Path(self.string(x, key))
         if not p.is_absolute():
             p = self.path.parent / p
+        if p.is_dir():
+            self.fail(f"{key}: a folder, not a file: {p}")
         if not p.is_file():
             self.fail(f"{key}: file not found: {p}")
         return p.resolve()

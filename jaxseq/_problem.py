@@ -433,6 +433,8 @@ def load_problem(path, window_override_deg=None, dtype=None) -> Problem:
     def fail(msg: str):
         raise ProblemError(f"{path}: {msg}")
 
+    if path.is_dir():
+        fail("a folder, not an instance file")
     if not path.is_file():
         fail("instance file not found")
     try:

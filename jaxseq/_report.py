@@ -102,6 +102,12 @@ def history_csv(history) -> str:
 _ROWS = (("T-space", "tspace", "m"), ("Time", "time", "s"), ("C-space", "cspace", "rad"))
 
 
+def _pct(value: float, initial: float, digits: int) -> str:
+    """``value`` as % of ``initial``; "-" for a zero initial (a one-task or all-identical
+    instance has a tour of length 0, of which no percentage exists)."""
+    return f"{100.0 * value / initial:.{digits}f}%" if initial else "-"
+
+
 def table_one(title: str, initial: dict, final: dict, iterations: int, wall_s: float, compile_s: float,
               extra: Sequence[tuple] = ()) -> str:
     """The paper's Table I for one run: rows T-space / Time / C-space, columns initial,
@@ -109,8 +115,7 @@ def table_one(title: str, initial: dict, final: dict, iterations: int, wall_s: f
     lines = [title, f"{'Metric':<14}{'initial':>10}{'final':>10}{'% of initial':>14}"]
     for label, key, unit in _ROWS:
         i, f = initial[key], final[key]
-        pct = 100.0 * f / i if i else float("nan")
-        lines.append(f"{label + ' (' + unit + ')':<14}{i:>10.3f}{f:>10.3f}{pct:>13.2f}%")
+        lines.append(f"{label + ' (' + unit + ')':<14}{i:>10.3f}{f:>10.3f}{_pct(f, i, 2):>14}")
     lines.append(f"Number of iterations: {iterations}")
     lines.append(f"Calculation time: {wall_s:.2f} s (compile {compile_s:.2f} s)")
     for k, v in extra:
@@ -126,8 +131,8 @@ def table_compare(title: str, initial: dict, paper, jaxseq) -> str:
     lines = [title, head]
     for label, key, unit in _ROWS:
         i, a, b = initial[key], paper.final[key], jaxseq.final[key]
-        pa, pb = (100.0 * x / i if i else float("nan") for x in (a, b))
-        lines.append(f"{label + ' (' + unit + ')':<18}{i:>10.3f}{a:>14.3f}{pa:>7.1f}%{b:>14.3f}{pb:>7.1f}%")
+        lines.append(f"{label + ' (' + unit + ')':<18}{i:>10.3f}{a:>14.3f}{_pct(a, i, 1):>8}"
+                     f"{b:>14.3f}{_pct(b, i, 1):>8}")
 
     def calc(r):
         return f"{r.init_time_s + r.wall_time_s:.2f} s"
@@ -184,8 +189,15 @@ def tour_png(contours: Sequence[np.ndarray], records: list, title: str) -> bytes
     return _png(fig)
 
 
-def convergence_png(history, objective: str, title: str) -> bytes:
-    """Like the paper's Fig. 4: each metric against the iteration, as % of its initial value."""
+def convergence_png(history, objective: str, title: str) -> bytes | None:
+    """Like the paper's Fig. 4: each metric against the iteration, as % of its initial value.
+
+    A metric whose initial value is 0 has no percentage and is left out; None (no plot)
+    when no iteration ran or no metric is left (a tour of length 0)."""
+    rows = [(label, key, np.array([getattr(r, key) for r in history], np.float64)) for label, key, _ in _ROWS]
+    rows = [(label, key, v) for label, key, v in rows if v[0] != 0]
+    if len(history) < 2 or not rows:
+        return None
     import matplotlib
 
     matplotlib.use("Agg")
@@ -193,8 +205,7 @@ def convergence_png(history, objective: str, title: str) -> bytes:
 
     it = np.array([r.iteration for r in history])
     fig, ax = plt.subplots(figsize=(7, 4))
-    for label, key, _ in _ROWS:
-        v = np.array([getattr(r, key) for r in history], np.float64)
+    for label, key, v in rows:
         ax.plot(it, 100.0 * v / v[0], label=label + (" (objective)" if key == objective else ""),
                 lw=2.0 if key == objective else 1.2)
     ax.set_xlabel("iteration (one task each)")
@@ -312,12 +323,14 @@ def result_summary(result, robot, extra: dict | None = None):
 
 
 def result_files(result, robot, title: str, extra: dict | None = None) -> dict:
-    """Every output file of a run, rendered in memory: ``{name: str | bytes}``."""
+    """Every output file of a run, rendered in memory: ``{name: str | bytes}``
+    (``convergence.png`` only where :func:`convergence_png` has something to draw)."""
     summary, records = result_summary(result, robot, extra)
     contours = [result.problem.points[t] for t in result.order]
-    return {
+    files = {
         "summary.json": summary_json(summary),
         "history.csv": history_csv(result.history),
         "tour.png": tour_png(contours, records, title),
         "convergence.png": convergence_png(result.history, result.objective.metric, title),
     }
+    return {name: data for name, data in files.items() if data is not None}

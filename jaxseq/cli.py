@@ -10,6 +10,7 @@ import pathlib
 import sys
 
 DEFAULT_CONFIG = pathlib.Path("configs") / "default.toml"
+INIT_STATUS = "initial_solution"  # summary.json status of `jaxseq init`
 
 
 def _default_config() -> pathlib.Path:
@@ -137,11 +138,21 @@ def _run_claimed(args, cfg, robot, problem, settings, out) -> int:
         extra.append(("Paper initial solution (CIH + DP)",
                       f"T-space {m['tspace']:.3f} m, time {m['time']:.3f} s, C-space {m['cspace']:.3f} rad"))
     extra += [("Initial solution time", f"{res.init_time_s:.2f} s"),
-              ("Gradient polish", f"{len(res.polish)} rounds, {res.polish_time_s:.2f} s" if res.polish else "off"),
+              ("Gradient polish", _polish_line(settings.polish, res.polish, res.polish_time_s, res.status)),
               ("Collision check", _collision_line(res)), ("Status", res.status.value), ("Results", str(out))]
     print(table_one(f"Test {problem.name}, objective: {res.objective.describe()}", res.initial, res.final,
                     res.iterations, res.wall_time_s, res.compile_time_s, extra=extra))
     return 130 if res.status is Status.INTERRUPTED else 0
+
+
+def _polish_line(enabled: bool, rounds, seconds: float, status) -> str:
+    """The Table's polish line: "off" only when the settings turned it off (a polish that
+    was on but finished no round, e.g. interrupted, says so)."""
+    if not enabled:
+        return "off"
+    if not rounds:
+        return f"on, no round completed (status {status.value})"
+    return f"{len(rounds)} rounds, {seconds:.2f} s"
 
 
 def _collision_line(res) -> str:
@@ -169,7 +180,8 @@ def cmd_init(args) -> int:
     with _claimed(out):
         res = optimize(problem, cfg, robot=robot, rba=dataclasses.replace(rba, max_iterations=0), settings=settings)
         how = "CIH + 2-opt + DP" if settings.pipeline == "paper" else "CIH + 2-opt, then the grid DP"
-        files = result_files(res, robot, f"{problem.name}: initial solution ({how})")
+        # its own status: no stop rule ended it (and no convergence plot: nothing iterated)
+        files = result_files(res, robot, f"{problem.name}: initial solution ({how})", extra=dict(status=INIT_STATUS))
         _note_removed(out, write_outputs(out, files, keep=()))
     m = res.initial
     print(f"initial solution of {problem.name}: tspace {m['tspace']:.4f} m, cspace {m['cspace']:.4f} rad, "

@@ -61,6 +61,8 @@ def test_init_writes_initial_solution(tmp_path, capsys):
     assert "initial solution of random_11" in capsys.readouterr().out
     s = json.loads((out / "summary.json").read_text())
     assert s["iterations"] == 0 and s["initial"] == s["final"]
+    assert s["status"] == cli.INIT_STATUS  # not a stop rule's "max_iterations"
+    assert sorted(p.name for p in out.iterdir()) == ["history.csv", "summary.json", "tour.png"]  # no empty plot
 
 
 @pytest.mark.parametrize("extra, key", [
@@ -254,3 +256,13 @@ def test_folder_without_write_permission_is_one_line(command):
         assert str(out) in err[0] and "cannot write into" in err[0] and "ermission denied" in err[0], err
     finally:
         shutil.rmtree(d)
+
+
+def test_polish_line_says_off_only_when_off():
+    """An interrupted polish (on, no round finished) is not reported as "off"."""
+    from jaxseq._rubber_band import Status
+
+    assert cli._polish_line(False, (), 0.0, Status.MAX_ITERATIONS) == "off"
+    line = cli._polish_line(True, (), 0.0, Status.INTERRUPTED)
+    assert "off" not in line and "interrupted" in line
+    assert cli._polish_line(True, ("r1", "r2"), 1.5, Status.CONVERGED) == "2 rounds, 1.50 s"

@@ -134,6 +134,7 @@ BAD_CASES = [
     ("missing instance path", "[instance]\n", r"^instance\.path: missing"),
     ("missing instance file", '[instance]\npath = "nowhere.json"\n', r"^instance\.path: file not found"),
     ("missing model file", MINIMAL + '[robot]\nmodel = "no.xml"\n', r"^robot\.model: file not found"),
+    ("instance is a folder", '[instance]\npath = "."\n', r"^instance\.path: a folder, not a file"),
     ("window a outside", MINIMAL + "window_deg = {a = [0, 190], b = [0, 0], c = [0, 0]}\n",
      r"^instance\.window_deg\.a: .* leaves \[0, 180\]"),
     ("window b wider", MINIMAL + "window_deg = {a = [0, 90], b = [-200, 200], c = [0, 0]}\n",

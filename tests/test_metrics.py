@@ -132,3 +132,27 @@ def test_move_time_float32():
 def test_time_gradient_finite_at_zero_move():
     g = jax.grad(lambda q: move_time(jnp.zeros(6), q, V, A))(jnp.zeros(6))
     assert np.all(np.isfinite(g))
+
+
+def _rows(values):
+    from jaxseq._rubber_band import HistoryRow
+
+    return [HistoryRow(i, i - 1, v, v, v, v, 0.1 * i, i > 0) for i, v in enumerate(values)]
+
+
+def test_zero_length_tour_reports_cleanly():
+    """A one-task or all-identical instance has a tour of length 0: Table I shows "-" instead
+    of nan%, and there is no convergence plot (no RuntimeWarning on the way)."""
+    import warnings
+
+    from jaxseq._report import convergence_png, table_one
+
+    zero = dict(tspace=0.0, cspace=0.0, time=0.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        text = table_one("t", zero, zero, 3, 0.1, 0.0)
+        assert convergence_png(_rows([0.0, 0.0, 0.0]), "time", "t") is None
+        assert convergence_png(_rows([1.0]), "time", "t") is None  # `jaxseq init`: nothing iterated
+        assert convergence_png(_rows([2.0, 1.0]), "time", "t")[:4] == b"\x89PNG"
+    assert "nan" not in text and text.splitlines()[2].split()[-1] == "-"
+    assert table_one("t", dict(zero, time=2.0), dict(zero, time=1.0), 1, 0, 0).splitlines()[3].endswith("50.00%")

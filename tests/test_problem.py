@@ -286,6 +286,9 @@ def test_invalid_instance_one_line_error(tmp_path, case):
 def test_missing_file_and_bad_json(tmp_path):
     with pytest.raises(ProblemError, match=r"nope\.json: instance file not found"):
         load_problem(tmp_path / "nope.json")
+    (tmp_path / "dir.json").mkdir()
+    with pytest.raises(ProblemError, match=r"dir\.json: a folder, not an instance file"):
+        load_problem(tmp_path / "dir.json")
     with pytest.raises(ProblemError, match=r"bad\.json: not valid JSON"):
         load_problem(_write(tmp_path, '{"tasks": [', "bad.json"))
     with pytest.raises(ProblemError, match=r"list\.json: expected a JSON object"):
