@@ -266,3 +266,34 @@ def test_polish_line_says_off_only_when_off():
     line = cli._polish_line(True, (), 0.0, Status.INTERRUPTED)
     assert "off" not in line and "interrupted" in line
     assert cli._polish_line(True, ("r1", "r2"), 1.5, Status.CONVERGED) == "2 rounds, 1.50 s"
+
+
+def test_export_through_main_adds_programs_to_the_run_folder(tmp_path, capsys):
+    """`jaxseq export RUN --format krl` via cli.main: exit 0, prints the .src/.dat it wrote,
+    and the run's own files stay (export adds to a run folder, a run replaces it)."""
+    import shutil
+
+    run = tmp_path / "test_a"
+    run.mkdir()
+    shutil.copy(pathlib.Path(__file__).parent / "data" / "summary_test_a.json", run / "summary.json")
+    assert cli.main(["export", str(run), "--format", "krl"]) == 0
+    printed = [pathlib.Path(line) for line in capsys.readouterr().out.split()]
+    assert sorted(p.suffix for p in printed) == [".dat", ".src"] and all(p.parent == run for p in printed)
+    assert sorted(p.name for p in run.iterdir()) == sorted(["summary.json"] + [p.name for p in printed])
+    src = next(p for p in printed if p.suffix == ".src").read_text()
+    assert src.lstrip().upper().startswith(("&", "DEF"))
+
+
+def test_run_without_config_uses_the_working_directory_default(tmp_path, capsys, monkeypatch):
+    """`jaxseq run` with no CONFIG reads ./configs/default.toml: here one whose task t2 is out of
+    reach, so the run fails with that task's one-line error (and not on another config)."""
+    (tmp_path / "configs").mkdir()
+    cfg = _unreachable(tmp_path / "configs")
+    cfg.rename(tmp_path / "configs" / "default.toml")
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(["run", "--out", str(tmp_path / "run"), "--quiet"]) == 2
+    line = _one_error_line(capsys)
+    assert "t2" in line and "no reachable" in line, line
+    assert cli._default_config() == tmp_path / "configs" / "default.toml"
+    monkeypatch.chdir(tmp_path / "configs")  # no configs/ here: the checkout's default (test B)
+    assert cli._default_config() == pathlib.Path(cli.__file__).resolve().parents[1] / "configs" / "default.toml"
