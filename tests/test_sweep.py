@@ -304,3 +304,43 @@ def test_cli_sweep_prints_table(done, sweep_dir, capsys):
     assert cli.main(["sweep", str(sweep_dir / "sweep.toml"), "--out", str(sweep_dir / "out"), "--quiet"]) == 0
     text = capsys.readouterr().out
     assert "impr %" in text and len([l for l in text.splitlines() if l.strip().startswith(("0 ", "7 "))]) == 2
+
+
+def test_sigkill_during_a_batch_leaves_a_consistent_resumable_folder(robot, done, tmp_path):
+    """SIGKILL `jaxseq sweep` (a real process, resuming from the fixture's starts so it only
+    compiles and runs the batch) soon after its batch begins: the folder holds a loadable
+    checkpoint of this sweep and either none or all of the outputs, nothing beside it; the
+    same sweep then resumes from it and ends where the uninterrupted one ended.  (Where in
+    the batch the kill lands varies; the promised at-most-5-s loss is not measured here.)"""
+    import random
+    import signal
+    import time
+
+    path = _write_sweep(tmp_path)
+    sweep = _sweep.load_sweep(path)
+    out = tmp_path / "killed"
+    out.mkdir()
+    full = pickle.loads((pathlib.Path(done.out_dir) / _sweep.CHECKPOINT).read_bytes())
+    (out / _sweep.CHECKPOINT).write_bytes(pickle.dumps(dict(
+        version=_sweep.CHECKPOINT_VERSION, fingerprint=sweep.fingerprint(), starts=full["starts"], groups={})))
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
+    proc = subprocess.Popen([sys.executable, "-m", "jaxseq.cli", "sweep", str(path), "--out", str(out)],
+                            stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=env)
+    for line in proc.stderr:  # progress on: the batch announces its compile
+        if "compiling" in line:
+            break
+    time.sleep(random.Random(1).uniform(0.0, 3.0))
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    names = sorted(p.name for p in out.iterdir())
+    outputs = {"sweep.csv", "sweep.json", "sweep.png"}
+    assert set(names) in ({_sweep.CHECKPOINT}, outputs | {_sweep.CHECKPOINT}) or any(
+        n.startswith(".checkpoint.pkl.") for n in names), names  # a killed checkpoint write's temp file
+    ck = pickle.loads((out / _sweep.CHECKPOINT).read_bytes())
+    assert ck["fingerprint"] == sweep.fingerprint()
+    resumed = _sweep.run_sweep(sweep, out, robot=robot)
+    assert sorted(p.name for p in out.iterdir()) == sorted(outputs | {_sweep.CHECKPOINT})
+    # what a kill inside the final swap leaves beside the folder is gone after the next run
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".killed.") and p.name != ".killed.lock"] == []
+    for a, b in zip(resumed.rows, done.rows):
+        assert (a["final_time"], a["iterations"]) == (b["final_time"], b["iterations"])
