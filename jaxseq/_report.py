@@ -5,8 +5,8 @@ joints inside their limits, FK(q) by MuJoCo's C kinematics in float64 within 1e-
 and 1e-4 rad of the goal, no NaN, and (collision check on) every chosen configuration
 keeps the margin from the environment (and itself) by MuJoCo's C distances,
 :func:`jaxseq._scene.min_clearances`, within ``CLEARANCE_TOL``.  Files are rendered in memory, written into a
-temporary folder beside the output folder, and moved in only when all succeeded,
-so a failed run writes nothing half-way.
+complete new folder beside the output folder and swapped in with one rename
+(:func:`jaxseq._outdir.write_outputs`), so a failed or killed run writes nothing half-way.
 """
 
 from __future__ import annotations
@@ -15,14 +15,12 @@ import csv
 import io
 import json
 import math
-import os
-import pathlib
-import shutil
-import tempfile
 from typing import Sequence
 
 import mujoco
 import numpy as np
+
+from ._outdir import write_outputs  # noqa: F401  (the home of output writing)
 
 GOAL_TOL_POS = 1e-5  # m: the acceptance of IK (issue 3), re-checked in float64
 GOAL_TOL_ROT = 1e-4  # rad
@@ -104,6 +102,12 @@ def history_csv(history) -> str:
 _ROWS = (("T-space", "tspace", "m"), ("Time", "time", "s"), ("C-space", "cspace", "rad"))
 
 
+def _pct(value: float, initial: float, digits: int) -> str:
+    """``value`` as % of ``initial``; "-" for a zero initial (a one-task or all-identical
+    instance has a tour of length 0, of which no percentage exists)."""
+    return f"{100.0 * value / initial:.{digits}f}%" if initial else "-"
+
+
 def table_one(title: str, initial: dict, final: dict, iterations: int, wall_s: float, compile_s: float,
               extra: Sequence[tuple] = ()) -> str:
     """The paper's Table I for one run: rows T-space / Time / C-space, columns initial,
@@ -111,8 +115,7 @@ def table_one(title: str, initial: dict, final: dict, iterations: int, wall_s: f
     lines = [title, f"{'Metric':<14}{'initial':>10}{'final':>10}{'% of initial':>14}"]
     for label, key, unit in _ROWS:
         i, f = initial[key], final[key]
-        pct = 100.0 * f / i if i else float("nan")
-        lines.append(f"{label + ' (' + unit + ')':<14}{i:>10.3f}{f:>10.3f}{pct:>13.2f}%")
+        lines.append(f"{label + ' (' + unit + ')':<14}{i:>10.3f}{f:>10.3f}{_pct(f, i, 2):>14}")
     lines.append(f"Number of iterations: {iterations}")
     lines.append(f"Calculation time: {wall_s:.2f} s (compile {compile_s:.2f} s)")
     for k, v in extra:
@@ -128,8 +131,8 @@ def table_compare(title: str, initial: dict, paper, jaxseq) -> str:
     lines = [title, head]
     for label, key, unit in _ROWS:
         i, a, b = initial[key], paper.final[key], jaxseq.final[key]
-        pa, pb = (100.0 * x / i if i else float("nan") for x in (a, b))
-        lines.append(f"{label + ' (' + unit + ')':<18}{i:>10.3f}{a:>14.3f}{pa:>7.1f}%{b:>14.3f}{pb:>7.1f}%")
+        lines.append(f"{label + ' (' + unit + ')':<18}{i:>10.3f}{a:>14.3f}{_pct(a, i, 1):>8}"
+                     f"{b:>14.3f}{_pct(b, i, 1):>8}")
 
     def calc(r):
         return f"{r.init_time_s + r.wall_time_s:.2f} s"
@@ -186,8 +189,15 @@ def tour_png(contours: Sequence[np.ndarray], records: list, title: str) -> bytes
     return _png(fig)
 
 
-def convergence_png(history, objective: str, title: str) -> bytes:
-    """Like the paper's Fig. 4: each metric against the iteration, as % of its initial value."""
+def convergence_png(history, objective: str, title: str) -> bytes | None:
+    """Like the paper's Fig. 4: each metric against the iteration, as % of its initial value.
+
+    A metric whose initial value is 0 has no percentage and is left out; None (no plot)
+    when no iteration ran or no metric is left (a tour of length 0)."""
+    rows = [(label, key, np.array([getattr(r, key) for r in history], np.float64)) for label, key, _ in _ROWS]
+    rows = [(label, key, v) for label, key, v in rows if v[0] != 0]
+    if len(history) < 2 or not rows:
+        return None
     import matplotlib
 
     matplotlib.use("Agg")
@@ -195,8 +205,7 @@ def convergence_png(history, objective: str, title: str) -> bytes:
 
     it = np.array([r.iteration for r in history])
     fig, ax = plt.subplots(figsize=(7, 4))
-    for label, key, _ in _ROWS:
-        v = np.array([getattr(r, key) for r in history], np.float64)
+    for label, key, v in rows:
         ax.plot(it, 100.0 * v / v[0], label=label + (" (objective)" if key == objective else ""),
                 lw=2.0 if key == objective else 1.2)
     ax.set_xlabel("iteration (one task each)")
@@ -205,23 +214,6 @@ def convergence_png(history, objective: str, title: str) -> bytes:
     ax.legend()
     ax.set_title(title, fontsize=10)
     return _png(fig)
-
-
-def write_outputs(out_dir: pathlib.Path, files: dict) -> None:
-    """Write ``{name: bytes | str}`` into ``out_dir`` all-or-nothing."""
-    out_dir = pathlib.Path(out_dir)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
-    try:
-        for name, data in files.items():
-            mode = "wb" if isinstance(data, bytes) else "w"
-            with open(tmp / name, mode) as f:
-                f.write(data)
-        out_dir.mkdir(exist_ok=True)
-        for name in files:
-            os.replace(tmp / name, out_dir / name)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def summary_json(summary: dict) -> str:
@@ -345,12 +337,14 @@ def result_summary(result, robot, extra: dict | None = None):
 
 
 def result_files(result, robot, title: str, extra: dict | None = None) -> dict:
-    """Every output file of a run, rendered in memory: ``{name: str | bytes}``."""
+    """Every output file of a run, rendered in memory: ``{name: str | bytes}``
+    (``convergence.png`` only where :func:`convergence_png` has something to draw)."""
     summary, records = result_summary(result, robot, extra)
     contours = [result.problem.points[t] for t in result.order]
-    return {
+    files = {
         "summary.json": summary_json(summary),
         "history.csv": history_csv(result.history),
         "tour.png": tour_png(contours, records, title),
         "convergence.png": convergence_png(result.history, result.objective.metric, title),
     }
+    return {name: data for name, data in files.items() if data is not None}
