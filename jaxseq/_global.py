@@ -13,8 +13,10 @@ Grid of one task (round 0), :class:`GridSettings`:
 * orientations: the product of ``n_a``, ``n_b``, ``n_c`` evenly spaced values of each
   angle over its window range, end points included (1 value, the middle, for a
   zero-width range), plus the window middle itself when the product misses it (an even
-  count): with the defaults 3 x 3 x 2 that is 18 + 1 = 19 orientations, and the paper's
-  initial goal (paper k, window middle) is a grid goal;
+  count): with the defaults 3 x 3 x 2 that is 18 + 1 = 19 orientations; plus the paper
+  initial's orientation of that task where it is not the middle (issue 14: a task whose
+  middle is infeasible), so the paper's initial goal (paper k and orientation) is a grid
+  goal;
 * nodes: every valid IK solution of every grid goal, features ``(q (6), p_flange (3))``.
   Unreachable goals and out-of-limit variants are dropped before the DP (each layer's
   valid nodes are packed to the front, so the DP's work scales with valid nodes only).
@@ -73,6 +75,7 @@ from ._objective import Objective
 # Node count bucket of a packed layer: repeated problems of similar size reuse the DP's
 # compilations (its jit cache is keyed on shapes).
 _NODE_BUCKET = 256
+_SAME_ANGLE = 1e-6  # rad: orientations this close are one grid goal (float32 rounding of an angle)
 
 
 class GridSettings(NamedTuple):
@@ -143,8 +146,12 @@ def _task_grid(window: np.ndarray, n_k: int, n_abc, k_centre: float, abc_centre,
         vals = [_angle_values(window[d, 0], window[d, 1], n_abc[d], None, 1.0) for d in range(3)]
         orient = np.stack(np.meshgrid(*vals, indexing="ij"), -1).reshape(-1, 3)
         mid = 0.5 * (window[:, 0] + window[:, 1])
-        if not np.any(np.all(np.abs(orient - mid) <= 1e-12, axis=1)):
-            orient = np.concatenate([orient, mid[None]], axis=0)
+        # the middle, and the paper start's orientation where it left the middle (issue 14: it is
+        # feasible, so every task keeps at least one feasible grid goal; the same as a grid value or the
+        # middle, within float32 rounding of the paper start's angles)
+        for extra, tol in ((mid, 1e-12), (np.asarray(abc_centre, np.float64), _SAME_ANGLE)):
+            if not np.any(np.all(np.abs(orient - extra) <= tol, axis=1)):
+                orient = np.concatenate([orient, extra[None]], axis=0)
         return ks, orient
     dk = 0.5**r / n_k
     ks = np.mod(k_centre + (np.arange(n_k) - n_k // 2) * dk, 1.0)  # k_centre at j = n_k // 2

@@ -18,7 +18,6 @@ defaults (:data:`PIPELINE_DEFAULTS`).
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import time
 from typing import Any, Callable, Mapping, NamedTuple, Optional
@@ -29,12 +28,12 @@ import numpy as np
 
 from . import _ik
 from ._cih import cih_tour
-from ._collision import CollisionArrays, env_arrays, robot_collision_free
+from ._collision import CollisionArrays, env_arrays
 from ._config import CollisionSettings, Config, ConfigError
 from ._configuration import base_config, probe_goal
 from ._contour import positions, window_middle
 from ._entry_points import EntryPoints, ProblemArrays
-from ._goal import entry_goal
+from ._feasibility import _free
 from ._initial import initial_configurations
 from ._kinematics import fk
 from ._objective import Objective, tour_metrics
@@ -189,6 +188,7 @@ class Result:
     collision: CollisionSettings = CollisionSettings()
     removed_initial: int = 0  # colliding joint vectors the initial DP's check removed (variants included)
     removed_stage3: int = 0  # colliding joint vectors removed over every Stage-3 probe
+    start_deviations: tuple = ()  # StartDeviation: tasks the paper start moved off the window middle
 
     @property
     def task_names(self) -> list:
@@ -226,54 +226,76 @@ def problem_arrays(problem: Problem, robot, order, collision: Optional[Collision
     )
 
 
-@jax.jit
-def _sample_goals(tasks, tool_length, k):
-    """Contour points and middle-window goals at ``k (S,)`` of every task: ``(n, S, ...)``."""
-    n = tasks.coeffs.shape[0]
-    ti = jnp.broadcast_to(jnp.arange(n)[:, None], (n, k.shape[0]))
-    kk = jnp.broadcast_to(k[None, :], (n, k.shape[0]))
-    pts = positions(tasks, ti, kk)
-    abc = jnp.broadcast_to(window_middle(tasks)[:, None, :], (n, k.shape[0], 3))
-    p, R = entry_goal(tasks, ti, kk, abc[..., 0], abc[..., 1], abc[..., 2], tool_length)
-    return pts, p, R
+class StartDeviation(NamedTuple):
+    """A task whose paper start leaves the window middle (issue 14; README): at its CIH entry
+    point ``k`` the middle ``middle_deg`` is infeasible (``why``), so the start takes the
+    feasible orientation nearest to it, ``abc_deg`` (a, b, c in degrees)."""
+
+    task: str
+    k: float
+    abc_deg: tuple
+    middle_deg: tuple
+    why: str
+
+    def describe(self) -> str:
+        fmt = lambda v: "(" + ", ".join(f"{x:.1f}" for x in v) + ")"
+        return f"task {self.task!r} at k {self.k:.4f}: abc {fmt(self.abc_deg)} deg, not the middle {fmt(self.middle_deg)} ({self.why})"
 
 
-@functools.partial(jax.jit, static_argnames=("robot",))
-def _free(robot, q, coll):
-    return robot_collision_free(robot, q, coll)
+class InitialSolution(NamedTuple):
+    """The paper's initial solution (:func:`initial_solution`), tour order."""
+
+    order: np.ndarray  # (n,) task indices
+    prob: ProblemArrays
+    eps: EntryPoints
+    removed: int  # colliding joint vectors the initial DP's check removed (variants included)
+    deviations: tuple  # of StartDeviation, tour order
+
+
+def paper_initial(robot, problem: Problem, rba: RubberBand, samples: int = 64,
+                  collision: Optional[CollisionSettings] = None, ik_chunk: int = 2048) -> InitialSolution:
+    """The paper's baseline on the feasible part of every window.
+
+    Order and entry k by CIH + 2-opt over the contour points at ``samples`` evenly spaced k
+    where the window middle is feasible (:func:`jaxseq._feasibility.task_feasibility`: in
+    range, collision-free under ``collision``); a task whose middle is feasible at no k
+    offers CIH the k where some orientation of its window is, and starts at the feasible
+    orientation nearest to the middle there (a :class:`StartDeviation`).  Configurations by
+    the closed layered DP.  Raises :class:`ProblemError` (one line) for a task feasible
+    nowhere in its window.  ``ik_chunk``: poses per IK call of the window search.
+    """
+    from ._feasibility import middle_reason, task_feasibility
+
+    dtype = problem.tasks.coeffs.dtype
+    coll = None if collision is None else collision_arrays(problem, collision, dtype)
+    feas = task_feasibility(robot, problem, rba.ik, collision, coll, samples, ik_chunk)
+    pts = np.asarray(positions(problem.tasks, jnp.arange(problem.n_tasks)[:, None],
+                               jnp.asarray(feas.k, dtype)[None, :]))
+    # CIH sees the k with a feasible middle; only a task without one sees its other feasible k
+    cand_ok = np.where(feas.middle.any(1, keepdims=True), feas.middle, feas.feasible)
+    idx = [np.flatnonzero(cand_ok[t]) for t in range(problem.n_tasks)]
+    cih = cih_tour([pts[t][idx[t]] for t in range(problem.n_tasks)], problem.sequence)
+    order = np.asarray(cih.order)
+    s = np.array([idx[t][cih.entry_idx[t]] for t in order])
+    abc = feas.abc[order, s]
+    prob = problem_arrays(problem, robot, order)._replace(collision=coll)  # coll: built once, above
+    eps, removed = _initial_entry_points(robot, rba.ik, rba.objective, prob, jnp.asarray(feas.k[s], dtype),
+                                         jnp.asarray(abc, dtype))
+    mid = np.degrees(np.asarray(window_middle(problem.tasks), np.float64))
+    deviations = tuple(
+        StartDeviation(problem.task_names[t], float(feas.k[si]), tuple(np.degrees(abc[i]).tolist()),
+                       tuple(mid[t].tolist()), middle_reason(robot, problem, collision, feas, t, si))
+        for i, (t, si) in enumerate(zip(order, s)) if not feas.middle[t, si])
+    return InitialSolution(order, prob, eps, removed, deviations)
 
 
 def initial_solution(robot, problem: Problem, rba: RubberBand, samples: int = 64,
                      collision: Optional[CollisionSettings] = None, return_removed: bool = False):
-    """The paper's baseline.  Returns ``(order (n,), prob ProblemArrays, eps EntryPoints)``,
-    plus ``removed`` (colliding joint vectors the initial DP's check dropped) when
-    ``return_removed``.  ``collision``: the validity check (None: none)."""
-    dtype = problem.tasks.coeffs.dtype
-    k_grid = jnp.arange(samples, dtype=dtype) / samples
-    pts, p_goal, R_goal = _sample_goals(problem.tasks, jnp.asarray(problem.tool_length, dtype), k_grid)
-    n = pts.shape[0]
-    # CIH may only pick points whose middle-window goal the robot reaches (collision-free)
-    sols = _ik.ik_solve(robot, p_goal, R_goal, base_config(rba.ik))
-    reach_any = np.asarray(sols.valid.any(-1))
-    coll = None if collision is None else collision_arrays(problem, collision, dtype)
-    valid = sols.valid if coll is None else sols.valid & _free(robot, sols.q, coll)
-    reach = np.asarray(valid.any(-1))
-    unreachable = np.flatnonzero(~reach.any(1))
-    if unreachable.size:
-        t = unreachable[0]
-        why = ("every IK solution collides (collision margin "
-               f"{collision.margin_m:g} m)" if reach_any[t].any() else "no reachable node point")
-        raise ProblemError(f"{problem.path}: task {problem.task_names[t]!r}: {why} "
-                           f"at {samples} evenly spaced k with the window-middle orientation")
-    idx = [np.flatnonzero(reach[t]) for t in range(n)]
-    cands = [np.asarray(pts[t])[idx[t]] for t in range(n)]
-    cih = cih_tour(cands, problem.sequence)
-    order = np.asarray(cih.order)
-    k = np.array([idx[t][cih.entry_idx[t]] for t in order], np.float64) / samples
-    prob = problem_arrays(problem, robot, order)._replace(collision=coll)  # coll: built once, above
-    mid = window_middle(prob.tasks)
-    eps, removed = _initial_entry_points(robot, rba.ik, rba.objective, prob, jnp.asarray(k, dtype), mid)
-    return (order, prob, eps, removed) if return_removed else (order, prob, eps)
+    """The paper's baseline (:func:`paper_initial`).  Returns ``(order (n,), prob
+    ProblemArrays, eps EntryPoints)``, plus ``removed`` (colliding joint vectors the initial
+    DP's check dropped) when ``return_removed``.  ``collision``: the validity check (None: none)."""
+    init = paper_initial(robot, problem, rba, samples, collision)
+    return init[:4] if return_removed else init[:3]
 
 
 @jax.jit
@@ -318,6 +340,7 @@ class Start(NamedTuple):
     seconds: float  # wall time of the whole start, compile included
     paper_initial: Optional[dict]  # exact metrics of the paper's initial solution when the grid DP replaced it
     removed: int  # colliding joint vectors the initial DP's check removed
+    deviations: tuple = ()  # StartDeviation of every task the paper start moved off its window middle
 
 
 def start(robot, problem: Problem, rba: RubberBand, settings: OptimizerSettings,
@@ -327,18 +350,21 @@ def start(robot, problem: Problem, rba: RubberBand, settings: OptimizerSettings,
 
     Shared by :func:`optimize` and the sweeps (:mod:`jaxseq._sweep`).
     """
+    from ._feasibility import check_home
+
     t0 = time.perf_counter()
     coll = collision if collision is not None and collision.enabled else None
-    order, prob, eps0, removed = initial_solution(robot, problem, rba, settings.samples_per_contour, coll,
-                                                  return_removed=True)
-    paper_initial = None
+    check_home(robot, problem, coll)  # before any optimisation: the tour starts and ends there
+    init = paper_initial(robot, problem, rba, settings.samples_per_contour, coll, settings.grid_ik_chunk)
+    prob, eps0 = init.prob, init.eps
+    paper_metrics = None
     if settings.pipeline == "jaxseq":
         from ._global import global_initial_solution
 
-        paper_initial = dict(zip(("tspace", "cspace", "time"), (float(x) for x in _exact_metrics(prob, eps0))))
+        paper_metrics = dict(zip(("tspace", "cspace", "time"), (float(x) for x in _exact_metrics(prob, eps0))))
         eps0 = global_initial_solution(robot, prob, eps0, rba.objective, rba.ik, settings.grid())
     jax.block_until_ready(eps0)
-    return Start(order, prob, eps0, time.perf_counter() - t0, paper_initial, removed)
+    return Start(init.order, prob, eps0, time.perf_counter() - t0, paper_metrics, init.removed, init.deviations)
 
 
 def _metrics_dict(row) -> dict:
@@ -421,5 +447,5 @@ def optimize(problem: Problem, config: Optional[Config] = None, *, robot=None, r
         wall_time_s=hist[-1].wall_s, compile_time_s=compile_time, init_time_s=init_time,
         evaluations=evaluations, pipeline=settings.pipeline, polish=tuple(polish_infos), polish_time_s=polish_s,
         paper_initial=st.paper_initial, collision=collision, removed_initial=st.removed,
-        removed_stage3=removed_stage3,
+        removed_stage3=removed_stage3, start_deviations=st.deviations,
     )

@@ -1,4 +1,4 @@
-"""Instance files (JSON, DESIGN.md §4): loading, validation, and a reachability check.
+"""Instance files (JSON, DESIGN.md §4): loading and validation (feasibility: :mod:`jaxseq._feasibility`).
 
 ::
 
@@ -16,7 +16,7 @@
        "meshes": [{"name": "part", "file": "part.stl", "pos": [x, y, z], "scale": [1, 1, 1]}]}}
 
 Points and normals are in metres in the robot base frame; a contour is closed
-implicitly.  ``home``: optional joint vector (rad).  ``sequence``: optional fixed
+implicitly.  ``home``: optional joint vector, the KUKA axis values A1..A6 (rad).  ``sequence``: optional fixed
 order, as 0-based task indices or task names.  A task's ``window_deg`` (null:
 the instance's) follows DESIGN.md §1: ``a`` within [0, 180]; ``b`` and ``c`` are
 arcs on a circle, any ``lower <= upper`` with width <= 360 (signed ranges such as
@@ -76,7 +76,6 @@ MIN_POINT_SPACING = 1e-9
 MAX_NORMAL_TANGENT_COS = 0.95
 # a window range may be this far (deg) past its bounds: decimal rounding in files
 WINDOW_EPS_DEG = 1e-9
-REACH_CHUNK = 512  # poses per IK call of check_reachable
 
 
 class ProblemError(ValueError):
@@ -261,7 +260,7 @@ class Problem:
     """A loaded instance.  Angles of windows in degrees (as written), lengths in m.
 
     ``points[i]``, ``normals[i]`` (unit): ``(P_i, 3)``; ``windows_deg``:
-    ``(n_tasks, 3, 2)`` after any override; ``home``: ``(6,)`` rad or None;
+    ``(n_tasks, 3, 2)`` after any override; ``home``: ``(6,)`` rad (A1..A6) or None;
     ``sequence``: tuple of task indices or None; ``tasks``: the splines
     (:class:`jaxseq._contour.Tasks`, windows in rad); ``environment``: tuple of
     :class:`EnvGeom` (empty: no cell geometry).
@@ -459,7 +458,7 @@ def load_problem(path, window_override_deg=None, dtype=None) -> Problem:
     home = data.get("home")
     if home is not None:
         if not isinstance(home, list) or len(home) != 6:
-            fail(f"home: expected null or 6 joint angles (rad), got {_show(home)}")
+            fail(f"home: expected null or the 6 axis values A1..A6 (rad), got {_show(home)}")
         home = np.array([_number(x, f"home[{j}]", fail) for j, x in enumerate(home)])
     tasks_in = data["tasks"]
     if not isinstance(tasks_in, list) or not tasks_in:
@@ -505,49 +504,3 @@ def _middle_goals(tasks: Tasks, tool_length, n_k: int):
     ti = jnp.arange(tasks.n_tasks)[:, None]
     abc = window_middle(tasks)[:, None, :]  # (n_tasks, 1, 3)
     return entry_goal(tasks, ti, k[None, :], abc[..., 0], abc[..., 1], abc[..., 2], tool_length)
-
-
-def check_reachable(problem: Problem, robot, n_k: int = 64, ik=None, ik_config=None) -> np.ndarray:
-    """Check that every task has a reachable node point; return ``(n_tasks, n_k)`` bool.
-
-    Reachability is tested at ``n_k`` evenly spaced k with the window-middle
-    orientation, by ``ik(robot, p_goal, R_goal, ik_config)`` (default
-    :func:`jaxseq._ik.ik_solve`), whose result has a ``valid (*b, K)`` mask.
-    Raises :class:`ProblemError` naming the first task with no reachable point,
-    or a ``home`` outside the joint limits.
-    """
-    if problem.home is not None:
-        out = np.flatnonzero((problem.home < robot.q_lower) | (problem.home > robot.q_upper))
-        if out.size:
-            j = out[0]
-            raise ProblemError(
-                f"{problem.path}: home[{j}] = {problem.home[j]:g} rad is outside the joint limits "
-                f"[{robot.q_lower[j]:g}, {robot.q_upper[j]:g}]"
-            )
-    if ik is None:
-        from ._ik import ik_solve as ik
-    if ik_config is None:
-        from ._ik import IKConfig
-
-        ik_config = IKConfig()
-    p, R = middle_goals(problem, n_k)
-    p, R = np.asarray(p).reshape(-1, 3), np.asarray(R).reshape(-1, 3, 3)
-    # fixed-size chunks (the last padded with its first pose): one IK compilation
-    # serves every problem size
-    n = len(p)
-    reach = np.zeros(n, dtype=bool)
-    for start in range(0, n, REACH_CHUNK):
-        idx = np.arange(start, start + REACH_CHUNK)
-        idx = np.where(idx < n, idx, start)
-        sol = ik(robot, p[idx], R[idx], ik_config)
-        valid = np.asarray(sol.valid).any(axis=-1)
-        stop = min(start + REACH_CHUNK, n)
-        reach[start:stop] = valid[: stop - start]
-    reach = reach.reshape(problem.n_tasks, n_k)
-    for i, name in enumerate(problem.task_names):
-        if not reach[i].any():
-            raise ProblemError(
-                f"{problem.path}: tasks[{i}] ({name!r}): no node point is reachable "
-                f"(IK at {n_k} evenly spaced k, window-middle orientation)"
-            )
-    return reach

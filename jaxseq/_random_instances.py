@@ -1,7 +1,10 @@
 """Seeded random instances: small ones for the tests, varied ones for ``scripts/bench_quality.py``.
 
-Both write instance JSON (:mod:`jaxseq._problem`): circles and ellipses on tilted planes in
+They write instance JSON (:mod:`jaxseq._problem`): circles and ellipses on tilted planes in
 front of the KR 30 L16, inside its reach.  The same seed gives the same instance.
+:func:`low_near_instance` puts them low and close to the robot (issue 14), where the
+window-middle orientation is often infeasible (joint ranges, self-collision) while other
+orientations of the window are not.
 """
 
 from __future__ import annotations
@@ -37,6 +40,35 @@ def random_instance(seed: int, n_tasks: int = 4, n_points: int = 24, window=None
     return {
         "name": f"random_{seed}",
         "tool_length": float(rng.uniform(0.2, 0.3)),
+        "window_deg": window or {"a": [30, 150], "b": [-15, 15], "c": [0, 10]},
+        "home": None,
+        "tasks": tasks,
+        "sequence": None,
+    }
+
+
+def low_near_instance(seed: int, n_tasks: int = 4, n_points: int = 24, window=None,
+                      tool_length: float = 0.25) -> dict:
+    """Circles and ellipses of 20-60 mm low and close to the KR30, as instance JSON.
+
+    Contour centres 1.0-1.3 m from the base axis (A1), at azimuths within +-35 deg of the
+    x axis, 0.2-0.7 m high; planes tilted up to 25 deg; the paper's window unless
+    ``window`` is given; ``tool_length`` m (issue 14's cell: 0.25 m).
+    """
+    rng = np.random.default_rng(20_000 + seed)
+    tasks = []
+    for t in range(n_tasks):
+        r, phi = rng.uniform(1.0, 1.3), np.radians(rng.uniform(-35.0, 35.0))
+        centre = np.array([r * np.cos(phi), r * np.sin(phi), rng.uniform(0.2, 0.7)])
+        tilt = np.radians(rng.uniform(0, 25))
+        az = rng.uniform(0, 2 * np.pi)
+        ra, rb = rng.uniform(0.01, 0.03, size=2)
+        pts, normal = _ellipse(centre, tilt, az, ra, rb, n_points)
+        tasks.append({"name": f"t{t}", "points": pts.tolist(), "normals": [normal.tolist()] * n_points,
+                      "window_deg": None})
+    return {
+        "name": f"low_near_{seed}",
+        "tool_length": float(tool_length),
         "window_deg": window or {"a": [30, 150], "b": [-15, 15], "c": [0, 10]},
         "home": None,
         "tasks": tasks,

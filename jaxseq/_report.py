@@ -324,6 +324,9 @@ def result_summary(result, robot, extra: dict | None = None):
                        self=result.collision.self_check,
                        removed_initial=result.removed_initial, removed_stage3=result.removed_stage3),
         environment=environment_record(result.problem),
+        # tasks whose paper start (CIH + window middles) took another orientation: the middle is
+        # infeasible there (issue 14, a deviation from the paper; README)
+        start_deviations=[d._asdict() for d in result.start_deviations],
         history=[r._asdict() for r in result.history],
         entry_points=records,
     )

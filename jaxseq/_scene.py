@@ -80,13 +80,30 @@ def min_clearances(robot, environment, q, self_check: bool = True) -> np.ndarray
     pairs = pairs_env + (pairs_self if self_check else ())
     d = mujoco.MjData(m)
     out = np.full(len(q), DISTMAX)
-    box = int(mujoco.mjtGeom.mjGEOM_BOX)
     for k, qk in enumerate(np.asarray(q, np.float64)):
         d.qpos[:] = qk
         mujoco.mj_kinematics(m, d)
         for g1, g2 in pairs:
-            dist = mujoco.mj_geomDistance(m, d, g1, g2, DISTMAX, None)
-            if dist > 0 and m.geom_type[g2] == box and _segment_pierces_box(m, d, g1, g2):
-                dist = -m.geom_size[g1, 0]  # pierced: at least a radius deep
-            out[k] = min(out[k], dist)
+            out[k] = min(out[k], _pair_distance(m, d, g1, g2))
     return out
+
+
+def _pair_distance(m, d, g1: int, g2: int) -> float:
+    """Surface distance (m) of robot geom ``g1`` and geom ``g2`` at the kinematics in ``d``."""
+    dist = mujoco.mj_geomDistance(m, d, g1, g2, DISTMAX, None)
+    if dist > 0 and m.geom_type[g2] == int(mujoco.mjtGeom.mjGEOM_BOX) and _segment_pierces_box(m, d, g1, g2):
+        dist = -m.geom_size[g1, 0]  # pierced: at least a radius deep
+    return float(dist)
+
+
+def closest_pair(robot, environment, q, self_check: bool = True) -> tuple:
+    """The checked pair nearest to contact (or deepest in it) at ``q (6,)`` rad, by MuJoCo's
+    C distances: ``(distance m, geom name, geom name)``; environment objects by their
+    instance name, the robot's geoms by their MJCF name (``link_3_1``, ``base``)."""
+    m, pairs_self, pairs_env = _scene(robot, tuple(environment))
+    d = mujoco.MjData(m)
+    d.qpos[:] = np.asarray(q, np.float64)
+    mujoco.mj_kinematics(m, d)
+    dist, g1, g2 = min((_pair_distance(m, d, a, b), a, b) for a, b in pairs_env + (pairs_self if self_check else ()))
+    name = lambda g: mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g).removeprefix(ENV_PREFIX)
+    return dist, name(g1), name(g2)

@@ -67,6 +67,8 @@ def _run_one(cfg, robot, problem, settings, out, quiet):
     finally:
         if holder and "bar" in holder:
             holder["bar"].close()
+    for d in res.start_deviations:  # the paper start's deviations from the window middle (README)
+        print(f"{settings.pipeline} pipeline, paper start off the window middle: {d.describe()}")
     title = f"{problem.name}: min {cfg.metric} ({settings.pipeline} pipeline)"
     write_outputs(out, result_files(res, robot, title))
     return res

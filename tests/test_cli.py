@@ -81,7 +81,8 @@ def test_unreachable_task_is_a_one_line_error(tmp_path, capsys):
     cfg = _config(tmp_path, instance=data)
     assert cli.main(["run", str(cfg), "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "t2" in err[0] and "no reachable" in err[0]
+    assert len(err) == 1 and "'t2'" in err[0] and "no feasible configuration anywhere in its window" in err[0]
+    assert err[0].endswith("out of reach: no arm pose reaches any of these goals")
 
 
 def _box_around(point, half=0.35):
@@ -96,10 +97,31 @@ def test_task_where_everything_collides_is_a_one_line_error(tmp_path, capsys):
     normal = np.asarray(data["tasks"][2]["normals"][0])
     # a box around the wrist's place above task t2 (tool along the normal): every branch hits it
     data["environment"] = _box_around(t2.mean(axis=0) + 0.41 * normal, 0.15)
+    # t2's window is its middle only (other orientations would miss the box)
+    data["tasks"][2]["window_deg"] = {"a": [90, 90], "b": [0, 0], "c": [5, 5]}
     cfg = _config(tmp_path, instance=data)
     assert cli.main(["run", str(cfg), "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "'t2'" in err[0] and "every IK solution collides" in err[0], err
+    assert len(err) == 1 and "'t2'" in err[0] and "every in-range IK solution collides" in err[0], err
+    assert " vs cage at " in err[0], err  # the pair nearest to contact names the box
+    assert not (tmp_path / "out").exists()
+
+
+def test_out_of_range_home_refused_before_any_optimisation(tmp_path, capsys, monkeypatch):
+    """issue 14: a home outside the datasheet ranges is one line, before the initial solution
+    (nothing is compiled: the optimiser's start is replaced by a failure here)."""
+    from jaxseq import _optimize
+
+    def no_optimisation(*args, **kwargs):
+        raise AssertionError("the optimiser started")
+
+    monkeypatch.setattr(_optimize, "paper_initial", no_optimisation)
+    data = random_instance(11)
+    data["home"] = [0.0, -1.5, 1.5, 0.0, 10.0, 0.0]  # A5 = 10 rad, range +-130 deg
+    cfg = _config(tmp_path, instance=data)
+    assert cli.main(["run", str(cfg), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "inst.json: home[4] (A5) = 10 rad (573.0 deg) is outside its range [-130, 130] deg" in err[0]
     assert not (tmp_path / "out").exists()
 
 

@@ -7,7 +7,7 @@ import pytest
 from jaxseq import cli
 from jaxseq._config import ConfigError
 from jaxseq._optimize import OptimizerSettings
-from random_instances import random_instance, write_instance
+from random_instances import low_near_instance, random_instance, write_instance
 
 
 def test_pipeline_defaults_and_overrides():
@@ -22,8 +22,8 @@ def test_pipeline_defaults_and_overrides():
         OptimizerSettings.from_table({"polish_restarts": 0}, "x.toml")
 
 
-def test_compare_runs_both_pipelines(tmp_path, capsys):
-    write_instance(tmp_path / "inst.json", random_instance(11))
+def _compare_config(tmp_path, instance):
+    write_instance(tmp_path / "inst.json", instance)
     cfg = tmp_path / "exp.toml"
     cfg.write_text("""
 name = "compare_test"
@@ -44,6 +44,11 @@ polish_max_steps = 50
 polish_restarts = 3
 polish_learning_rate = 0.01
 """)
+    return cfg
+
+
+def test_compare_runs_both_pipelines(tmp_path, capsys):
+    cfg = _compare_config(tmp_path, random_instance(11))
     out = tmp_path / "cmp"
     assert cli.main(["run", str(cfg), "--out", str(out), "--quiet", "--compare"]) == 0
     text = capsys.readouterr().out
@@ -57,3 +62,27 @@ polish_learning_rate = 0.01
     assert ours["paper_initial"] == pytest.approx(paper["initial"], rel=1e-6)  # the same CIH start
     # the printed finals are the written ones
     assert f"{paper['final']['time']:.3f}" in text and f"{ours['final']['time']:.3f}" in text
+
+
+def test_low_near_instance_runs_in_both_pipelines(tmp_path, capsys):
+    """issue 14: contours low and close to the robot (the paper's window, 0.25 m tool, collision
+    on) where task t0's window middle collides at every k.  Neither pipeline refuses; the paper
+    start takes t0's nearest feasible orientation and says so, printed and in summary.json.
+    (The default grid and polish are cut down here for time; they do not decide feasibility:
+    the paper start's orientation is a goal of the grid.)"""
+    cfg = _compare_config(tmp_path, low_near_instance(1, 4))
+    out = tmp_path / "cmp"
+    assert cli.main(["run", str(cfg), "--out", str(out), "--quiet", "--compare"]) == 0
+    text = capsys.readouterr().out
+    for pipeline in ("paper", "jaxseq"):
+        s = json.loads((out / pipeline / "summary.json").read_text())
+        assert s["collision"]["enabled"] and s["final"]["time"] <= s["initial"]["time"]
+        dev = s["start_deviations"]
+        assert [d["task"] for d in dev] == ["t0"], dev
+        assert dev[0]["middle_deg"] == pytest.approx([90.0, 0.0, 5.0])
+        assert dev[0]["abc_deg"] != pytest.approx(dev[0]["middle_deg"])
+        assert dev[0]["why"].startswith("collision: every in-range IK solution collides")
+        assert f"{pipeline} pipeline, paper start off the window middle: task 't0' at k {dev[0]['k']:.4f}" in text
+        # written results are validated (ranges, goal, MuJoCo clearance); and every task is there
+        assert sorted(e["task"] for e in s["entry_points"]) == ["t0", "t1", "t2", "t3"]
+        assert all(e["min_clearance_m"] >= s["collision"]["margin_m"] - 1e-5 for e in s["entry_points"])

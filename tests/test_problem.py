@@ -10,7 +10,8 @@ import sys
 import numpy as np
 import pytest
 
-from jaxseq._problem import ProblemError, check_reachable, load_problem, middle_goals
+from jaxseq._feasibility import task_feasibility
+from jaxseq._problem import ProblemError, load_problem, middle_goals
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 INSTANCES = ROOT / "configs" / "instances"
@@ -74,7 +75,8 @@ def test_make_instances_is_deterministic(tmp_path):
 
 @pytest.fixture(scope="module")
 def reach(shipped, robot):
-    return {name: check_reachable(prob, robot, n_k=N_K) for name, prob in shipped.items()}
+    # no collision check: reachability in the joint ranges (the collision-aware runs: test_feasibility.py)
+    return {name: task_feasibility(robot, prob, n_k=N_K).middle for name, prob in shipped.items()}
 
 
 @pytest.mark.parametrize("name", ["test_a", "test_b"])
@@ -231,7 +233,7 @@ BAD_CASES = [
      r"tasks\[0\] \('c1'\)\.normals\[0\]: \(nearly\) parallel to the contour"),
     ("no tasks", lambda d: d.update(tasks=[]), r"tasks: expected a non-empty list"),
     ("duplicate task name", _set_task(2, "name", "c1"), r"tasks: task name 'c1' is used twice"),
-    ("home length", lambda d: d.update(home=[0, 0, 0]), r"home: expected null or 6 joint angles"),
+    ("home length", lambda d: d.update(home=[0, 0, 0]), r"home: expected null or the 6 axis values A1..A6"),
     ("home nan", lambda d: d.update(home=[0, 0, NAN, 0, 0, 0]), r"home\[2\]: expected a finite number"),
     ("sequence unknown name", lambda d: d.update(sequence=["c1", "c2", "c9"]), r"sequence\[2\]: no task named 'c9'"),
     ("sequence repeats", lambda d: d.update(sequence=[0, 1, 1]), r"sequence: must visit every task exactly once"),
@@ -293,19 +295,16 @@ def test_missing_file_and_bad_json(tmp_path):
 
 
 def test_unreachable_task_named(tmp_path, robot, reach):
-    """A contour 6 m away (beyond the 2.7 m reach): check_reachable names it.  Uses `reach`
-    only to run after the shipped check, which compiled the same IK shapes."""
+    """A contour 6 m away (beyond the 2.7 m reach), with its window middle only: the one
+    feasibility check names it and why.  Uses `reach` only to run after the shipped check,
+    which compiled the same middle-goal IK."""
     d = _mutated(_set_task(1, "points", _circle(x=6.0, y=0.1)))
+    d["tasks"][1]["window_deg"] = {"a": [90, 90], "b": [0, 0], "c": [5, 5]}
     path = _write(tmp_path, d)
     prob = load_problem(path)
     with pytest.raises(ProblemError) as err:
-        check_reachable(prob, robot, n_k=N_K)
+        task_feasibility(robot, prob, n_k=N_K, ik_chunk=N_K)  # 64 goals: one small chunk
     msg = str(err.value)
     assert "\n" not in msg and msg.startswith(f"{path}: ")
-    assert "tasks[1] ('c2'): no node point is reachable" in msg
-
-
-def test_home_outside_limits_named(tmp_path, robot):
-    path = _write(tmp_path, _mutated(lambda d: d.update(home=[0, 1.0, 0, 0, 0, 0])))  # A2 upper limit 35 deg
-    with pytest.raises(ProblemError, match=r"home\[1\] = 1 rad is outside the joint limits"):
-        check_reachable(load_problem(path), robot, n_k=N_K)
+    assert "tasks[1] ('c2'): no feasible configuration anywhere in its window" in msg
+    assert msg.endswith("out of reach: no arm pose reaches any of these goals")
