@@ -326,8 +326,7 @@ def krl_module(tour: Tour, name: str | None = None) -> tuple[str, str, str]:
     """``(module name, .src text, .dat text)`` of a tour, lines ending in CRLF like KSS files."""
     name = krl_name(tour.instance if name is None else name)
     n = sum(t.task is not None for t in tour.targets)
-    conv = ("E6AXIS joint targets in deg, KUKA axis convention "
-            "(A2 = q2 - 90, A3 = q3 + 90, A4 = -q4, A6 = -q6 of jaxseq's q)")
+    conv = "E6AXIS joint targets in deg: jaxseq's joint vector is the KUKA axis vector A1..A6 (no conversion)"
     dat = ["&ACCESS RVP", "&REL 1", f"DEFDAT {name}", *(f"; {h}" for h in tour.header), f"; {conv}"]
     for t in tour.targets:
         dat += [f"; {_describe(t, n)}", f"DECL E6AXIS {t.point}={_e6axis(t.axes_deg)}"]

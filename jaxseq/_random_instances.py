@@ -25,26 +25,38 @@ def _ellipse(centre, tilt, az, ra, rb, n_points):
     return centre + ra * np.cos(s)[:, None] * u + rb * np.sin(s)[:, None] * v, normal
 
 
-def random_instance(seed: int, n_tasks: int = 4, n_points: int = 24, window=None) -> dict:
-    """Circles and ellipses of 20-60 mm on tilted planes in front of the KR30, as instance JSON."""
-    rng = np.random.default_rng(seed)
+def _small_tasks(rng, n_tasks: int, n_points: int, centre) -> list:
+    """Circles and ellipses of 20-60 mm on planes tilted up to 25 deg around ``centre(rng)``
+    (3,) m, one draw per task (the draw order of every instance made with it)."""
     tasks = []
     for t in range(n_tasks):
-        centre = np.array([rng.uniform(1.35, 1.75), rng.uniform(-0.45, 0.45), rng.uniform(0.45, 0.75)])
+        c = centre(rng)
         tilt = np.radians(rng.uniform(0, 25))
         az = rng.uniform(0, 2 * np.pi)
         ra, rb = rng.uniform(0.01, 0.03, size=2)
-        pts, normal = _ellipse(centre, tilt, az, ra, rb, n_points)
+        pts, normal = _ellipse(c, tilt, az, ra, rb, n_points)
         tasks.append({"name": f"t{t}", "points": pts.tolist(), "normals": [normal.tolist()] * n_points,
                       "window_deg": None})
+    return tasks
+
+
+def _instance(name: str, tool_length: float, window, tasks: list) -> dict:
     return {
-        "name": f"random_{seed}",
-        "tool_length": float(rng.uniform(0.2, 0.3)),
+        "name": name,
+        "tool_length": float(tool_length),
         "window_deg": window or {"a": [30, 150], "b": [-15, 15], "c": [0, 10]},
         "home": None,
         "tasks": tasks,
         "sequence": None,
     }
+
+
+def random_instance(seed: int, n_tasks: int = 4, n_points: int = 24, window=None) -> dict:
+    """Circles and ellipses of 20-60 mm on tilted planes in front of the KR30, as instance JSON."""
+    rng = np.random.default_rng(seed)
+    centre = lambda g: np.array([g.uniform(1.35, 1.75), g.uniform(-0.45, 0.45), g.uniform(0.45, 0.75)])
+    tasks = _small_tasks(rng, n_tasks, n_points, centre)
+    return _instance(f"random_{seed}", rng.uniform(0.2, 0.3), window, tasks)
 
 
 def low_near_instance(seed: int, n_tasks: int = 4, n_points: int = 24, window=None,
@@ -55,25 +67,13 @@ def low_near_instance(seed: int, n_tasks: int = 4, n_points: int = 24, window=No
     x axis, 0.2-0.7 m high; planes tilted up to 25 deg; the paper's window unless
     ``window`` is given; ``tool_length`` m (issue 14's cell: 0.25 m).
     """
-    rng = np.random.default_rng(20_000 + seed)
-    tasks = []
-    for t in range(n_tasks):
-        r, phi = rng.uniform(1.0, 1.3), np.radians(rng.uniform(-35.0, 35.0))
-        centre = np.array([r * np.cos(phi), r * np.sin(phi), rng.uniform(0.2, 0.7)])
-        tilt = np.radians(rng.uniform(0, 25))
-        az = rng.uniform(0, 2 * np.pi)
-        ra, rb = rng.uniform(0.01, 0.03, size=2)
-        pts, normal = _ellipse(centre, tilt, az, ra, rb, n_points)
-        tasks.append({"name": f"t{t}", "points": pts.tolist(), "normals": [normal.tolist()] * n_points,
-                      "window_deg": None})
-    return {
-        "name": f"low_near_{seed}",
-        "tool_length": float(tool_length),
-        "window_deg": window or {"a": [30, 150], "b": [-15, 15], "c": [0, 10]},
-        "home": None,
-        "tasks": tasks,
-        "sequence": None,
-    }
+
+    def centre(g):
+        r, phi = g.uniform(1.0, 1.3), np.radians(g.uniform(-35.0, 35.0))
+        return np.array([r * np.cos(phi), r * np.sin(phi), g.uniform(0.2, 0.7)])
+
+    tasks = _small_tasks(np.random.default_rng(20_000 + seed), n_tasks, n_points, centre)
+    return _instance(f"low_near_{seed}", tool_length, window, tasks)
 
 
 def write_instance(path, data: dict):
@@ -104,11 +104,4 @@ def benchmark_instance(seed: int, n_tasks: int) -> dict:
                   "b": [-half_b, half_b], "c": [0.0, float(rng.choice([0.0, 10.0, 20.0]))]}
         tasks.append({"name": f"t{t}", "points": pts.tolist(), "normals": [normal.tolist()] * n_points,
                       "window_deg": window})
-    return {
-        "name": f"bench_{seed}_{n_tasks}",
-        "tool_length": float(rng.uniform(0.2, 0.3)),
-        "window_deg": {"a": [30, 150], "b": [-15, 15], "c": [0, 10]},
-        "home": None,
-        "tasks": tasks,
-        "sequence": None,
-    }
+    return _instance(f"bench_{seed}_{n_tasks}", rng.uniform(0.2, 0.3), None, tasks)

@@ -81,6 +81,12 @@ def _load_run(run_dir: pathlib.Path):
         names = [e["task"] for e in s["entry_points"]]
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
         raise RenderError(f"{path}: not a jaxseq summary ({type(e).__name__}: {e})") from None
+    from ._export import JOINT_CONVENTION
+
+    if s.get("joint_convention") != JOINT_CONVENTION:  # its q would pose the model wrongly
+        raise RenderError(f"{path}: joint_convention: expected {JOINT_CONVENTION!r}, got "
+                          f"{s.get('joint_convention')!r}: a summary of an older jaxseq whose joint vector was "
+                          "not the KUKA axis vector; rerun `jaxseq run`")
     return s, q, names
 
 

@@ -67,11 +67,16 @@ def _run_one(cfg, robot, problem, settings, out, quiet):
     finally:
         if holder and "bar" in holder:
             holder["bar"].close()
-    for d in res.start_deviations:  # the paper start's deviations from the window middle (README)
-        print(f"{settings.pipeline} pipeline, paper start off the window middle: {d.describe()}")
+    _print_deviations(res)
     title = f"{problem.name}: min {cfg.metric} ({settings.pipeline} pipeline)"
     write_outputs(out, result_files(res, robot, title))
     return res
+
+
+def _print_deviations(res) -> None:
+    """The paper start's tasks off the window middle (issue 14, README), one line each."""
+    for d in res.start_deviations:
+        print(f"{res.pipeline} pipeline, paper start off the window middle: {d.describe()}")
 
 
 # [optimizer] keys of the paper's method itself; --compare gives the paper run only these
@@ -141,6 +146,7 @@ def cmd_init(args) -> int:
     out = pathlib.Path(args.out) if args.out else cfg.output_dir.with_name(cfg.output_dir.name + "_init")
     how = "CIH + 2-opt + DP" if settings.pipeline == "paper" else "CIH + 2-opt, then the grid DP"
     write_outputs(out, result_files(res, robot, f"{problem.name}: initial solution ({how})"))
+    _print_deviations(res)
     m = res.initial
     print(f"initial solution of {problem.name}: tspace {m['tspace']:.4f} m, cspace {m['cspace']:.4f} rad, "
           f"time {m['time']:.4f} s ({res.init_time_s:.2f} s) -> {out}")

@@ -114,8 +114,8 @@ def main() -> None:
                     r = dict(_run(problem, cfg, robot, pipeline, iters), cold_wall_s=r["wall_s"])
                 row[pipeline] = r
         except jaxseq.ProblemError as e:
-            # a generated instance the paper's start cannot begin (a task with no collision-free
-            # window-middle goal): reported, and replaced by a fresh draw of the same size
+            # a generated instance with a task feasible nowhere in its window (issue 14: a window
+            # middle infeasible everywhere no longer refuses): reported, replaced by a fresh draw
             if not label.startswith("random"):
                 raise
             print(f"{label:<11}{row['n']:>3} skipped: {e}", flush=True)

@@ -40,6 +40,17 @@ def test_not_a_run_folder(tmp_path, capsys):
     assert len(err) == 1 and "summary.json: not found" in err[0]
 
 
+def test_old_joint_convention_refused(run_dir, capsys):
+    """issue 14: a summary written before the KUKA axis convention would pose the model wrongly."""
+    s = json.loads((run_dir / "summary.json").read_text())
+    del s["joint_convention"]
+    (run_dir / "summary.json").write_text(json.dumps(s))
+    assert cli.main(["render", str(run_dir)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "joint_convention: expected 'kuka', got None" in err[0], err
+    assert sorted(p.name for p in run_dir.iterdir()) == ["summary.json"]  # nothing written
+
+
 def test_render_tiny_images(run_dir):
     """In a subprocess without MUJOCO_GL: MuJoCo picks its GL backend when first imported,
     so this checks that the `jaxseq` package chooses EGL before that happens."""
