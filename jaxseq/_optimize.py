@@ -226,6 +226,9 @@ def problem_arrays(problem: Problem, robot, order, collision: Optional[Collision
     )
 
 
+_positions = jax.jit(positions)  # contour points (n, S, 3) m of tasks (n, 1) at k (1, S)
+
+
 class StartDeviation(NamedTuple):
     """A task whose paper start leaves the window middle (issue 14; README): at its CIH entry
     point ``k`` the middle ``middle_deg`` is infeasible (``why``), so the start takes the
@@ -269,8 +272,8 @@ def paper_initial(robot, problem: Problem, rba: RubberBand, samples: int = 64,
     dtype = problem.tasks.coeffs.dtype
     coll = None if collision is None else collision_arrays(problem, collision, dtype)
     feas = task_feasibility(robot, problem, rba.ik, collision, coll, samples, ik_chunk)
-    pts = np.asarray(positions(problem.tasks, jnp.arange(problem.n_tasks)[:, None],
-                               jnp.asarray(feas.k, dtype)[None, :]))
+    pts = np.asarray(_positions(problem.tasks, jnp.arange(problem.n_tasks)[:, None],
+                                jnp.asarray(feas.k, dtype)[None, :]))
     # CIH sees the k with a feasible middle; only a task without one sees its other feasible k
     cand_ok = np.where(feas.middle.any(1, keepdims=True), feas.middle, feas.feasible)
     idx = [np.flatnonzero(cand_ok[t]) for t in range(problem.n_tasks)]
