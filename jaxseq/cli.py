@@ -92,9 +92,16 @@ def _run_one(cfg, robot, problem, settings, out, quiet):
     finally:
         if holder and "bar" in holder:
             holder["bar"].close()
+    _print_deviations(res)
     title = f"{problem.name}: min {cfg.metric} ({settings.pipeline} pipeline)"
     _note_removed(out, write_outputs(out, result_files(res, robot, title), keep=()))
     return res
+
+
+def _print_deviations(res) -> None:
+    """The paper start's tasks off the window middle (issue 14, README), one line each."""
+    for d in res.start_deviations:
+        print(f"{res.pipeline} pipeline, paper start off the window middle: {d.describe()}")
 
 
 # [optimizer] keys of the paper's method itself; --compare gives the paper run only these
@@ -184,6 +191,7 @@ def cmd_init(args) -> int:
         # its own status: no stop rule ended it (and no convergence plot: nothing iterated)
         files = result_files(res, robot, f"{problem.name}: initial solution ({how})", extra=dict(status=INIT_STATUS))
         _note_removed(out, write_outputs(out, files, keep=()))
+    _print_deviations(res)
     m = res.initial
     print(f"initial solution of {problem.name}: tspace {m['tspace']:.4f} m, cspace {m['cspace']:.4f} rad, "
           f"time {m['time']:.4f} s ({res.init_time_s:.2f} s) -> {out}")
