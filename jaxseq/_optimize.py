@@ -29,7 +29,7 @@ import numpy as np
 from . import _ik
 from ._cih import cih_tour
 from ._collision import CollisionArrays, env_arrays
-from ._config import CollisionSettings, Config, ConfigError, Spec, _Reader
+from ._config import CollisionSettings, Config, Spec, _Reader
 from ._configuration import base_config, probe_goal
 from ._contour import positions, window_middle
 from ._entry_points import EntryPoints, ProblemArrays
