@@ -73,20 +73,58 @@ def _segment_pierces_box(m, d, g_capsule, g_box) -> bool:
     return True
 
 
-def min_clearances(robot, environment, q, self_check: bool = True) -> np.ndarray:
+def _lower_bounds(m, d, pairs: np.ndarray) -> np.ndarray:
+    """Cheap lower bounds ``(P,)`` m of the surface distance of ``pairs (P, 2)`` geom ids
+    (first: a robot capsule) at the current ``d``: the capsule's bounding sphere
+    (``geom_rbound`` about its centre) against a box's exact point-box distance, else
+    against the other geom's bounding sphere.  Valid for every geom type; a pair whose
+    bound is positive cannot touch, so a box cannot be pierced either."""
+    g1, g2 = pairs[:, 0], pairs[:, 1]
+    rel = d.geom_xpos[g1] - d.geom_xpos[g2]  # (P, 3) world
+    sphere = np.linalg.norm(rel, axis=1) - m.geom_rbound[g1] - m.geom_rbound[g2]
+    R = d.geom_xmat[g2].reshape(-1, 3, 3)
+    local = np.einsum("pji,pj->pi", R, rel)  # capsule centre in the box frame
+    outside = np.linalg.norm(np.maximum(np.abs(local) - m.geom_size[g2], 0.0), axis=1) - m.geom_rbound[g1]
+    return np.where(m.geom_type[g2] == int(mujoco.mjtGeom.mjGEOM_BOX), np.maximum(sphere, outside), sphere)
+
+
+class Clearance:
+    """The checked pairs of ``environment`` (tuple of EnvGeom) with one scratch ``MjData``
+    (creating one costs ~0.9 ms, more than a whole verdict): for callers that ask for
+    many single configurations, e.g. :mod:`jaxseq.reference`'s Stage 3.  Not thread-safe."""
+
+    def __init__(self, robot, environment, self_check: bool = True):
+        self.m, pairs_self, pairs_env = _scene(robot, tuple(environment))
+        self.pairs = np.array(pairs_env + (pairs_self if self_check else ()), dtype=np.int64).reshape(-1, 2)
+        self.d = mujoco.MjData(self.m)
+
+    def __call__(self, q, cutoff: float | None = None) -> np.ndarray:
+        """Minimum surface distance ``(n,)`` m of each ``q (n, 6)`` rad; see :func:`min_clearances`."""
+        m, d = self.m, self.d
+        q = np.asarray(q, np.float64).reshape(-1, 6)
+        out = np.full(len(q), DISTMAX)
+        box = int(mujoco.mjtGeom.mjGEOM_BOX)
+        for k, qk in enumerate(q):
+            d.qpos[:] = qk
+            mujoco.mj_kinematics(m, d)
+            near = self.pairs if cutoff is None else self.pairs[_lower_bounds(m, d, self.pairs) < cutoff]
+            if len(near) < len(self.pairs):
+                out[k] = min(cutoff, DISTMAX)  # the skipped pairs: at least cutoff
+            for g1, g2 in near:
+                dist = mujoco.mj_geomDistance(m, d, g1, g2, DISTMAX, None)
+                if dist > 0 and m.geom_type[g2] == box and _segment_pierces_box(m, d, g1, g2):
+                    dist = -m.geom_size[g1, 0]  # pierced: at least a radius deep
+                out[k] = min(out[k], dist)
+        return out
+
+
+def min_clearances(robot, environment, q, self_check: bool = True, cutoff: float | None = None) -> np.ndarray:
     """Minimum surface distance (m, float64; negative: penetration) of each ``q (n, 6)`` rad
-    over the checked pairs, by MuJoCo's ``mj_geomDistance``."""
-    m, pairs_self, pairs_env = _scene(robot, tuple(environment))
-    pairs = pairs_env + (pairs_self if self_check else ())
-    d = mujoco.MjData(m)
-    out = np.full(len(q), DISTMAX)
-    box = int(mujoco.mjtGeom.mjGEOM_BOX)
-    for k, qk in enumerate(np.asarray(q, np.float64)):
-        d.qpos[:] = qk
-        mujoco.mj_kinematics(m, d)
-        for g1, g2 in pairs:
-            dist = mujoco.mj_geomDistance(m, d, g1, g2, DISTMAX, None)
-            if dist > 0 and m.geom_type[g2] == box and _segment_pierces_box(m, d, g1, g2):
-                dist = -m.geom_size[g1, 0]  # pierced: at least a radius deep
-            out[k] = min(out[k], dist)
-    return out
+    over the checked pairs, by MuJoCo's ``mj_geomDistance``.
+
+    ``cutoff`` (m): when given, pairs whose cheap lower bound (:func:`_lower_bounds`) is at
+    least ``cutoff`` are skipped, so a value below ``cutoff`` is exact and a value at or
+    above it only says "at least ``cutoff``" (the verdict ``>= cutoff`` is exact and ~10x
+    faster: most pairs are far apart).  None: every pair, exact values.
+    """
+    return Clearance(robot, environment, self_check)(q, cutoff)
