@@ -189,6 +189,7 @@ class Result:
     collision: CollisionSettings = CollisionSettings()
     removed_initial: int = 0  # colliding joint vectors the initial DP's check removed (variants included)
     removed_stage3: int = 0  # colliding joint vectors removed over every Stage-3 probe
+    engine: str = "jax"  # the rubber band's: "jax", or "reference" (jaxseq run --reference)
 
     @property
     def task_names(self) -> list:

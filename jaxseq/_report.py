@@ -1,6 +1,8 @@
 """Results of a run: validation, ``summary.json``, ``history.csv``, pictures, Table I.
 
-Everything written is validated first (:func:`validate_entry_points`): window holds,
+Everything written is validated first (:func:`reported_entry_points`): every angle inside
+its window (float32 rounding of a bound, ``WINDOW_ROUND_TOL``, clipped onto it; the goal is
+then computed from the clipped angles),
 joints inside their limits, FK(q) by MuJoCo's C kinematics in float64 within 1e-5 m
 and 1e-4 rad of the goal, no NaN, and (collision check on) every chosen configuration
 keeps the margin from the environment (and itself) by MuJoCo's C distances,
@@ -26,7 +28,10 @@ import numpy as np
 
 GOAL_TOL_POS = 1e-5  # m: the acceptance of IK (issue 3), re-checked in float64
 GOAL_TOL_ROT = 1e-4  # rad
-WINDOW_TOL = 1e-9  # rad: the window is closed; allow float rounding on its bounds
+# rad: an angle this far past its window's bound is the float32 rounding of an accepted
+# probe (ulp 2.4e-7 rad at 150 deg, the bound itself rounded by half of one, the probe's
+# sum abc + step by another); it is clipped onto the bound, farther out is an error
+WINDOW_ROUND_TOL = 1e-6
 LIMIT_TOL = 1e-9  # rad
 # m: the kernel's distances are exact (capsules, boxes) or lower bounds within 2.4e-5 m
 # (cylinders), MuJoCo's convex solver is within ~1e-6 m (tests/test_collision.py), so a
@@ -46,11 +51,28 @@ def _rot_angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
     return float(np.arctan2(np.linalg.norm(v), 0.5 * (np.trace(E) - 1.0)))
 
 
-def entry_point_records(robot, task_names: Sequence[str], eps, node_frames, goals, windows_rad) -> list:
+def window_clipped(task_names: Sequence[str], abc, windows_deg) -> np.ndarray:
+    """The reported angles ``(n, 3)`` rad, float64: ``abc (n, 3)`` rad clipped into the
+    windows ``windows_deg (n, 3, 2)`` (the instance's, in degrees as written).  Raises
+    :class:`ResultError` for an angle more than ``WINDOW_ROUND_TOL`` outside."""
+    abc = np.asarray(abc, np.float64)
+    w = np.radians(np.asarray(windows_deg, np.float64))
+    for i, name in enumerate(task_names):
+        for j, axis in enumerate("abc"):
+            if not (w[i, j, 0] - WINDOW_ROUND_TOL <= abc[i, j] <= w[i, j, 1] + WINDOW_ROUND_TOL):
+                raise ResultError(
+                    f"entry point {i} (task {name!r}): {axis} = {math.degrees(abc[i, j]):.6f} deg outside its "
+                    f"window [{windows_deg[i][j][0]:.6f}, {windows_deg[i][j][1]:.6f}]")
+    return np.clip(abc, w[..., 0], w[..., 1])
+
+
+def entry_point_records(robot, task_names: Sequence[str], eps, node_frames, goals, windows_deg) -> list:
     """Validated per-entry-point records in tour order.
 
-    ``node_frames``, ``goals``: ``(n, 4, 4)``; ``windows_rad``: ``(n, 3, 2)``; ``eps``
-    an :class:`~jaxseq._entry_points.EntryPoints` in tour order.
+    ``node_frames``, ``goals``: ``(n, 4, 4)`` of the angles ``eps.abc`` (rad, already
+    :func:`window_clipped`); ``windows_deg``: ``(n, 3, 2)`` degrees; ``eps`` an
+    :class:`~jaxseq._entry_points.EntryPoints` in tour order.  The reported degrees are
+    clipped into the windows too (radians -> degrees may round past a bound by an ulp).
     """
     m = robot.mj_model
     d = mujoco.MjData(m)
@@ -63,13 +85,11 @@ def entry_point_records(robot, task_names: Sequence[str], eps, node_frames, goal
         vals = np.concatenate([[k[i]], abc[i], q[i], node_frames[i].ravel(), goals[i].ravel()])
         if not np.all(np.isfinite(vals)):
             raise ResultError(f"{where}: NaN or infinite value in the result")
-        w = windows_rad[i]
-        for j, axis in enumerate("abc"):
-            if not (w[j, 0] - WINDOW_TOL <= abc[i, j] <= w[j, 1] + WINDOW_TOL):
-                raise ResultError(
-                    f"{where}: {axis} = {math.degrees(abc[i, j]):.6f} deg outside its window "
-                    f"[{math.degrees(w[j, 0]):.6f}, {math.degrees(w[j, 1]):.6f}]"
-                )
+        w = np.asarray(windows_deg[i], np.float64)
+        deg = np.degrees(abc[i])
+        if not np.all((w[:, 0] - math.degrees(WINDOW_ROUND_TOL) <= deg) & (deg <= w[:, 1] + math.degrees(WINDOW_ROUND_TOL))):
+            raise ResultError(f"{where}: angles {deg.tolist()} deg outside their windows {w.tolist()}")
+        deg = np.clip(deg, w[:, 0], w[:, 1])
         if np.any(q[i] < robot.q_lower - LIMIT_TOL) or np.any(q[i] > robot.q_upper + LIMIT_TOL):
             raise ResultError(f"{where}: configuration outside the joint limits: {q[i].tolist()}")
         d.qpos[:] = q[i]
@@ -82,7 +102,7 @@ def entry_point_records(robot, task_names: Sequence[str], eps, node_frames, goal
             raise ResultError(f"{where}: FK(q) misses the goal by {dp:.3g} m / {dr:.3g} rad")
         records.append(dict(
             task=name, k=float(k[i]),
-            a_deg=math.degrees(abc[i, 0]), b_deg=math.degrees(abc[i, 1]), c_deg=math.degrees(abc[i, 2]),
+            a_deg=float(deg[0]), b_deg=float(deg[1]), c_deg=float(deg[2]),
             q=q[i].tolist(), node_frame=node_frames[i].tolist(), goal=goals[i].tolist(),
             goal_error_m=dp, goal_error_rad=dr,
         ))
@@ -286,12 +306,20 @@ def environment_record(problem) -> list:
                  mesh=None if g.mesh is None else str(g.mesh)) for g in problem.environment]
 
 
+def reported_entry_points(robot, problem, order, task_names, eps) -> list:
+    """Validated records of the entry points ``eps`` (tour ``order``): angles clipped into
+    the instance's windows (:func:`window_clipped`), node frames and goals recomputed in
+    float64 from the CLIPPED angles, and FK(q) checked against those goals."""
+    windows_deg = np.asarray(problem.windows_deg, np.float64)[np.asarray(order)]
+    eps = eps._replace(abc=window_clipped(task_names, eps.abc, windows_deg))
+    frames, goals = _frames_and_goals(problem, order, eps)
+    return entry_point_records(robot, task_names, eps, frames, goals, windows_deg)
+
+
 def result_summary(result, robot, extra: dict | None = None):
     """Validated ``(summary dict, entry-point records)`` of a :class:`jaxseq._optimize.Result`."""
     names = result.task_names
-    frames, goals = _frames_and_goals(result.problem, result.order, result.final_eps)
-    windows = np.asarray(result.prob.tasks.window, np.float64)
-    records = entry_point_records(robot, names, result.final_eps, frames, goals, windows)
+    records = reported_entry_points(robot, result.problem, result.order, names, result.final_eps)
     check_clearance(robot, result.problem, result.collision, names, np.asarray(result.final_eps.q), records)
     for label, m in (("initial", result.initial), ("final", result.final)):
         if not all(math.isfinite(v) for v in m.values()):
@@ -303,6 +331,7 @@ def result_summary(result, robot, extra: dict | None = None):
         cspace_weight=result.objective.cspace_weight,
         objective=result.objective.describe(),
         pipeline=result.pipeline,
+        engine=result.engine,
         polish=[p._asdict() for p in result.polish],
         polish_time_s=result.polish_time_s,
         paper_initial=result.paper_initial,

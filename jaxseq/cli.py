@@ -1,4 +1,4 @@
-"""The ``jaxseq`` command line: ``jaxseq run [CONFIG] [--out DIR] [--compare]``, ``jaxseq init CONFIG``,
+"""The ``jaxseq`` command line: ``jaxseq run [CONFIG] [--out DIR] [--compare | --reference]``, ``jaxseq init CONFIG``,
 ``jaxseq sweep CONFIG``, ``jaxseq export RUN_DIR``, ``jaxseq render RUN_DIR``."""
 
 from __future__ import annotations
@@ -52,8 +52,9 @@ def _progress(total: int, quiet: bool):
     return holder, callback
 
 
-def _run_one(cfg, robot, problem, settings, out, quiet):
+def _run_one(cfg, robot, problem, settings, out, quiet, engine="jax"):
     from jaxseq._optimize import optimize
+    from jaxseq._reference_engine import optimize_reference
     from jaxseq._report import result_files, write_outputs
 
     rba = settings.rubber_band(cfg.metric, cfg.ik_config(), cfg.stop)
@@ -63,11 +64,16 @@ def _run_one(cfg, robot, problem, settings, out, quiet):
               f"pipeline {settings.pipeline}; initial solution and compile ...", file=sys.stderr)
     holder, callback = _progress(total, quiet)
     try:
-        res = optimize(problem, cfg, robot=robot, rba=rba, settings=settings, callback=callback)
+        if engine == "reference":
+            res = optimize_reference(problem, robot=robot, rba=rba, settings=settings, collision=cfg.collision,
+                                     ik_config=cfg.ik_config(), callback=callback)
+        else:
+            res = optimize(problem, cfg, robot=robot, rba=rba, settings=settings, callback=callback)
     finally:
         if holder and "bar" in holder:
             holder["bar"].close()
-    title = f"{problem.name}: min {cfg.metric} ({settings.pipeline} pipeline)"
+    title = f"{problem.name}: min {cfg.metric} ({settings.pipeline} pipeline" + (
+        ", jaxseq.reference)" if engine == "reference" else ")")
     write_outputs(out, result_files(res, robot, title))
     return res
 
@@ -78,6 +84,7 @@ _PAPER_KEYS = ("samples_per_contour", "dk0", "dk_min", "stall_rtol", "orientatio
 
 def cmd_run(args) -> int:
     import jaxseq
+    from jaxseq._config import ConfigError
     from jaxseq._optimize import OptimizerSettings
     from jaxseq._report import table_compare, table_one
     from jaxseq._rubber_band import Status
@@ -87,6 +94,8 @@ def cmd_run(args) -> int:
     problem = cfg.load_problem()
     settings = OptimizerSettings.from_table(cfg.optimizer, str(cfg.path))
     out = pathlib.Path(args.out) if args.out else cfg.output_dir
+    if args.reference and args.compare:
+        raise ConfigError("--reference with --compare: jaxseq.reference does not implement the jaxseq pipeline")
     if args.compare:
         paper_table = {k: v for k, v in cfg.optimizer.items() if k in _PAPER_KEYS}
         paper_table["pipeline"] = "paper"
@@ -100,8 +109,9 @@ def cmd_run(args) -> int:
         print(table_compare(f"Test {problem.name}, objective: {cfg.metric} (results in {out})",
                             runs["paper"].initial, runs["paper"], runs["jaxseq"]))
         return 0
-    res = _run_one(cfg, robot, problem, settings, out, args.quiet)
-    extra = [("Pipeline", settings.pipeline)]
+    engine = "reference" if args.reference else "jax"
+    res = _run_one(cfg, robot, problem, settings, out, args.quiet, engine)
+    extra = [("Pipeline", settings.pipeline), ("Engine", engine)]
     if res.paper_initial:  # the jaxseq pipeline's initial column is its grid-DP start
         m = res.paper_initial
         extra.append(("Paper initial solution (CIH + DP)",
@@ -120,7 +130,8 @@ def _collision_line(res) -> str:
         return "off"
     return (f"margin {c.margin_m:g} m, self {'on' if c.self_check else 'off'}, "
             f"{len(res.problem.environment)} environment objects; removed {res.removed_initial} candidate "
-            f"solutions in the paper's initial DP, {res.removed_stage3} in Stage 3 probes")
+            f"solutions in the paper's initial DP, {res.removed_stage3} in Stage 3 probes"
+            + (" (checked in cost order up to the first clear one)" if res.engine == "reference" else ""))
 
 
 def cmd_init(args) -> int:
@@ -173,6 +184,9 @@ def main(argv=None) -> int:
     r.add_argument("--compare", action="store_true",
                    help="run the paper and the jaxseq pipeline, print both in one Table I, "
                         "write each into OUT/paper and OUT/jaxseq")
+    r.add_argument("--reference", action="store_true",
+                   help="the same initial solution, then jaxseq.reference (sequential NumPy, closed-form IK) "
+                        "as the rubber band; paper pipeline only")
     r.set_defaults(fn=cmd_run)
     i = sub.add_parser("init", help="compute and write the paper's initial solution only")
     i.add_argument("config", help="experiment TOML file")

@@ -24,7 +24,20 @@ of equal-cost IK solutions (a tie goes to the first):
   ``max_iters`` iterations.
 * Stage 3 (Alg. 4): goal pose, every in-limit IK solution (2pi variants of the joints
   spanning more than a turn included when enabled), the one with least cost to both
-  neighbours' configurations; unreachable costs ``inf``.
+  neighbours' configurations; unreachable costs ``inf``.  With a validity rule
+  (:class:`ClearanceRule`, jaxseq's collision check) the least-cost VALID solution: the
+  candidates are checked in cost order up to the first valid one (the same choice as an
+  argmin over the valid set, ties to the first), and a probe without one costs ``inf``.
+* Validity (jaxseq/_collision.py, _configuration.py): a joint vector is invalid when a
+  checked pair is closer than the margin; the pairs are the collision model's
+  (:func:`jaxseq._collision.robot_collision_model`: self pairs when self-collision is on,
+  links 2-6 against the base, every robot capsule against every environment geom), an
+  environment mesh counts as the stand-in box the JAX kernel checks; the distances are
+  MuJoCo's C ``mj_geomDistance`` in float64 (:class:`jaxseq._scene.Clearance`), not the
+  JAX kernel.
+* Stopping (jaxseq/_rubber_band.py): ``max_iterations``, ``max_time_s`` (checked before
+  each iteration), ``rel_tol`` (after every whole sweep of ``n`` iterations: stop when it
+  improved the cost by at most ``rel_tol`` of its start), Ctrl-C keeps the best tour.
 
 The closed-form IK is derived from the robot model's own chain (:attr:`Robot.chain`,
 read from the MJCF), by the product of exponentials and Paden-Kahan sub-problems:
@@ -37,6 +50,8 @@ Public interface::
     ik.fk(q) -> (p (3,), R (3, 3));  ik.base_solutions(p, R) -> (m, 6);  ik.solutions(p, R, include_2pi)
     tour_metrics(q (n, 6), p (n, 3), v_max, a_max, home_q=None, home_p=None) -> {tspace, cspace, time}
     reference_optimize(robot, problem, order, eps0, metric, max_iterations, ...) -> (eps, history, wall_s)
+    reference_run(...) -> RefRun (eps, history, wall_s, status, evaluations, checked, rejected)
+    ClearanceRule(robot, environment, margin_m, self_check)(q (6,)) -> bool
 """
 
 from __future__ import annotations
@@ -390,6 +405,8 @@ class _Ctx(NamedTuple):
     v_max: np.ndarray
     a_max: np.ndarray
     s: ReferenceSettings
+    valid: Optional[Callable[[np.ndarray], bool]] = None  # joint vector (6,) rad -> valid?
+    tally: Optional[list] = None  # [validity checks, rejected] over the run
 
 
 def _pair(ctx: _Ctx, q0, q1, p0, p1):
@@ -447,8 +464,16 @@ def _stage3(ctx: _Ctx, nb: _Neighbours, i: int, k: float, abc) -> _Probe:
     if len(sols) == 0:
         return _Probe(math.inf, None, p_goal)
     edge = _pair(ctx, nb.q_prev, sols, nb.p_prev, p_goal) + _pair(ctx, sols, nb.q_next, p_goal, nb.p_next)
-    j = int(np.argmin(edge))
-    return _Probe(nb.others + float(edge[j]), sols[j], p_goal)
+    if ctx.valid is None:
+        j = int(np.argmin(edge))
+        return _Probe(nb.others + float(edge[j]), sols[j], p_goal)
+    # the least-cost valid solution: checking in cost order stops at the first valid one
+    for j in np.argsort(edge, kind="stable"):
+        ctx.tally[0] += 1
+        if ctx.valid(sols[j]):
+            return _Probe(nb.others + float(edge[j]), sols[j], p_goal)
+        ctx.tally[1] += 1
+    return _Probe(math.inf, None, p_goal)
 
 
 _SIGN = (-1.0, 1.0, -1.0, 1.0, -1.0, 1.0)  # probes a-, a+, b-, b+, c-, c+
@@ -529,7 +554,7 @@ def _as_entry_points(ctx: _Ctx, eps0) -> RefEntryPoints:
     return RefEntryPoints(k, abc, q, p)
 
 
-def _context(robot, problem, order, settings: ReferenceSettings) -> _Ctx:
+def _context(robot, problem, order, settings: ReferenceSettings, valid=None) -> _Ctx:
     if settings.metric not in METRICS:
         raise ValueError(f"reference_optimize: metric: expected one of {', '.join(METRICS)}, "
                          f"got {settings.metric!r}")
@@ -545,27 +570,52 @@ def _context(robot, problem, order, settings: ReferenceSettings) -> _Ctx:
     home_q = None if problem.home is None else np.asarray(problem.home, np.float64)
     home_p = None if home_q is None else ik.fk(home_q)[0]
     return _Ctx(ik, contours, windows, float(problem.tool_length), home_q, home_p,
-                np.asarray(robot.v_max, np.float64), np.asarray(robot.a_max, np.float64), settings)
+                np.asarray(robot.v_max, np.float64), np.asarray(robot.a_max, np.float64), settings, valid, [0, 0])
+
+
+class RefRun(NamedTuple):
+    """A finished :func:`reference_run`."""
+
+    eps: RefEntryPoints
+    history: tuple  # of RefRow; history[0] is the initial solution
+    wall_s: float  # the loop's wall time
+    status: str  # "max_iterations" | "time_limit" | "converged" | "interrupted" (jaxseq's Status values)
+    evaluations: int  # Stage-3 probes
+    checked: int  # validity checks (0 without a rule)
+    rejected: int  # checked joint vectors that were invalid
 
 
 def reference_optimize(robot, problem, order, eps0, metric: str = "time", max_iterations: int = 100, *,
                        settings: Optional[ReferenceSettings] = None, max_time_s: float = math.inf,
-                       callback: Optional[Callable[[RefRow], None]] = None):
+                       callback: Optional[Callable[[RefRow], None]] = None, valid=None):
+    """:func:`reference_run`, returning ``(eps RefEntryPoints, history tuple of RefRow, wall_s)``."""
+    r = reference_run(robot, problem, order, eps0, metric, max_iterations, settings=settings,
+                      max_time_s=max_time_s, callback=callback, valid=valid)
+    return r.eps, r.history, r.wall_s
+
+
+def reference_run(robot, problem, order, eps0, metric: str = "time", max_iterations: int = 100, *,
+                  settings: Optional[ReferenceSettings] = None, max_time_s: float = math.inf,
+                  rel_tol: float = 0.0, callback: Optional[Callable[[RefRow], None]] = None,
+                  valid: Optional[Callable[[np.ndarray], bool]] = None) -> RefRun:
     """Alg. 1-4, sequentially, from the entry points ``eps0`` (tour order).
 
     ``robot``: a :class:`jaxseq.Robot` (chain, limits, speeds); ``problem``: a
     :class:`jaxseq.Problem`; ``order (n,)``: task indices in tour order (``Result.order``);
     ``eps0``: anything with ``k (n,)``, ``abc (n, 3)`` rad and ``q (n, 6)`` rad, e.g.
     ``Result.initial_eps``.  ``settings`` (default: jaxseq's defaults) gives every other
-    hyper-parameter; ``metric`` overrides its metric.  ``callback(row)`` after every iteration.
-
-    Returns ``(eps RefEntryPoints, history tuple of RefRow, wall_s)``; ``history[0]`` is
-    the initial solution, ``wall_s`` the loop's wall time.
+    hyper-parameter; ``metric`` overrides its metric.  Stops at ``max_iterations``,
+    ``max_time_s`` or a sweep that gains at most ``rel_tol`` (the module docstring).
+    ``valid(q (6,) rad) -> bool``: Stage 3's validity rule (e.g. :class:`ClearanceRule`;
+    None: every in-limit solution is valid).  ``callback(row)`` on the initial row and
+    after every iteration.
     """
     s = (settings or ReferenceSettings())._replace(metric=metric)
     if max_iterations < 0:
         raise ValueError(f"reference_optimize: max_iterations must be >= 0, got {max_iterations}")
-    ctx = _context(robot, problem, order, s)
+    if not rel_tol >= 0:
+        raise ValueError(f"reference_optimize: rel_tol must be >= 0, got {rel_tol}")
+    ctx = _context(robot, problem, order, s, valid)
     n = problem.n_tasks
     shapes = tuple(np.shape(x) for x in (eps0.k, eps0.abc, eps0.q))
     if shapes != ((n,), (n, 3), (n, 6)):
@@ -579,21 +629,80 @@ def reference_optimize(robot, problem, order, eps0, metric: str = "time", max_it
 
     t0 = time.perf_counter()
     history = [row(0, -1, 0.0, False, 0)]
-    cost = history[0].objective
-    it = 0
-    while it < max_iterations and time.perf_counter() - t0 < max_time_s:
-        i = it % n
-        new, _, improved, evals = _stage1(ctx, eps, i, cost)
-        old = eps
-        eps = new
-        it += 1
-        r = row(it, i, time.perf_counter() - t0, improved, evals)
-        if improved and not r.objective < cost:
-            # a gain below the rounding of the tour sum: keep the old tour (cost never increases)
-            eps = old
-            r = row(it, i, r.wall_s, False, evals)
-        cost = r.objective
-        history.append(r)
-        if callback is not None:
-            callback(r)
-    return eps, tuple(history), time.perf_counter() - t0
+    cost = sweep_start = history[0].objective
+    if callback is not None:
+        callback(history[0])
+    it, status = 0, None
+    try:
+        while True:
+            # the order of jaxseq.RubberBand.terminate: a converged sweep, iterations, time
+            if status is None and it >= max_iterations:
+                status = "max_iterations"
+            if status is None and time.perf_counter() - t0 >= max_time_s:
+                status = "time_limit"
+            if status is not None:
+                break
+            i = it % n
+            new, _, improved, evals = _stage1(ctx, eps, i, cost)
+            old = eps
+            eps = new
+            it += 1
+            r = row(it, i, time.perf_counter() - t0, improved, evals)
+            if improved and not r.objective < cost:
+                # a gain below the rounding of the tour sum: keep the old tour (cost never increases)
+                eps = old
+                r = row(it, i, r.wall_s, False, evals)
+            cost = r.objective
+            history.append(r)
+            if it % n == 0:
+                if rel_tol > 0 and sweep_start - cost <= rel_tol * abs(sweep_start):
+                    status = "converged"
+                sweep_start = cost
+            if callback is not None:
+                callback(r)
+    except KeyboardInterrupt:  # as jaxseq: keep the best tour so far (eps is only replaced whole)
+        status = "interrupted"
+    return RefRun(eps, tuple(history), time.perf_counter() - t0, status,
+                  sum(r.evaluations for r in history), ctx.tally[0], ctx.tally[1])
+
+
+class ClearanceRule:
+    """jaxseq's validity rule of a joint vector (the module docstring), by MuJoCo's C distances.
+
+    ``environment``: the instance's ``Problem.environment`` (meshes become the stand-in
+    boxes the JAX kernel checks, :func:`jaxseq._problem.mesh_stand_in`); ``margin_m``: the
+    clearance every checked pair must keep (``[collision] margin_m``); ``self_check``: count
+    the self pairs.  ``rule(q (6,) rad) -> bool``; :meth:`clearance` for the values.
+    """
+
+    def __init__(self, robot, environment, margin_m: float, self_check: bool = True):
+        from ._scene import Clearance
+
+        self.margin = float(margin_m)
+        self._clearance = Clearance(robot, tuple(_kernel_environment(environment)), self_check)
+
+    def clearance(self, q, cutoff: Optional[float] = None) -> np.ndarray:
+        """Minimum clearance ``(m,)`` m of ``q (m, 6)`` rad (exact below ``cutoff``)."""
+        return self._clearance(q, cutoff)
+
+    def __call__(self, q) -> bool:
+        return bool(self._clearance(q, self.margin)[0] >= self.margin)
+
+
+def _kernel_environment(environment):
+    """``environment`` with every mesh replaced by the stand-in box the JAX kernel checks."""
+    import dataclasses
+
+    import mujoco
+
+    from ._problem import mesh_stand_in
+
+    out = []
+    for g in environment:
+        if g.kind == "mesh":
+            R, p, half = mesh_stand_in(g)
+            quat = np.zeros(4)
+            mujoco.mju_mat2Quat(quat, np.asarray(R, np.float64).ravel())
+            g = dataclasses.replace(g, kind="box", pos=tuple(p), quat=tuple(quat), size=tuple(half), mesh=None)
+        out.append(g)
+    return out

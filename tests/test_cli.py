@@ -36,7 +36,7 @@ def test_run_writes_results_and_table(tmp_path, capsys):
     for row in ("T-space (m)", "Time (s)", "C-space (rad)", "Number of iterations: 4", "Calculation time"):
         assert row in text
     s = json.loads((out / "summary.json").read_text())
-    assert s["metric"] == "time" and s["iterations"] == 4
+    assert s["metric"] == "time" and s["iterations"] == 4 and s["engine"] == "jax"
     assert s["final"]["time"] <= s["initial"]["time"]
     assert {p.name for p in out.iterdir()} == {"summary.json", "history.csv", "tour.png", "convergence.png"}
     # collision check on by default: counted, and every entry point clear by MuJoCo C
@@ -44,6 +44,43 @@ def test_run_writes_results_and_table(tmp_path, capsys):
     assert s["collision"]["enabled"] and s["collision"]["removed_initial"] >= 0
     assert s["environment"] == []
     assert all(e["min_clearance_m"] >= s["collision"]["margin_m"] - 1e-5 for e in s["entry_points"])
+
+
+def test_run_reference_writes_results(tmp_path, capsys):
+    """`--reference`: the same initial solution, jaxseq.reference as the rubber band, the same
+    files, validated the same way (window, limits, FK, clearance by MuJoCo C)."""
+    cfg = _config(tmp_path, extra="[collision]\nmargin_m = 0.02", iterations=5)
+    out = tmp_path / "ref"
+    assert cli.main(["run", str(cfg), "--out", str(out), "--quiet", "--reference"]) == 0
+    text = capsys.readouterr().out
+    assert "Engine: reference" in text and "Number of iterations: 5" in text
+    assert {p.name for p in out.iterdir()} == {"summary.json", "history.csv", "tour.png", "convergence.png"}
+    s = json.loads((out / "summary.json").read_text())
+    assert s["engine"] == "reference" and s["pipeline"] == "paper" and s["status"] == "max_iterations"
+    assert s["iterations"] == 5 and len(s["history"]) == 6
+    cost = [r["objective"] for r in s["history"]]
+    assert all(b <= a for a, b in zip(cost, cost[1:])) and s["final"]["time"] == cost[-1]
+    assert s["collision"]["enabled"] and s["collision"]["margin_m"] == 0.02
+    assert all(e["min_clearance_m"] >= 0.02 - 1e-5 for e in s["entry_points"])
+    # the start is the JAX run's: the initial costs agree to float32 rounding
+    jax_out = tmp_path / "jax"
+    assert cli.main(["run", str(cfg), "--out", str(jax_out), "--quiet"]) == 0
+    s_jax = json.loads((jax_out / "summary.json").read_text())
+    assert s["sequence"] == s_jax["sequence"]
+    assert s["initial"]["time"] == pytest.approx(s_jax["initial"]["time"], rel=1e-5)
+
+
+@pytest.mark.parametrize("extra, args, key", [
+    ('[optimizer]\npipeline = "jaxseq"', ["--reference"], "pipeline 'jaxseq'"),
+    ("[optimizer]\npolish = true", ["--reference"], "polish"),
+    ("", ["--reference", "--compare"], "--compare"),
+])
+def test_run_reference_refuses_what_it_does_not_implement(tmp_path, capsys, extra, args, key):
+    cfg = _config(tmp_path, extra)
+    assert cli.main(["run", str(cfg), "--quiet", "--out", str(tmp_path / "out"), *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--reference" in err[0] and key in err[0], err
+    assert not (tmp_path / "out").exists()
 
 
 def test_init_writes_initial_solution(tmp_path, capsys):

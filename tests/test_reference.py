@@ -5,6 +5,8 @@ the full suite its compiled Stage-1 step is shared (jaxseq._position keeps one p
 """
 
 
+import pathlib
+
 import mujoco
 import numpy as np
 import pytest
@@ -203,3 +205,52 @@ def test_bad_input(robot, problem, jax_result):
     with pytest.raises(ValueError, match="start"):
         ref.reference_optimize(robot, problem, order, eps0, "time", 1,
                                settings=ref.ReferenceSettings(start="random"))
+
+
+def test_stopping_rules(robot, problem, jax_result):
+    """The JAX loop's rules: rel_tol after a whole sweep, max_time_s before each iteration."""
+    order, eps0, n = jax_result.order, jax_result.initial_eps, problem.n_tasks
+    # a sweep must gain more than the whole cost: converged after exactly one sweep
+    run = ref.reference_run(robot, problem, order, eps0, "time", 10 * n, rel_tol=1.0)
+    assert run.status == "converged" and len(run.history) == n + 1
+    run = ref.reference_run(robot, problem, order, eps0, "time", 10 * n, max_time_s=0.0)
+    assert run.status == "time_limit" and len(run.history) == 1
+    run = ref.reference_run(robot, problem, order, eps0, "time", 2)
+    assert run.status == "max_iterations" and len(run.history) == 3 and run.checked == 0
+
+
+# MuJoCo's convex distance against the kernel's exact capsule-box distance: within ~1e-6 m
+# (tests/test_collision.py); a configuration whose clearance lies this close to the margin
+# may get either verdict (jaxseq/_report.py's CLEARANCE_TOL, for the same reason)
+VERDICT_TOL = 1e-5
+N_CONFIGS = 400
+
+
+def test_clearance_rule_agrees_with_the_jax_rule(robot):
+    """The reference's validity rule (MuJoCo C, float64) and the JAX kernel's
+    (jaxseq._configuration / _collision) on random joint vectors in the test-A cell."""
+    from jaxseq._config import CollisionSettings
+    from jaxseq._optimize import collision_arrays
+    from jaxseq._collision import robot_collision_free, robot_collision_model
+
+    cfg = jaxseq.load_config(pathlib.Path(__file__).resolve().parents[1] / "configs" / "test_a.toml")
+    problem = cfg.load_problem()
+    assert len(problem.environment) == 5
+    rng = np.random.default_rng(7)
+    q = rng.uniform(robot.q_lower, robot.q_upper, size=(N_CONFIGS, 6))
+    for self_check in (True, False):
+        settings = CollisionSettings(enabled=True, margin_m=0.01, self_check=self_check)
+        coll = collision_arrays(problem, settings, np.float64)
+        jax_ok = np.asarray(robot_collision_free(robot, q, coll))
+        rule = ref.ClearanceRule(robot, problem.environment, settings.margin_m, self_check)
+        ref_ok = np.array([rule(qi) for qi in q])
+        exact = rule.clearance(q)  # every pair: the values, for the boundary band
+        boundary = np.abs(exact - settings.margin_m) <= VERDICT_TOL
+        assert np.array_equal(jax_ok[~boundary], ref_ok[~boundary]), np.flatnonzero(jax_ok != ref_ok)
+        assert 0.2 < ref_ok.mean() < 0.9  # both verdicts occur: the comparison is not vacuous
+        # the verdict with the cut-off is the exact one's
+        assert np.array_equal(ref_ok, exact >= settings.margin_m)
+    # the same pairs on both sides: the model's own (self, base) plus capsule x environment
+    model = robot_collision_model(robot)
+    n_env = len(model.capsules) * len(problem.environment)
+    assert len(rule._clearance.pairs) == n_env + sum(p.kind != "self" for p in model.pairs)
