@@ -125,8 +125,24 @@ def make_tasks(points_list: Sequence, normals_list: Sequence, windows_rad, dtype
         normals=jnp.asarray(normals, fdt),
         knots=jnp.asarray(knots, fdt),
         n_points=jnp.asarray(sizes),
-        window=jnp.asarray(np.asarray(windows_rad, dtype=np.float64), fdt),
+        window=jnp.asarray(inward_window(windows_rad, fdt), fdt),
     )
+
+
+def inward_window(windows_rad, dtype) -> np.ndarray:
+    """Windows ``(..., 3, 2)`` rad as values of ``dtype`` rounded INTO the window: the lower
+    bound up, the upper down where the nearest value of ``dtype`` lies outside (float32
+    cannot hold 120 deg = 2.0943951023931953 rad; its nearest, 2.0943951606750488, is
+    120.0000033 deg), so that every angle the search accepts inside the rounded window
+    lies inside the real one.  A window narrower than one step of ``dtype`` keeps its
+    nearest values (rounding inward would invert it; the report clips those angles)."""
+    w = np.asarray(windows_rad, np.float64)
+    near = w.astype(dtype)
+    lo, hi = near[..., 0], near[..., 1]
+    lo = np.where(lo.astype(np.float64) < w[..., 0], np.nextafter(lo, np.asarray(np.inf, dtype)), lo)
+    hi = np.where(hi.astype(np.float64) > w[..., 1], np.nextafter(hi, np.asarray(-np.inf, dtype)), hi)
+    inverted = lo > hi
+    return np.stack([np.where(inverted, near[..., 0], lo), np.where(inverted, near[..., 1], hi)], axis=-1)
 
 
 def gather_pieces(tasks: Tasks, task_idx: jax.Array, k: jax.Array):
