@@ -72,7 +72,8 @@ def entry_point_records(robot, task_names: Sequence[str], eps, node_frames, goal
     ``node_frames``, ``goals``: ``(n, 4, 4)`` of the angles ``eps.abc`` (rad, already
     :func:`window_clipped`); ``windows_deg``: ``(n, 3, 2)`` degrees; ``eps`` an
     :class:`~jaxseq._entry_points.EntryPoints` in tour order.  The reported degrees are
-    clipped into the windows too (radians -> degrees may round past a bound by an ulp).
+    clipped into the windows too (radians -> degrees may round past a bound by an ulp), an
+    angle on a bound reports the bound.
     """
     m = robot.mj_model
     d = mujoco.MjData(m)
@@ -89,7 +90,10 @@ def entry_point_records(robot, task_names: Sequence[str], eps, node_frames, goal
         deg = np.degrees(abc[i])
         if not np.all((w[:, 0] - math.degrees(WINDOW_ROUND_TOL) <= deg) & (deg <= w[:, 1] + math.degrees(WINDOW_ROUND_TOL))):
             raise ResultError(f"{where}: angles {deg.tolist()} deg outside their windows {w.tolist()}")
-        deg = np.clip(deg, w[:, 0], w[:, 1])
+        # an angle on a bound reports the bound as written (degrees(radians(120)) is 119.99999999999999)
+        w_rad = np.radians(w)
+        deg = np.where(abc[i] <= w_rad[:, 0], w[:, 0],
+                       np.where(abc[i] >= w_rad[:, 1], w[:, 1], np.clip(deg, w[:, 0], w[:, 1])))
         if np.any(q[i] < robot.q_lower - LIMIT_TOL) or np.any(q[i] > robot.q_upper + LIMIT_TOL):
             raise ResultError(f"{where}: configuration outside the joint limits: {q[i].tolist()}")
         d.qpos[:] = q[i]
