@@ -3,13 +3,17 @@
 This is what a user would otherwise write, the way the paper's Python + IKFast
 implementation worked: every Stage-3 probe is evaluated on its own, one after the
 other, with a closed-form IK of the spherical-wrist arm.  It is the baseline of
-``scripts/bench_reference.py`` and a cross-check that jaxseq's batched optimiser
-reaches the same quality from the same initial solution.
+``scripts/bench_reference.py``, the rubber band of ``jaxseq run CONFIG --reference``
+(:mod:`jaxseq._reference_engine`) and a cross-check that jaxseq's batched optimiser
+reaches the same quality from the same initial solution.  It is independent of jaxseq's
+optimiser on purpose: no JAX, none of its IK, kernels or search code.
 
 It follows jaxseq's algorithmic choices (jaxseq/_position.py, _orientation.py,
-_configuration.py, _rubber_band.py), so the two differ only in float precision, in
-how the IK set is found (closed form here, damped least squares there) and in the order
-of equal-cost IK solutions (a tie goes to the first):
+_configuration.py, _collision.py, _rubber_band.py), so the two differ only in float
+precision, in how the IK set is found (closed form here, damped least squares there), in
+the clearance code (MuJoCo's C distances here, the JAX kernel there; verdicts agree away
+from the margin by ~1e-6 m) and in the order of equal-cost IK solutions (a tie goes to
+the first).  The rules it mirrors:
 
 * Alg. 1: ``for i in 1..n`` sweeps, one *iteration* = one task; a Stage-1 gain that
   does not survive the exact recomputation of the tour cost is dropped, so the cost

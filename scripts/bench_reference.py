@@ -2,15 +2,20 @@
 
 For test A (30 iterations) and test B (100 iterations), metrics C-space and time: both
 start from the SAME initial solution (jaxseq's ``Result.initial_eps`` and tour order) and
-run the same Alg. 1-4 settings.  jaxseq runs twice in the process; the second (warm) run's
-loop wall time counts, its compile time is reported apart.  The reference probes one
-Stage-3 evaluation at a time with a closed-form IK, as the paper's Python + IKFast code did.
+run the same Alg. 1-4 settings on the same problem: with ``--collision on`` (default, the
+configs' ``[collision]``) both check every Stage-3 candidate for collision (jaxseq its JAX
+kernel, the reference :class:`jaxseq.reference.ClearanceRule`, MuJoCo's C distances on the
+same pairs), with ``off`` neither does; the header line says which.  jaxseq runs twice in
+the process; the second (warm) run's loop wall time counts, its compile time is reported
+apart.  The reference probes one Stage-3 evaluation at a time with a closed-form IK, as
+the paper's Python + IKFast code did.
 
 Reported: wall time and ms per RBA iteration of each, their ratio, final costs, and the
 gap of jaxseq's cost to the reference's at the same iteration count.  ``--max-iterations N``
 cuts the reference short (it then compares with jaxseq's cost after N iterations too).
 
     python scripts/bench_reference.py [--json out.json] [--cases A:cspace,B:time] [--max-iterations N] [--x64]
+                                      [--collision on|off]
 """
 
 from __future__ import annotations
@@ -31,6 +36,8 @@ def main() -> None:
     ap.add_argument("--max-iterations", type=int, default=None,
                     help="cap on the reference's iterations (default: as many as jaxseq's)")
     ap.add_argument("--x64", action="store_true", help="run jaxseq in float64 (default float32, as the CLI)")
+    ap.add_argument("--collision", choices=("on", "off"), default="on",
+                    help="the configs' collision check on both sides (on) or on neither (off)")
     args = ap.parse_args()
     import jax
 
@@ -41,6 +48,7 @@ def main() -> None:
     print(f"jaxseq vs sequential reference: {platform.machine()}, {os.cpu_count()} CPUs, "
           f"{jax.device_count()} x {jax.devices()[0].platform}, jax {jax.__version__}, "
           f"jaxseq x64={jax.config.jax_enable_x64}, reference float64")
+    collision = args.collision == "on"
     head = (f"{'test':<5}{'metric':<7}{'iter':>5}{'ref it':>7}{'init':>8}{'jax fin':>9}{'jax@ref':>9}"
             f"{'ref fin':>9}{'gap %':>7}{'compile s':>10}{'jax s':>7}{'ref s':>8}{'jax ms/it':>10}"
             f"{'ref ms/it':>10}{'ratio':>7}")
@@ -48,13 +56,22 @@ def main() -> None:
     rows = []
     for case in args.cases.split(","):
         test, metric = case.split(":")
-        run = run_case(test, metric)  # the same cases, run as bench_rba.py runs them
+        run = run_case(test, metric, collision)  # the same cases, run as bench_rba.py runs them
         robot, problem, rba, iters = run["robot"], run["problem"], run["rba"], run["iterations"]
         cold, warm = run["cold"], run["warm"]
+        c = warm.collision
+        if not rows:
+            print(f"collision check: {'ON on both sides' if c.enabled else 'OFF on both sides'}"
+                  + (f" (margin {c.margin_m:g} m, self {'on' if c.self_check else 'off'}, the instance's "
+                     f"environment; jaxseq: JAX kernel, reference: MuJoCo C on the same pairs)" if c.enabled else ""),
+                  flush=True)
         ref_iters = iters if args.max_iterations is None else min(iters, args.max_iterations)
-        eps, hist, ref_wall = reference.reference_optimize(
+        rule = (reference.ClearanceRule(robot, problem.environment, c.margin_m, c.self_check)
+                if c.enabled else None)
+        ref_run = reference.reference_run(
             robot, problem, warm.order, warm.initial_eps, metric, ref_iters,
-            settings=reference.ReferenceSettings.from_rubber_band(rba))
+            settings=reference.ReferenceSettings.from_rubber_band(rba), valid=rule)
+        hist, ref_wall = ref_run.history, ref_run.wall_s
         jax_ms = 1e3 * warm.wall_time_s / warm.iterations
         ref_ms = 1e3 * ref_wall / max(len(hist) - 1, 1)
         jax_final = warm.final[metric]
@@ -70,6 +87,8 @@ def main() -> None:
                    reference_ms_per_iter=ref_ms, ratio_per_iter=ref_ms / jax_ms,
                    jaxseq_evaluations=warm.evaluations, reference_evaluations=ref_evals,
                    reference_us_per_probe=1e6 * ref_wall / max(ref_evals, 1),
+                   collision=c.enabled, reference_collision_checks=ref_run.checked,
+                   reference_rejected=ref_run.rejected, jaxseq_removed_stage3=warm.removed_stage3,
                    final_all_jaxseq=warm.final,
                    final_all_reference={k: getattr(hist[-1], k) for k in reference.METRICS})
         rows.append(row)
