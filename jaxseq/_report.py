@@ -88,7 +88,8 @@ def entry_point_records(robot, task_names: Sequence[str], eps, node_frames, goal
             raise ResultError(f"{where}: NaN or infinite value in the result")
         w = np.asarray(windows_deg[i], np.float64)
         deg = np.degrees(abc[i])
-        if not np.all((w[:, 0] - math.degrees(WINDOW_ROUND_TOL) <= deg) & (deg <= w[:, 1] + math.degrees(WINDOW_ROUND_TOL))):
+        tol = math.degrees(WINDOW_ROUND_TOL)
+        if not np.all((w[:, 0] - tol <= deg) & (deg <= w[:, 1] + tol)):
             raise ResultError(f"{where}: angles {deg.tolist()} deg outside their windows {w.tolist()}")
         # an angle on a bound reports the bound as written (degrees(radians(120)) is 119.99999999999999)
         w_rad = np.radians(w)
