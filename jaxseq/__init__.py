@@ -7,32 +7,50 @@ exhaustive choice of IK branch (Stage 3).  See DESIGN.md and the README.
 
 import os as _os
 
-# Compiling the IK kernels makes XLA log a harmless "algebraic simplifier is likely stuck"
-# ERROR line each time; unless the user set a level, keep XLA's C++ log to fatal messages
-# (XLA failures that matter still raise Python exceptions).  Effective when jaxseq is
-# imported before jax, as in the `jaxseq` command.
-_os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
-# MuJoCo picks its OpenGL backend from MUJOCO_GL once, when it is first imported (here,
-# through _robot): headless EGL unless the user chose, so `jaxseq render` works without a
-# display.  A missing EGL library only disables rendering (MuJoCo catches the ImportError).
+# MuJoCo picks its OpenGL backend from MUJOCO_GL once, when it is first imported: headless
+# EGL unless the user chose, so `jaxseq render` works without a display.  This is the one
+# import-time side effect, and it must stay one: a library user's first `import mujoco`
+# (through any jaxseq module) fixes the backend, so setting it later, in the renderer, is too
+# late.  A missing EGL library only disables rendering (MuJoCo catches the ImportError).
 _os.environ.setdefault("MUJOCO_GL", "egl")
 
-from ._batch import run_batch
-from ._config import CollisionSettings, Config, ConfigError, load_config
-from ._entry_points import EntryPoints, ProblemArrays
-from ._goal import get_goal
-from ._ik import IKConfig, IKSolutions, add_2pi_variants, ik_refine, ik_solve
-from ._kinematics import fk, fk_jacobian
-from ._objective import Objective
-from ._optimize import OptimizerSettings, Result, optimize
-from ._orientation import OrientationSettings
-from ._part import Contour, ContourError, part_instance, pose_matrix, read_contours
-from ._polish import PolishSettings, polish
-from ._position import PositionSettings
-from ._problem import Problem, ProblemError, load_problem
-from ._report import ResultError
-from ._robot import ModelError, Robot, load_robot
-from ._rubber_band import RubberBand, Status
+# The public API is imported on first use (PEP 562): `import jaxseq` loads no jax, MuJoCo
+# or matplotlib, so the `jaxseq` command can configure XLA before jax starts and its
+# subcommands load only what they use.
+_EXPORTS = {  # public name -> the private module that defines it
+    **dict.fromkeys(("run_batch",), "._batch"),
+    **dict.fromkeys(("CollisionSettings", "Config", "ConfigError", "load_config"), "._config"),
+    **dict.fromkeys(("EntryPoints", "ProblemArrays"), "._entry_points"),
+    **dict.fromkeys(("get_goal",), "._goal"),
+    **dict.fromkeys(("IKConfig", "IKSolutions", "add_2pi_variants", "ik_refine", "ik_solve"), "._ik"),
+    **dict.fromkeys(("fk", "fk_jacobian"), "._kinematics"),
+    **dict.fromkeys(("Objective",), "._objective"),
+    **dict.fromkeys(("OptimizerSettings", "Result", "optimize"), "._optimize"),
+    **dict.fromkeys(("OrientationSettings",), "._orientation"),
+    **dict.fromkeys(("Contour", "ContourError", "part_instance", "pose_matrix", "read_contours"), "._part"),
+    **dict.fromkeys(("PolishSettings", "polish"), "._polish"),
+    **dict.fromkeys(("PositionSettings",), "._position"),
+    **dict.fromkeys(("Problem", "ProblemError", "load_problem"), "._problem"),
+    **dict.fromkeys(("ResultError",), "._report"),
+    **dict.fromkeys(("ModelError", "Robot", "load_robot"), "._robot"),
+    **dict.fromkeys(("RubberBand", "Status"), "._rubber_band"),
+}
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'jaxseq' has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(module, __name__), name)
+    globals()[name] = value  # later look-ups skip this function
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_EXPORTS))
+
 
 __all__ = [
     "CollisionSettings", "Config", "ConfigError", "Contour", "ContourError", "EntryPoints", "IKConfig", "IKSolutions",

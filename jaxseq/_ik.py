@@ -148,7 +148,7 @@ def _frames_np(chain: Chain):
     return axes, anchors, Rs
 
 
-@functools.lru_cache(maxsize=None)
+@functools.lru_cache(maxsize=8)  # keyed on the robot's value (Robot.__hash__): one entry per model and limits
 def _static(robot: Robot) -> _Static:
     chain = robot.chain
     if len(chain.links) != 6:

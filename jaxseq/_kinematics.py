@@ -25,7 +25,7 @@ from typing import Union
 import jax
 import jax.numpy as jnp
 import numpy as np
-from ._robot import Chain, Robot, mjx
+from ._robot import Chain, Robot, mjx_module
 
 Term = Union[float, jax.Array]  # a trace-time constant or a (B,) array
 
@@ -202,6 +202,7 @@ def _mjx_kinematics(robot: Robot, q: jax.Array, with_jacobian: bool):
     """The reference: ``mjx.kinematics`` (and ``mjx.com_pos`` + ``mjx.jac``) per pose, vmapped."""
     batch = q.shape[:-1]
     qf = q.reshape(-1, q.shape[-1])
+    mjx = mjx_module()
     model = robot.mjx_model
     data0 = mjx.make_data(model)
     site, body = robot.site_id, int(robot.mj_model.site_bodyid[robot.site_id])

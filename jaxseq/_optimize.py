@@ -41,6 +41,7 @@ from ._objective import Objective, tour_metrics
 from ._orientation import OrientationSettings
 from ._position import PositionSettings, compiled_position_probes
 from ._problem import Problem, ProblemError, kernel_geoms
+from ._profile import phase
 from ._rubber_band import RBAState, RubberBand, Status
 
 PIPELINES = ("paper", "jaxseq")
@@ -329,15 +330,18 @@ def start(robot, problem: Problem, rba: RubberBand, settings: OptimizerSettings,
     """
     t0 = time.perf_counter()
     coll = collision if collision is not None and collision.enabled else None
-    order, prob, eps0, removed = initial_solution(robot, problem, rba, settings.samples_per_contour, coll,
-                                                  return_removed=True)
+    with phase("initial solution"):
+        order, prob, eps0, removed = initial_solution(robot, problem, rba, settings.samples_per_contour, coll,
+                                                      return_removed=True)
+        jax.block_until_ready(eps0)
     paper_initial = None
     if settings.pipeline == "jaxseq":
         from ._global import global_initial_solution
 
-        paper_initial = dict(zip(("tspace", "cspace", "time"), (float(x) for x in _exact_metrics(prob, eps0))))
-        eps0 = global_initial_solution(robot, prob, eps0, rba.objective, rba.ik, settings.grid())
-    jax.block_until_ready(eps0)
+        with phase("grid DP"):
+            paper_initial = dict(zip(("tspace", "cspace", "time"), (float(x) for x in _exact_metrics(prob, eps0))))
+            eps0 = global_initial_solution(robot, prob, eps0, rba.objective, rba.ik, settings.grid())
+            jax.block_until_ready(eps0)
     return Start(order, prob, eps0, time.perf_counter() - t0, paper_initial, removed)
 
 
@@ -369,11 +373,13 @@ def optimize(problem: Problem, config: Optional[Config] = None, *, robot=None, r
     order, prob, eps0, init_time = st.order, st.prob, st.eps0, st.seconds
 
     compiled, compile_time = None, 0.0
-    if rba.max_iterations > 0:
-        compiled, compile_time = compiled_position_probes(robot, rba.ik, rba.objective, rba.orientation, prob, eps0)
-    rba.init(prob, eps0)  # compiles the metric evaluation outside the timed loop
-
-    run_state = rba.run(robot, prob, eps0, callback=callback, step_fn=compiled)
+    with phase("RBA compile"):
+        if rba.max_iterations > 0:
+            compiled, compile_time = compiled_position_probes(robot, rba.ik, rba.objective, rba.orientation, prob,
+                                                              eps0)
+        rba.init(prob, eps0)  # compiles the metric evaluation outside the timed loop
+    with phase("RBA"):
+        run_state = rba.run(robot, prob, eps0, callback=callback, step_fn=compiled)
     hist, status, iterations = run_state.history, run_state.status, run_state.iteration
     evaluations, eps, removed_stage3 = run_state.evaluations, run_state.eps, run_state.removed
     polish_infos, polish_s = [], 0.0
@@ -386,8 +392,9 @@ def optimize(problem: Problem, config: Optional[Config] = None, *, robot=None, r
                 status = Status.TIME_LIMIT
                 break
             try:
-                eps_p, info = polish(robot, prob, eps, rba.objective, rba.ik, settings.polish_settings(),
-                                     return_info=True)
+                with phase("polish"):
+                        eps_p, info = polish(robot, prob, eps, rba.objective, rba.ik, settings.polish_settings(),
+                                         return_info=True)
             except KeyboardInterrupt:  # as in the sweep: keep the best tour so far
                 status = Status.INTERRUPTED
                 break
@@ -400,7 +407,8 @@ def optimize(problem: Problem, config: Optional[Config] = None, *, robot=None, r
             offset = hist[-1].wall_s + info.wall_s
             sweep = dataclasses.replace(rba, max_iterations=n, max_time_s=max(rba.max_time_s - offset, 0.0),
                                         rel_tol=0.0)
-            sw = sweep.run(robot, prob, eps_p, step_fn=compiled)
+            with phase("RBA"):
+                sw = sweep.run(robot, prob, eps_p, step_fn=compiled)
             rows = [r._replace(iteration=r.iteration + iterations, wall_s=r.wall_s + offset) for r in sw.history]
             hist = hist + (rows[0]._replace(task=-2, improved=True),) + tuple(rows[1:])
             iterations += sw.iteration

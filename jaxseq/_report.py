@@ -346,11 +346,15 @@ def result_summary(result, robot, extra: dict | None = None):
 
 def result_files(result, robot, title: str, extra: dict | None = None) -> dict:
     """Every output file of a run, rendered in memory: ``{name: str | bytes}``."""
-    summary, records = result_summary(result, robot, extra)
+    from ._profile import phase
+
+    with phase("validation"):
+        summary, records = result_summary(result, robot, extra)
     contours = [result.problem.points[t] for t in result.order]
-    return {
-        "summary.json": summary_json(summary),
-        "history.csv": history_csv(result.history),
-        "tour.png": tour_png(contours, records, title),
-        "convergence.png": convergence_png(result.history, result.objective.metric, title),
-    }
+    with phase("plots"):
+        return {
+            "summary.json": summary_json(summary),
+            "history.csv": history_csv(result.history),
+            "tour.png": tour_png(contours, records, title),
+            "convergence.png": convergence_png(result.history, result.objective.metric, title),
+        }

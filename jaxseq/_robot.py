@@ -8,21 +8,17 @@ into an element-wise FK kernel.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import functools
+import hashlib
 import importlib.resources
+import io
 import pathlib
 from typing import NamedTuple
 
-import contextlib
-import io
-
 import mujoco
 import numpy as np
-
-# mujoco-mjx prints "Failed to import warp" on import when the optional GPU
-# backend is absent; jaxseq never uses it, so keep the CLI output clean.
-with contextlib.redirect_stdout(io.StringIO()):
-    from mujoco import mjx
 
 DEFAULT_MODEL = "kr30l16.xml"
 FLANGE_SITE = "flange"
@@ -55,16 +51,34 @@ class Chain(NamedTuple):
     p_body_site: np.ndarray  # (3,)
 
 
+def mjx_module():
+    """``mujoco.mjx``, imported on first use.
+
+    Importing MJX costs about a third of ``import jaxseq`` (it pulls in its collision and
+    mesh code, trimesh included) and only the ``"mjx"`` FK backend (the reference the tests
+    hold the chain kernel to) needs it.  mujoco-mjx prints "Failed to import warp" when the
+    optional GPU backend is absent; jaxseq never uses it, so that line is swallowed.
+    """
+    with contextlib.redirect_stdout(io.StringIO()):
+        from mujoco import mjx
+    return mjx
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Robot:
-    """A loaded robot model.  Hashes by identity so it can be a static jit argument.
+    """A loaded robot model, a static jit argument that hashes and compares by value.
+
+    Two loads of the same model file with the same limits are equal, so every kernel that
+    takes the robot as a static argument is traced once per process however many times a
+    caller (each CLI command, each test) loads it.  The value is ``model_sha256`` (the
+    model file's bytes) and the limit vectors; the other fields are derived from the file.
+    The arrays are read-only: they are part of the hash.
 
     Angles in rad, speeds in rad/s, accelerations in rad/s^2, lengths in m.
     """
 
     path: pathlib.Path
     mj_model: mujoco.MjModel
-    mjx_model: mjx.Model
     joint_names: tuple[str, ...]
     q_lower: np.ndarray  # (6,)
     q_upper: np.ndarray  # (6,)
@@ -72,10 +86,27 @@ class Robot:
     a_max: np.ndarray  # (6,)
     site_id: int
     chain: Chain
+    model_sha256: str  # hex digest of the model file's bytes
 
     @property
     def dof(self) -> int:
         return len(self.joint_names)
+
+    @functools.cached_property
+    def mjx_model(self):
+        """The model on device (``mjx.put_model``), built on first use (see :func:`mjx_module`)."""
+        return mjx_module().put_model(self.mj_model)
+
+    @functools.cached_property
+    def _key(self) -> tuple:
+        return (self.model_sha256, self.site_id,
+                *(np.asarray(x, np.float64).tobytes() for x in (self.q_lower, self.q_upper, self.v_max, self.a_max)))
+
+    def __hash__(self) -> int:
+        return hash(self._key)
+
+    def __eq__(self, other) -> bool:
+        return self is other or (isinstance(other, Robot) and self._key == other._key)
 
     def with_limits(self, v_max=None, a_max=None) -> "Robot":
         """A copy with speed and/or acceleration limits overridden (config values)."""
@@ -88,6 +119,12 @@ def _positive_vector(x, name: str, n: int) -> np.ndarray:
     x = np.asarray(x, dtype=np.float64)
     if x.shape != (n,) or not np.all(np.isfinite(x)) or np.any(x <= 0):
         raise ModelError(f"{name}: expected {n} positive finite numbers, got {x.tolist()}")
+    return _frozen(x)
+
+
+def _frozen(x: np.ndarray) -> np.ndarray:
+    x = np.array(x, dtype=np.float64)
+    x.flags.writeable = False  # part of Robot's hash
     return x
 
 
@@ -175,7 +212,6 @@ def load_robot(path: str | pathlib.Path | None = None) -> Robot:
         raise ModelError(f"{path}: expected 6 joints, found {m.njnt}")
     if not np.all(m.jnt_limited):
         raise ModelError(f"{path}: every joint needs a range")
-    mx = mjx.put_model(m)
     chain = _chain_from_model(m, site_id, path)
     if len(chain.links) != 6:
         raise ModelError(f"{path}: the flange site must sit at the end of a 6-hinge chain")
@@ -183,12 +219,12 @@ def load_robot(path: str | pathlib.Path | None = None) -> Robot:
     return Robot(
         path=path,
         mj_model=m,
-        mjx_model=mx,
         joint_names=tuple(m.joint(i).name for i in range(m.njnt)),
-        q_lower=rng[:, 0].copy(),
-        q_upper=rng[:, 1].copy(),
+        q_lower=_frozen(rng[:, 0]),
+        q_upper=_frozen(rng[:, 1]),
         v_max=_numeric(m, "jaxseq_vmax", 6, path),
         a_max=_numeric(m, "jaxseq_amax", 6, path),
         site_id=site_id,
         chain=chain,
+        model_sha256=hashlib.sha256(path.read_bytes()).hexdigest(),
     )

@@ -9,6 +9,13 @@ import os
 import pathlib
 import sys
 
+# Compiling the IK kernels makes XLA log a harmless "algebraic simplifier is likely stuck"
+# ERROR line each time: unless the user set a level, the command keeps XLA's C++ log to fatal
+# messages (XLA failures that matter still raise Python exceptions).  The application's
+# choice, so it is made here and not by `import jaxseq`; it takes effect because the
+# package's import does not load jax (jaxseq/__init__.py is lazy).
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+
 DEFAULT_CONFIG = pathlib.Path("configs") / "default.toml"
 
 
@@ -69,7 +76,12 @@ def _run_one(cfg, robot, problem, settings, out, quiet):
         if holder and "bar" in holder:
             holder["bar"].close()
     title = f"{problem.name}: min {cfg.metric} ({settings.pipeline} pipeline)"
-    write_outputs(out, result_files(res, robot, title))
+    files = result_files(res, robot, title)
+    from jaxseq._profile import active
+
+    if active() is not None:  # --profile: the breakdown up to here, beside the results
+        files["profile.json"] = active().json()
+    write_outputs(out, files)
     return res
 
 
@@ -83,10 +95,13 @@ def cmd_run(args) -> int:
     from jaxseq._report import table_compare, table_one
     from jaxseq._rubber_band import Status
 
-    cfg = jaxseq.load_config(args.config or _default_config())
-    robot = cfg.load_robot()
-    problem = cfg.load_problem()
-    settings = OptimizerSettings.from_table(cfg.optimizer, str(cfg.path))
+    from jaxseq._profile import phase
+
+    with phase("load, validate"):
+        cfg = jaxseq.load_config(args.config or _default_config())
+        robot = cfg.load_robot()
+        problem = cfg.load_problem()
+        settings = OptimizerSettings.from_table(cfg.optimizer, str(cfg.path))
     out = pathlib.Path(args.out) if args.out else cfg.output_dir
     if args.compare:
         paper_table = {k: v for k, v in cfg.optimizer.items() if k in _PAPER_KEYS}
@@ -174,6 +189,9 @@ def main(argv=None) -> int:
     r.add_argument("--compare", action="store_true",
                    help="run the paper and the jaxseq pipeline, print both in one Table I, "
                         "write each into OUT/paper and OUT/jaxseq")
+    r.add_argument("--profile", action="store_true",
+                   help="print where the wall clock went (import, load, trace, compile, cache loads, "
+                        "initial solution, grid DP, RBA, validation, plots) and write OUT/profile.json")
     r.set_defaults(fn=cmd_run)
     i = sub.add_parser("init", help="compute and write the paper's initial solution only")
     i.add_argument("config", help="experiment TOML file")
@@ -211,6 +229,11 @@ def main(argv=None) -> int:
     add_arguments(c)
     c.set_defaults(fn=contours_cli)
     args = ap.parse_args(argv)
+    profile = None
+    if getattr(args, "profile", False):
+        from jaxseq._profile import Profile, process_start
+
+        profile = Profile(process_start()).start()
     _setup_jax()
     from jaxseq._config import ConfigError
     from jaxseq._problem import ProblemError
@@ -219,7 +242,10 @@ def main(argv=None) -> int:
     from jaxseq._robot import ModelError
 
     try:
-        return args.fn(args)
+        rc = args.fn(args)
+        if profile is not None:
+            print(profile.table(), file=sys.stderr)
+        return rc
     except (ConfigError, ProblemError, ModelError, ResultError, RenderError, FileNotFoundError) as e:
         print(f"jaxseq: error: {e}", file=sys.stderr)
         return 2
