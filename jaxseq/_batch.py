@@ -46,6 +46,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._buckets import repeat_last as _repeat_last
 from ._collision import pad_env
 from ._entry_points import EntryPoints, ProblemArrays
 from ._orientation import OrientationState, orientation_done, orientation_result
@@ -57,15 +58,6 @@ AXIS = "problems"
 
 
 # ----------------------------------------------------------------------------- stacking
-
-def _repeat_last(x, n: int, axis: int = 0):
-    """``x`` padded to length ``n`` along ``axis`` by repeating its last slice."""
-    extra = n - x.shape[axis]
-    if extra <= 0:
-        return x
-    last = jax.lax.slice_in_dim(x, x.shape[axis] - 1, x.shape[axis], axis=axis)
-    return jnp.concatenate([x, jnp.repeat(last, extra, axis=axis)], axis=axis)
-
 
 def pad_problem(prob: ProblemArrays, eps: EntryPoints, n: int, n_pieces: int):
     """``(prob, eps)`` padded to ``n`` tasks and ``n_pieces`` spline pieces per task.

@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._buckets import PIECE_BUCKETS, bucket
 from ._kinematics import fused_outputs
 
 # Knot value given to the padding slots of shorter contours: larger than any
@@ -103,7 +104,7 @@ def make_tasks(points_list: Sequence, normals_list: Sequence, windows_rad, dtype
     """
     n = len(points_list)
     sizes = [len(p) for p in points_list]
-    P_max = max(sizes)
+    P_max = bucket(max(sizes), PIECE_BUCKETS)  # a shape shared by instances (jaxseq._buckets)
     coeffs = np.zeros((n, P_max, 4, 3))
     normals = np.zeros((n, P_max, 4, 3))
     knots = np.full((n, P_max + 1), _PAD_KNOT)

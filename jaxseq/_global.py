@@ -66,7 +66,7 @@ from . import _ik
 from ._configuration import base_config, candidate_set
 from ._entry_points import EntryPoints, ProblemArrays, tour_cost
 from ._goal import entry_goal
-from ._initial import _feature_cost
+from ._initial import FeatureCost
 from ._layered_dp import cyclic_layered_dp
 from ._objective import Objective
 
@@ -257,7 +257,7 @@ def _one_round(robot, prob, ik_config, objective, grid, k_centre, abc_centre, r:
     if bool(prob.has_home):
         home = jnp.concatenate([prob.home_q, prob.home_p]).astype(dtype)
     t0 = time.perf_counter()
-    res = cyclic_layered_dp(jnp.asarray(feats, dtype), node_ok, _feature_cost(pair), home=home,
+    res = cyclic_layered_dp(jnp.asarray(feats, dtype), node_ok, FeatureCost(pair), home=home,
                             method=grid.method)
     choice = np.asarray(res.choice)
     dp_s = time.perf_counter() - t0

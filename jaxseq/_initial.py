@@ -9,8 +9,7 @@ Dijkstra; the layered DP of :mod:`jaxseq._layered_dp` is exact for the closed to
 
 from __future__ import annotations
 
-import functools
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -23,13 +22,16 @@ from ._layered_dp import DPResult, cyclic_layered_dp
 ConfigPairCost = Callable[[jax.Array, jax.Array, jax.Array, jax.Array], jax.Array]
 
 
-@functools.lru_cache(maxsize=64)
-def _feature_cost(pair_cost: ConfigPairCost):
-    # One wrapper object per user cost, so the DP's jit cache (keyed on the callable) hits.
-    def cost(x_from, x_to):
-        return pair_cost(x_from[..., :6], x_to[..., :6], x_from[..., 6:9], x_to[..., 6:9])
+class FeatureCost(NamedTuple):
+    """``pair_cost`` on the DP's node features ``x = (q (6) rad, p (3) m)``: ``(x_from (..., 9),
+    x_to (..., 9)) -> (...)``.  A NamedTuple, so the DP's jit cache (keyed on this static
+    argument) hits for every equal ``pair_cost`` (by value for
+    :meth:`jaxseq.Objective.static_pair_cost`, by identity for a plain function)."""
 
-    return cost
+    pair_cost: ConfigPairCost
+
+    def __call__(self, x_from, x_to):
+        return self.pair_cost(x_from[..., :6], x_to[..., :6], x_from[..., 6:9], x_to[..., 6:9])
 
 
 def initial_configurations(
@@ -73,7 +75,7 @@ def initial_configurations(
         )
         if h.shape != (9,):
             raise ValueError("initial configurations: home must be (6,) and p_home (3,)")
-    res: DPResult = cyclic_layered_dp(feats, valid, _feature_cost(pair_cost), home=h, method=method)
+    res: DPResult = cyclic_layered_dp(feats, valid, FeatureCost(pair_cost), home=h, method=method)
     return res.choice, res.cost
 
 

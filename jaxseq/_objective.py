@@ -21,7 +21,6 @@ surrogate's, and a step is kept only if it also leaves the exact objective
 
 from __future__ import annotations
 
-import functools
 from typing import NamedTuple
 
 import jax
@@ -87,13 +86,13 @@ class Objective(NamedTuple):
 
         return f
 
-    def static_pair_cost(self, v_max, a_max):
-        """Like :meth:`pair_cost` with the speed limits baked in, as ONE cached callable
-        per ``(objective, limits)``: functions that take the cost as a static jit
-        argument (the layered DP) then compile once, not on every call."""
+    def static_pair_cost(self, v_max, a_max) -> "StaticPairCost":
+        """Like :meth:`pair_cost` with the speed limits baked in, as a callable that hashes
+        and compares by value ``(objective, limits)``: functions that take the cost as a
+        static jit argument (the layered DP) then trace once per value, not per call."""
         v = tuple(float(x) for x in np.asarray(v_max).ravel())
         a = tuple(float(x) for x in np.asarray(a_max).ravel())
-        return _static_pair_cost(self, v, a)
+        return StaticPairCost(self, v, a)
 
 
 # a norm whose gradient stays finite at 0 (coincident nodes); 1e-9 rad/m is far below
@@ -127,6 +126,15 @@ class _Limits(NamedTuple):
     a_max: np.ndarray
 
 
-@functools.lru_cache(maxsize=64)
-def _static_pair_cost(objective: Objective, v_max: tuple, a_max: tuple):
-    return objective.pair_cost(_Limits(np.asarray(v_max), np.asarray(a_max)))
+class StaticPairCost(NamedTuple):
+    """``objective``'s pair cost ``(q_from, q_to, p_from, p_to) -> (...)`` under fixed limits
+    ``v_max`` (rad/s) and ``a_max`` (rad/s^2), six floats each; a NamedTuple, so it hashes
+    and compares by value and is a valid static jit argument."""
+
+    objective: Objective
+    v_max: tuple
+    a_max: tuple
+
+    def __call__(self, q_from, q_to, p_from, p_to):
+        f = self.objective.pair_cost(_Limits(np.asarray(self.v_max), np.asarray(self.a_max)))
+        return f(q_from, q_to, p_from, p_to)

@@ -28,6 +28,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _ik
+from ._batch import pad_problem
+from ._buckets import bucket, on_task_rows, pad_rows
 from ._cih import cih_tour
 from ._collision import CollisionArrays, env_arrays, robot_collision_free
 from ._config import CollisionSettings, Config, ConfigError
@@ -251,13 +253,15 @@ def initial_solution(robot, problem: Problem, rba: RubberBand, samples: int = 64
     ``return_removed``.  ``collision``: the validity check (None: none)."""
     dtype = problem.tasks.coeffs.dtype
     k_grid = jnp.arange(samples, dtype=dtype) / samples
-    pts, p_goal, R_goal = _sample_goals(problem.tasks, jnp.asarray(problem.tool_length, dtype), k_grid)
-    n = pts.shape[0]
+    # the IK batches run on the task count rounded up to a bucket: shapes shared by instances
+    n = len(problem.task_names)
+    tl = jnp.asarray(problem.tool_length, dtype)
+    pts, p_goal, R_goal = on_task_rows(lambda t: _sample_goals(t, tl, k_grid), n, problem.tasks)
     # CIH may only pick points whose middle-window goal the robot reaches (collision-free)
-    sols = _ik.ik_solve(robot, p_goal, R_goal, base_config(rba.ik))
+    sols = on_task_rows(lambda p, R: _ik.ik_solve(robot, p, R, base_config(rba.ik)), n, p_goal, R_goal)
     reach_any = np.asarray(sols.valid.any(-1))
     coll = None if collision is None else collision_arrays(problem, collision, dtype)
-    valid = sols.valid if coll is None else sols.valid & _free(robot, sols.q, coll)
+    valid = sols.valid if coll is None else sols.valid & on_task_rows(lambda q: _free(robot, q, coll), n, sols.q)
     reach = np.asarray(valid.any(-1))
     unreachable = np.flatnonzero(~reach.any(1))
     if unreachable.size:
@@ -285,13 +289,16 @@ def _goals(prob, k, abc):
 def _initial_entry_points(robot, ik_config, objective, prob, k, abc):
     """Entry points at ``k``/``abc`` with the DP's configurations, and the number of
     colliding joint vectors (variants included) the DP was not offered."""
+    n = int(k.shape[0])
     p, R = _goals(prob, k, abc)
-    base = _ik.ik_solve(robot, p, R, base_config(ik_config))
-    variants = lambda b: _ik.add_2pi_variants(robot, b, ik_config.max_solutions) if ik_config.include_2pi else b
+    base = on_task_rows(lambda p, R: _ik.ik_solve(robot, p, R, base_config(ik_config)), n, p, R)
+    variants = lambda b: (on_task_rows(lambda b: _ik.add_2pi_variants(robot, b, ik_config.max_solutions), n, b)
+                          if ik_config.include_2pi else b)
     checked = base
     if prob.collision is not None:
         # the 2pi variants share their base branch's geometry: check the base branches only
-        checked = base._replace(valid=base.valid & _free(robot, base.q, prob.collision))
+        free = on_task_rows(lambda q: _free(robot, q, prob.collision), n, base.q)
+        checked = base._replace(valid=base.valid & free)
     sols = variants(checked)
     removed = 0 if prob.collision is None else int(jnp.sum(variants(base).valid)) - int(jnp.sum(sols.valid))
     if not bool(jnp.all(jnp.any(sols.valid, axis=-1))):
@@ -371,17 +378,23 @@ def optimize(problem: Problem, config: Optional[Config] = None, *, robot=None, r
         collision = config.collision if config is not None else CollisionSettings()
     st = start(robot, problem, rba, settings, collision)
     order, prob, eps0, init_time = st.order, st.prob, st.eps0, st.seconds
+    # the rubber band runs on the task count rounded up to a bucket, so its kernels are
+    # shared by instances of other sizes (jaxseq._buckets); padded tasks weigh zero
+    n = len(order)
+    prob_b = pad_problem(prob, eps0, bucket(n), int(prob.tasks.coeffs.shape[1]))[0]
+    padded = lambda e: pad_rows(e, bucket(n))
+    real = lambda e: jax.tree.map(lambda x: x[:n], e)
 
     compiled, compile_time = None, 0.0
     with phase("RBA compile"):
         if rba.max_iterations > 0:
-            compiled, compile_time = compiled_position_probes(robot, rba.ik, rba.objective, rba.orientation, prob,
-                                                              eps0)
-        rba.init(prob, eps0)  # compiles the metric evaluation outside the timed loop
+            compiled, compile_time = compiled_position_probes(robot, rba.ik, rba.objective, rba.orientation, prob_b,
+                                                              padded(eps0))
+        rba.init(prob_b, padded(eps0))  # compiles the metric evaluation outside the timed loop
     with phase("RBA"):
-        run_state = rba.run(robot, prob, eps0, callback=callback, step_fn=compiled)
+        run_state = rba.run(robot, prob_b, padded(eps0), callback=callback, step_fn=compiled)
     hist, status, iterations = run_state.history, run_state.status, run_state.iteration
-    evaluations, eps, removed_stage3 = run_state.evaluations, run_state.eps, run_state.removed
+    evaluations, eps, removed_stage3 = run_state.evaluations, real(run_state.eps), run_state.removed
     polish_infos, polish_s = [], 0.0
     if settings.polish and rba.max_iterations > 0 and status not in (Status.INTERRUPTED, Status.TIME_LIMIT):
         from ._polish import polish
@@ -408,14 +421,14 @@ def optimize(problem: Problem, config: Optional[Config] = None, *, robot=None, r
             sweep = dataclasses.replace(rba, max_iterations=n, max_time_s=max(rba.max_time_s - offset, 0.0),
                                         rel_tol=0.0)
             with phase("RBA"):
-                sw = sweep.run(robot, prob, eps_p, step_fn=compiled)
+                sw = sweep.run(robot, prob_b, padded(eps_p), step_fn=compiled)
             rows = [r._replace(iteration=r.iteration + iterations, wall_s=r.wall_s + offset) for r in sw.history]
             hist = hist + (rows[0]._replace(task=-2, improved=True),) + tuple(rows[1:])
             iterations += sw.iteration
             evaluations += sw.evaluations
             removed_stage3 += sw.removed
             gained = sw.cost < sw.history[0].objective
-            eps = sw.eps
+            eps = real(sw.eps)
             if sw.status in (Status.INTERRUPTED, Status.TIME_LIMIT):
                 status = sw.status
                 break

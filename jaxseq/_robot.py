@@ -94,8 +94,15 @@ class Robot:
 
     @functools.cached_property
     def mjx_model(self):
-        """The model on device (``mjx.put_model``), built on first use (see :func:`mjx_module`)."""
-        return mjx_module().put_model(self.mj_model)
+        """The model on device (``mjx.put_model``), built on first use (see :func:`mjx_module`).
+
+        First use is often inside a jit trace (the ``"mjx"`` FK backend): the model is built
+        eagerly there, so the cached arrays are concrete and not that trace's tracers.
+        """
+        import jax
+
+        with jax.ensure_compile_time_eval():
+            return mjx_module().put_model(self.mj_model)
 
     @functools.cached_property
     def _key(self) -> tuple:

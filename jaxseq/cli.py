@@ -31,14 +31,9 @@ def _default_config() -> pathlib.Path:
 
 
 def _setup_jax() -> None:
-    import jax
+    from jaxseq._cache import setup_compile_cache
 
-    # a second `jaxseq run` reuses the compiled kernels instead of compiling again
-    cache = os.environ.get("JAXSEQ_CACHE_DIR", str(pathlib.Path.home() / ".cache" / "jaxseq" / "xla"))
-    if cache:
-        jax.config.update("jax_compilation_cache_dir", cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
-        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    setup_compile_cache()  # a second `jaxseq run` reuses the compiled kernels instead of compiling again
 
 
 def _progress(total: int, quiet: bool):
@@ -228,6 +223,11 @@ def main(argv=None) -> int:
     c = sub.add_parser("contours", help=CONTOURS_HELP, description=CONTOURS_DESCRIPTION)
     add_arguments(c)
     c.set_defaults(fn=contours_cli)
+    from jaxseq._warmup import WARMUP_HELP, add_arguments as warmup_arguments, run_cli as warmup_cli
+
+    u = sub.add_parser("warmup", help=WARMUP_HELP, description=WARMUP_HELP)
+    warmup_arguments(u)
+    u.set_defaults(fn=warmup_cli)
     args = ap.parse_args(argv)
     profile = None
     if getattr(args, "profile", False):

@@ -1,0 +1,82 @@
+"""``jaxseq warmup``: fill the persistent compile cache for the shipped buckets in one command.
+
+For every task bucket (:data:`jaxseq._buckets.TASK_BUCKETS`, default the first three: 6-24
+contours), pipeline and collision setting, one short run (one sweep of the rubber band)
+of a seeded random instance whose contours fall in the first point bucket
+(:data:`jaxseq._buckets.PIECE_BUCKETS`) compiles every kernel a run of that shape needs:
+the initial solution's IK batches, the rubber band's Stage-1 step, its metrics and the
+validation.  A later ``jaxseq run`` on an instance in those buckets then loads its
+executables from the cache (it still traces them: tracing is per process).  The grid DP
+and the polish of the jaxseq pipeline are compiled for the exact bucket sizes only, so an
+instance of another size recompiles those.
+"""
+
+from __future__ import annotations
+
+import pathlib
+import sys
+import tempfile
+import time
+
+WARMUP_HELP = "compile the kernels of the shipped shape buckets into the persistent cache (JAXSEQ_CACHE_DIR)"
+
+
+def add_arguments(p) -> None:
+    from ._buckets import TASK_BUCKETS
+
+    p.add_argument("--tasks", type=int, nargs="+", default=list(TASK_BUCKETS[:3]),
+                   help=f"task buckets to compile (default {' '.join(map(str, TASK_BUCKETS[:3]))})")
+    p.add_argument("--points", type=int, nargs="+", default=[24], help="points per contour, one bucket each")
+    p.add_argument("--pipelines", nargs="+", default=["paper", "jaxseq"], choices=["paper", "jaxseq"])
+    p.add_argument("--collision", nargs="+", default=["on"], choices=["on", "off"])
+    p.add_argument("--metric", default="time", choices=["tspace", "cspace", "time"])
+    p.add_argument("--quiet", action="store_true")
+
+
+def _config_text(inst: pathlib.Path, n: int, pipeline: str, collision: str, metric: str) -> str:
+    return f"""name = "warmup_{n}_{pipeline}"
+metric = "{metric}"
+[instance]
+path = "{inst.name}"
+[stop]
+max_iterations = {n}
+[ik]
+include_2pi = true
+[robot]
+accel_time_s = 0.1
+[collision]
+enabled = {"true" if collision == "on" else "false"}
+[optimizer]
+pipeline = "{pipeline}"
+[output]
+dir = "{inst.parent / 'out'}"
+"""
+
+
+def run_cli(args) -> int:
+    from ._buckets import bucket
+    from ._cache import cache_dir
+    from ._config import load_config
+    from ._optimize import optimize
+    from ._random_instances import random_instance, write_instance
+
+    t0 = time.perf_counter()
+    robot = None
+    with tempfile.TemporaryDirectory(prefix="jaxseq_warmup_") as tmp:
+        for n in sorted({bucket(t) for t in args.tasks}):
+            for points in args.points:
+                inst = write_instance(pathlib.Path(tmp) / f"inst_{n}_{points}.json",
+                                      random_instance(1, n_tasks=n, n_points=points))
+                for pipeline in args.pipelines:
+                    for coll in args.collision:
+                        cfg_path = pathlib.Path(tmp) / f"warmup_{n}_{points}_{pipeline}_{coll}.toml"
+                        cfg_path.write_text(_config_text(inst, n, pipeline, coll, args.metric))
+                        cfg = load_config(cfg_path)
+                        robot = robot or cfg.load_robot()
+                        t = time.perf_counter()
+                        optimize(cfg.load_problem(), cfg, robot=robot)
+                        if not args.quiet:
+                            print(f"warmup: {n} tasks, {points} points, {pipeline} pipeline, collision {coll}: "
+                                  f"{time.perf_counter() - t:.1f} s", file=sys.stderr)
+    print(f"warmup: done in {time.perf_counter() - t0:.1f} s, cache {cache_dir()}")
+    return 0
