@@ -406,7 +406,7 @@ def optimize(problem: Problem, config: Optional[Config] = None, *, robot=None, r
                 break
             try:
                 with phase("polish"):
-                        eps_p, info = polish(robot, prob, eps, rba.objective, rba.ik, settings.polish_settings(),
+                    eps_p, info = polish(robot, prob, eps, rba.objective, rba.ik, settings.polish_settings(),
                                          return_info=True)
             except KeyboardInterrupt:  # as in the sweep: keep the best tour so far
                 status = Status.INTERRUPTED

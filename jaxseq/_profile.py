@@ -132,6 +132,8 @@ class Profile:
         cols = ("wall", "trace", "compile", "cache load", "run")
         lines = [f"{'phase':<22}" + "".join(f"{c:>11}" for c in cols)]
         for r in s["rows"]:
+            if r["phase"] == "other" and r["wall"] < 5e-3:  # in the total, not worth a line
+                continue
             lines.append(f"{r['phase']:<22}" + "".join(f"{r[c]:>10.2f}s" for c in cols))
         tot = {c: sum(r[c] for r in s["rows"]) for c in cols}
         lines.append(f"{'total':<22}" + "".join(f"{tot[c]:>10.2f}s" for c in cols))

@@ -23,6 +23,7 @@ import argparse
 import json
 import os
 import pathlib
+import resource
 import shutil
 import subprocess
 import sys
@@ -35,9 +36,15 @@ def load() -> str:
 
 
 def timed(cmd, env, cwd) -> tuple[float, subprocess.CompletedProcess]:
+    """Wall (s) and the finished process; its CPU time (user + sys, s) is ``p.cpu_s``: on a
+    shared machine the wall follows the load, the CPU time much less."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     p = subprocess.run(cmd, env=env, cwd=cwd, capture_output=True, text=True)
-    return time.perf_counter() - t0, p
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    p.cpu_s = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return wall, p
 
 
 def import_time(python, env, cwd, code: str, repeats: int) -> float:
@@ -81,6 +88,8 @@ def main() -> int:
     ap.add_argument("--caches", nargs="+", default=["empty", "warm"], choices=["empty", "warm", "warmup"])
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--import-repeats", type=int, default=3)
+    ap.add_argument("--warmup-args", default="", help="arguments of `jaxseq warmup` for --caches warmup, e.g. "
+                    "'--tasks 24 --pipelines paper --collision off' (default: its defaults)")
     ap.add_argument("--json", help="write every measurement here")
     args = ap.parse_args()
     TREE = pathlib.Path(args.tree).resolve()
@@ -110,7 +119,7 @@ def main() -> int:
                     print(p.stderr[-2000:])
                     return 1
         elif cache_kind == "warmup":
-            fill, p = timed([python, "-m", "jaxseq.cli", "warmup", "--quiet"], cenv, TREE)
+            fill, p = timed([python, "-m", "jaxseq.cli", "warmup", "--quiet", *args.warmup_args.split()], cenv, TREE)
             if p.returncode:
                 print(p.stderr[-2000:])
                 return 1
@@ -132,11 +141,11 @@ def main() -> int:
                     return 1
                 prof = json.loads((out / "profile.json").read_text()) if has_profile else None
                 final = json.loads((out / "summary.json").read_text())
-                row = {"cache": cache_kind, "n": n, "pipeline": pipeline, "wall": wall, "load": la,
+                row = {"cache": cache_kind, "n": n, "pipeline": pipeline, "wall": wall, "cpu": p.cpu_s, "load": la,
                        "ratio_import": wall / t_import, "ratio_api": wall / t_api, "profile": prof,
                        "final": final.get("final")}
                 rows.append(row)
-                print(f"\n{cache_kind} cache, {n} contours, {pipeline}: {wall:.1f} s wall "
+                print(f"\n{cache_kind} cache, {n} contours, {pipeline}: {wall:.1f} s wall, {p.cpu_s:.1f} s CPU "
                       f"({wall / t_import:.1f}x import jaxseq, {wall / t_api:.1f}x the API's import), load {la}",
                       flush=True)
                 if prof:
@@ -145,11 +154,11 @@ def main() -> int:
                     for r in prof["rows"]:
                         print(f"  {r['phase']:<18}" + "".join(f"{r[c]:>10.2f}s" for c in cols))
                     print("  " + ", ".join(f"{k} {v}" for k, v in prof["counts"].items()))
-    print("\n| cache | contours | pipeline | wall (s) | x import | x API import | load |")
-    print("| --- | --- | --- | --- | --- | --- | --- |")
+    print("\n| cache | contours | pipeline | wall (s) | CPU (s) | x import | x API import | load |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in rows:
-        print(f"| {r['cache']} | {r['n']} | {r['pipeline']} | {r['wall']:.1f} | {r['ratio_import']:.1f} | "
-              f"{r['ratio_api']:.1f} | {r['load']} |")
+        print(f"| {r['cache']} | {r['n']} | {r['pipeline']} | {r['wall']:.1f} | {r['cpu']:.1f} | "
+              f"{r['ratio_import']:.1f} | {r['ratio_api']:.1f} | {r['load']} |")
     print(f"\nimport jaxseq {t_import:.2f} s, whole API {t_api:.2f} s; load now {load()}")
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps({"import": t_import, "api": t_api, "rows": rows}, indent=1))
