@@ -10,6 +10,13 @@ import os
 import pathlib
 import sys
 
+# Compiling the IK kernels makes XLA log a harmless "algebraic simplifier is likely stuck"
+# ERROR line each time: unless the user set a level, the command keeps XLA's C++ log to fatal
+# messages (XLA failures that matter still raise Python exceptions).  The application's
+# choice, so it is made here and not by `import jaxseq`; it takes effect because the
+# package's import does not load jax (jaxseq/__init__.py is lazy).
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+
 DEFAULT_CONFIG = pathlib.Path("configs") / "default.toml"
 INIT_STATUS = "initial_solution"  # summary.json status of `jaxseq init`
 
@@ -26,14 +33,9 @@ def _default_config() -> pathlib.Path:
 
 
 def _setup_jax() -> None:
-    import jax
+    from jaxseq._cache import setup_compile_cache
 
-    # a second `jaxseq run` reuses the compiled kernels instead of compiling again
-    cache = os.environ.get("JAXSEQ_CACHE_DIR", str(pathlib.Path.home() / ".cache" / "jaxseq" / "xla"))
-    if cache:
-        jax.config.update("jax_compilation_cache_dir", cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
-        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    setup_compile_cache()  # a second `jaxseq run` reuses the compiled kernels instead of compiling again
 
 
 def _progress(total: int, quiet: bool):
@@ -100,7 +102,12 @@ def _run_one(cfg, robot, problem, settings, out, quiet, engine="jax"):
     _print_deviations(res)
     title = f"{problem.name}: min {cfg.metric} ({settings.pipeline} pipeline" + (
         ", jaxseq.reference)" if engine == "reference" else ")")
-    _note_removed(out, write_outputs(out, result_files(res, robot, title), keep=()))
+    files = result_files(res, robot, title)
+    from jaxseq._profile import active
+
+    if active() is not None:  # --profile: the breakdown up to here, beside the results
+        files["profile.json"] = active().json()
+    _note_removed(out, write_outputs(out, files, keep=()))
     return res
 
 
@@ -119,10 +126,13 @@ def cmd_run(args) -> int:
     from jaxseq._config import ConfigError
     from jaxseq._optimize import OptimizerSettings
 
-    cfg = jaxseq.load_config(args.config or _default_config())
-    robot = cfg.load_robot()
-    problem = cfg.load_problem()
-    settings = OptimizerSettings.from_table(cfg.optimizer, str(cfg.path))
+    from jaxseq._profile import phase
+
+    with phase("load, validate"):
+        cfg = jaxseq.load_config(args.config or _default_config())
+        robot = cfg.load_robot()
+        problem = cfg.load_problem()
+        settings = OptimizerSettings.from_table(cfg.optimizer, str(cfg.path))
     out = pathlib.Path(args.out) if args.out else cfg.output_dir
     if args.reference and args.compare:
         raise ConfigError("--reference with --compare: jaxseq.reference does not implement the jaxseq pipeline")
@@ -247,6 +257,9 @@ def main(argv=None) -> int:
     r.add_argument("--reference", action="store_true",
                    help="the same initial solution, then jaxseq.reference (sequential NumPy, closed-form IK) "
                         "as the rubber band; paper pipeline only")
+    r.add_argument("--profile", action="store_true",
+                   help="print where the wall clock went (import, load, trace, compile, cache loads, "
+                        "initial solution, grid DP, RBA, validation, plots) and write OUT/profile.json")
     r.set_defaults(fn=cmd_run)
     i = sub.add_parser("init", help="compute and write the paper's initial solution only")
     i.add_argument("config", help="experiment TOML file")
@@ -283,7 +296,17 @@ def main(argv=None) -> int:
     c = sub.add_parser("contours", help=CONTOURS_HELP, description=CONTOURS_DESCRIPTION)
     add_arguments(c)
     c.set_defaults(fn=contours_cli)
+    from jaxseq._warmup import WARMUP_HELP, add_arguments as warmup_arguments, run_cli as warmup_cli
+
+    u = sub.add_parser("warmup", help=WARMUP_HELP, description=WARMUP_HELP)
+    warmup_arguments(u)
+    u.set_defaults(fn=warmup_cli)
     args = ap.parse_args(argv)
+    profile = None
+    if getattr(args, "profile", False):
+        from jaxseq._profile import Profile, process_start
+
+        profile = Profile(process_start()).start()
     _setup_jax()
     from jaxseq._config import ConfigError
     from jaxseq._outdir import OutputError
@@ -293,7 +316,10 @@ def main(argv=None) -> int:
     from jaxseq._robot import ModelError
 
     try:
-        return args.fn(args)
+        rc = args.fn(args)
+        if profile is not None:
+            print(profile.table(), file=sys.stderr)
+        return rc
     except (ConfigError, OutputError, ProblemError, ModelError, ResultError, RenderError,
             FileNotFoundError) as e:
         print(f"jaxseq: error: {e}", file=sys.stderr)
