@@ -10,8 +10,19 @@ import os as _os
 # Compiling the IK kernels makes XLA log a harmless "algebraic simplifier is likely stuck"
 # ERROR line each time; unless the user set a level, keep XLA's C++ log to fatal messages
 # (XLA failures that matter still raise Python exceptions).  Effective when jaxseq is
-# imported before jax, as in the `jaxseq` command.
-_os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+# imported before jax, as in the `jaxseq` command, and (through jaxlib's absl setter)
+# when jax came first.
+if "TF_CPP_MIN_LOG_LEVEL" not in _os.environ:
+    _os.environ["TF_CPP_MIN_LOG_LEVEL"] = "3"
+    import sys as _sys
+
+    if "jax" in _sys.modules:  # jax came first: the variable was read already, set the level itself
+        try:
+            from jax._src.lib import utils as _jax_utils
+
+            _jax_utils.absl_set_min_log_level(3)
+        except (ImportError, AttributeError):  # another jaxlib: the lines stay (harmless, see docs/api.md)
+            pass
 # MuJoCo picks its OpenGL backend from MUJOCO_GL once, when it is first imported (here,
 # through _robot): headless EGL unless the user chose, so `jaxseq render` works without a
 # display.  A missing EGL library only disables rendering (MuJoCo catches the ImportError).

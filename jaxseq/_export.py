@@ -275,8 +275,10 @@ def load_tour(run_dir: str | pathlib.Path, robot=None) -> Tour:
     header = [f"jaxseq tour of instance {_ascii(instance)}: {len(eps)} entry points"
               + (", from and to HOME" if home is not None else ", closed on entry point 1")]
     metric, final = data.get("metric"), data.get("final")
-    if isinstance(metric, str) and isinstance(final, dict) and all(_is_number(v) for v in final.values()):
-        header.append(f"objective {_ascii(metric)}; final " + ", ".join(
+    # the objective the run minimised (e.g. "time + 0.01 x cspace"), not only its metric
+    objective = data.get("objective") if isinstance(data.get("objective"), str) else metric
+    if isinstance(objective, str) and isinstance(final, dict) and all(_is_number(v) for v in final.values()):
+        header.append(f"objective {_ascii(objective)}; final " + ", ".join(
             f"{_ascii(str(m))} {float(v):.6g}" for m, v in final.items()))
     header.append(f"from {_ascii(str(path.resolve()))}")
     return Tour(instance, tuple(targets), home is not None, tuple(header))

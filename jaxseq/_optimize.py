@@ -17,6 +17,7 @@ defaults (:data:`PIPELINE_DEFAULTS`).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import math
@@ -39,6 +40,7 @@ from ._initial import initial_configurations
 from ._kinematics import fk
 from ._objective import Objective, tour_metrics
 from ._orientation import OrientationSettings
+from ._phases import Phases
 from ._position import PositionSettings, compiled_position_probes
 from ._problem import Problem, ProblemError, kernel_geoms
 from ._rubber_band import RBAState, RubberBand, Status
@@ -153,8 +155,10 @@ class OptimizerSettings:
                               seed=self.polish_seed).check()
 
     def rubber_band(self, metric: str, ik_config, stop) -> RubberBand:
+        # the C-space tie-breaker on the cspace metric would only scale it by (1 + w): none there
+        weight = 0.0 if metric == "cspace" else self.cspace_weight
         return RubberBand(
-            objective=Objective(metric, self.cspace_weight, self.surrogate_temperature),
+            objective=Objective(metric, weight, self.surrogate_temperature),
             ik=ik_config,
             orientation=OrientationSettings(self.orientation_tol_deg, self.orientation_max_iters,
                                             self.orientation_start),
@@ -191,6 +195,8 @@ class Result:
     collision: CollisionSettings = CollisionSettings()
     removed_initial: int = 0  # colliding joint vectors the initial DP's check removed (variants included)
     removed_stage3: int = 0  # colliding joint vectors removed over every Stage-3 probe
+    rba_iterations: int = 0  # iterations of the rubber band itself; ``iterations`` adds the polish sweeps'
+    phases: tuple = ()  # ((name, s), ...): jaxseq._phases wall-clock phases of this run, one clock
 
     @property
     def task_names(self) -> list:
@@ -323,23 +329,30 @@ class Start(NamedTuple):
 
 
 def start(robot, problem: Problem, rba: RubberBand, settings: OptimizerSettings,
-          collision: Optional[CollisionSettings] = None) -> Start:
+          collision: Optional[CollisionSettings] = None, phases: Optional[Phases] = None) -> Start:
     """The rubber band's start for ``settings.pipeline`` (``collision``: the validity
-    check's settings, None or disabled for none).
+    check's settings, None or disabled for none; ``phases``: times the initial solution
+    and the grid DP apart, :mod:`jaxseq._phases`).
 
     Shared by :func:`optimize` and the sweeps (:mod:`jaxseq._sweep`).
     """
+    phases = phases if phases is not None else Phases()
     t0 = time.perf_counter()
     coll = collision if collision is not None and collision.enabled else None
-    order, prob, eps0, removed = initial_solution(robot, problem, rba, settings.samples_per_contour, coll,
-                                                  return_removed=True)
+    with phases("initial solution", "(CIH + 2-opt, IK, DP over configurations; compile included)"):
+        order, prob, eps0, removed = initial_solution(robot, problem, rba, settings.samples_per_contour, coll,
+                                                      return_removed=True)
+        jax.block_until_ready(eps0)
     paper_initial = None
     if settings.pipeline == "jaxseq":
         from ._global import global_initial_solution
 
         paper_initial = dict(zip(("tspace", "cspace", "time"), (float(x) for x in _exact_metrics(prob, eps0))))
-        eps0 = global_initial_solution(robot, prob, eps0, rba.objective, rba.ik, settings.grid())
-    jax.block_until_ready(eps0)
+        g = settings.grid()
+        with phases("grid DP", f"(best closed tour over {g.n_k} x {g.n_a} x {g.n_b} x {g.n_c} entry points "
+                               "per task; compile included)"):
+            eps0 = global_initial_solution(robot, prob, eps0, rba.objective, rba.ik, g)
+            jax.block_until_ready(eps0)
     return Start(order, prob, eps0, time.perf_counter() - t0, paper_initial, removed)
 
 
@@ -349,13 +362,18 @@ def _metrics_dict(row) -> dict:
 
 def optimize(problem: Problem, config: Optional[Config] = None, *, robot=None, rba: Optional[RubberBand] = None,
              settings: Optional[OptimizerSettings] = None, callback: Optional[Callable[[RBAState], None]] = None,
-             collision: Optional[CollisionSettings] = None) -> Result:
+             collision: Optional[CollisionSettings] = None, phases: Optional[Phases] = None) -> Result:
     """Run the pipeline on ``problem``.
 
     Hyper-parameters come from ``config`` (a loaded experiment file) unless ``rba`` /
     ``settings`` / ``collision`` are given (``collision`` default: ``config.collision``,
-    else :class:`~jaxseq._config.CollisionSettings` defaults).  ``callback(state)`` is called after every iteration.
+    else :class:`~jaxseq._config.CollisionSettings` defaults).  ``callback(state)`` is called after every iteration
+    of the rubber band (not of the sweeps after a polish).  ``phases``: a
+    :class:`~jaxseq._phases.Phases` that times (and, when it prints, announces) each phase;
+    the result's :attr:`Result.phases` holds them either way.
     """
+    phases = phases if phases is not None else Phases()
+    first_phase = len(phases.parts)  # a shared Phases (``--compare``) holds the other run's phases too
     if robot is None:
         robot = config.load_robot() if config is not None else __import__("jaxseq").load_robot()
     if settings is None:
@@ -367,15 +385,20 @@ def optimize(problem: Problem, config: Optional[Config] = None, *, robot=None, r
         rba = settings.rubber_band(config.metric, config.ik_config(), config.stop)
     if collision is None:
         collision = config.collision if config is not None else CollisionSettings()
-    st = start(robot, problem, rba, settings, collision)
+    st = start(robot, problem, rba, settings, collision, phases)
     order, prob, eps0, init_time = st.order, st.prob, st.eps0, st.seconds
 
     compiled, compile_time = None, 0.0
-    if rba.max_iterations > 0:
-        compiled, compile_time = compiled_position_probes(robot, rba.ik, rba.objective, rba.orientation, prob, eps0)
-    rba.init(prob, eps0)  # compiles the metric evaluation outside the timed loop
+    iterate = rba.max_iterations > 0
+    timed = phases if iterate else lambda *a: contextlib.nullcontext()  # `jaxseq init`: no such phases
+    with timed("compile", "(the rubber band's Stage-1 step and metrics; XLA)"):
+        if iterate:
+            compiled, compile_time = compiled_position_probes(robot, rba.ik, rba.objective, rba.orientation,
+                                                              prob, eps0)
+        rba.init(prob, eps0)  # compiles the metric evaluation outside the timed loop
 
-    run_state = rba.run(robot, prob, eps0, callback=callback, step_fn=compiled)
+    with timed("rubber band", _iterations_detail(rba.max_iterations)):
+        run_state = rba.run(robot, prob, eps0, callback=callback, step_fn=compiled)
     hist, status, iterations = run_state.history, run_state.status, run_state.iteration
     evaluations, eps, removed_stage3 = run_state.evaluations, run_state.eps, run_state.removed
     polish_infos, polish_s = [], 0.0
@@ -388,12 +411,16 @@ def optimize(problem: Problem, config: Optional[Config] = None, *, robot=None, r
                 status = Status.TIME_LIMIT
                 break
             try:
-                eps_p, info = polish(robot, prob, eps, rba.objective, rba.ik, settings.polish_settings(),
-                                     return_info=True)
+                with phases("polish", f"round {len(polish_infos) + 1} of at most {settings.polish_rounds} "
+                                      f"(from cost {hist[-1].objective:.4f})"):
+                    eps_p, info = polish(robot, prob, eps, rba.objective, rba.ik, settings.polish_settings(),
+                                         return_info=True)
             except KeyboardInterrupt:  # as in the sweep: keep the best tour so far
                 status = Status.INTERRUPTED
                 break
             polish_infos.append(info)
+            phases.say(f"polish round {len(polish_infos)}: cost {info.cost_in:.4f} -> {info.cost_out:.4f}"
+                       + ("" if info.improved else " (no gain: polish ends)"))
             polish_s += info.wall_s
             compile_time += info.compile_s
             if not info.improved:
@@ -402,7 +429,9 @@ def optimize(problem: Problem, config: Optional[Config] = None, *, robot=None, r
             offset = hist[-1].wall_s + info.wall_s
             sweep = dataclasses.replace(rba, max_iterations=n, max_time_s=max(rba.max_time_s - offset, 0.0),
                                         rel_tol=0.0)
-            sw = sweep.run(robot, prob, eps_p, step_fn=compiled)
+            with phases("sweep after polish", f"({n} iterations: Stage 3 may switch IK branches)"):
+                sw = sweep.run(robot, prob, eps_p, step_fn=compiled)
+            phases.say(f"after polish round {len(polish_infos)} and its sweep: cost {sw.cost:.4f}")
             rows = [r._replace(iteration=r.iteration + iterations, wall_s=r.wall_s + offset) for r in sw.history]
             hist = hist + (rows[0]._replace(task=-2, improved=True),) + tuple(rows[1:])
             iterations += sw.iteration
@@ -423,5 +452,10 @@ def optimize(problem: Problem, config: Optional[Config] = None, *, robot=None, r
         wall_time_s=hist[-1].wall_s, compile_time_s=compile_time, init_time_s=init_time,
         evaluations=evaluations, pipeline=settings.pipeline, polish=tuple(polish_infos), polish_time_s=polish_s,
         paper_initial=st.paper_initial, collision=collision, removed_initial=st.removed,
-        removed_stage3=removed_stage3,
+        removed_stage3=removed_stage3, rba_iterations=run_state.iteration, phases=tuple(phases.parts[first_phase:]),
     )
+
+
+def _iterations_detail(max_iterations: int) -> str:
+    return f"({max_iterations} iterations at most)" if max_iterations < 10**9 else ""
+

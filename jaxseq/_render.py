@@ -49,15 +49,27 @@ def _contour_geoms(points) -> str:
 def _renderer(model, width: int, height: int):
     if os.environ.get("JAXSEQ_NO_GL"):
         raise RenderError("no OpenGL backend (JAXSEQ_NO_GL is set)")
+    import gc
+    import sys
+
     import mujoco
 
+    # A backend that fails half-way (osmesa without libOSMesa) leaves a GLContext whose
+    # __del__ raises AttributeError, which Python prints as an "Exception ignored" traceback
+    # under our one-line error: let it be collected here, with that report silenced.
+    hook = sys.unraisablehook
+    sys.unraisablehook = lambda _unraisable: None
     try:
-        return mujoco.Renderer(model, height, width)
-    except Exception as e:  # any backend failure: missing library, no display, bad MUJOCO_GL
-        first = (str(e).splitlines() or [type(e).__name__])[0]
-        raise RenderError(f"no working OpenGL backend (MUJOCO_GL={os.environ.get('MUJOCO_GL', 'unset')}: "
-                          f"{type(e).__name__}: {first}); run scripts/setup_render.sh and set "
-                          "MUJOCO_GL=egl or osmesa") from None
+        try:
+            return mujoco.Renderer(model, height, width)
+        except Exception as e:  # any backend failure: missing library, no display, bad MUJOCO_GL
+            first = (str(e).splitlines() or [type(e).__name__])[0]
+            msg = (f"no working OpenGL backend (MUJOCO_GL={os.environ.get('MUJOCO_GL', 'unset')}: "
+                   f"{type(e).__name__}: {first}); run scripts/setup_render.sh and set MUJOCO_GL=egl or osmesa")
+        gc.collect()  # the failed exception (and its half-made context) is gone once the except ends
+    finally:
+        sys.unraisablehook = hook
+    raise RenderError(msg)
 
 
 def _camera(lookat):

@@ -21,6 +21,7 @@ import mujoco
 import numpy as np
 
 from ._outdir import write_outputs  # noqa: F401  (the home of output writing)
+from ._phases import merged
 
 GOAL_TOL_POS = 1e-5  # m: the acceptance of IK (issue 3), re-checked in float64
 GOAL_TOL_ROT = 1e-4  # rad
@@ -108,40 +109,65 @@ def _pct(value: float, initial: float, digits: int) -> str:
     return f"{100.0 * value / initial:.{digits}f}%" if initial else "-"
 
 
-def table_one(title: str, initial: dict, final: dict, iterations: int, wall_s: float, compile_s: float,
-              extra: Sequence[tuple] = ()) -> str:
-    """The paper's Table I for one run: rows T-space / Time / C-space, columns initial,
-    final and final as % of initial, then iterations, wall and compile time."""
-    lines = [title, f"{'Metric':<14}{'initial':>10}{'final':>10}{'% of initial':>14}"]
+def iterations_line(rba_iterations: int, iterations: int, polish_rounds: int) -> str:
+    """Iterations counted as the config's ``max_iterations`` counts them (the rubber band's
+    own), then what the sweeps after the gradient polish added."""
+    s = f"{rba_iterations} (rubber band; [stop] max_iterations counts these)"
+    if polish_rounds:
+        s += (f", then {polish_rounds} polish round{'s' if polish_rounds > 1 else ''} and "
+              f"{iterations - rba_iterations} iterations of the sweeps after them")
+    return s
+
+
+def table_one(title: str, initial: dict, final: dict, iterations: str, timing: str, extra: Sequence[tuple] = (),
+              start: dict | None = None) -> str:
+    """The paper's Table I for one run: rows T-space / Time / C-space; columns the paper's
+    initial solution (CIH + 2-opt + DP, the reference of the percentages, as in the
+    paper), the grid-DP start (``start``, jaxseq pipeline only: a stage of that
+    pipeline), the final tour and final as % of the paper's initial solution; then the
+    iterations (:func:`iterations_line`), the timing (:meth:`jaxseq._phases.Phases.line`)
+    and ``extra`` lines.  ``initial``, ``start``, ``final``: ``{tspace m, cspace rad, time s}``."""
+    head = f"{'Metric':<14}{'initial':>10}" + (f"{'grid DP':>10}" if start else "") + \
+        f"{'final':>10}{'% of initial':>14}"
+    lines = [title, head]
     for label, key, unit in _ROWS:
         i, f = initial[key], final[key]
-        lines.append(f"{label + ' (' + unit + ')':<14}{i:>10.3f}{f:>10.3f}{_pct(f, i, 2):>14}")
+        mid = f"{start[key]:>10.3f}" if start else ""
+        lines.append(f"{label + ' (' + unit + ')':<14}{i:>10.3f}{mid}{f:>10.3f}{_pct(f, i, 2):>14}")
+    lines.append("initial: the paper's initial solution (CIH + 2-opt, window middles, DP over IK solutions)"
+                 + ("; grid DP: the jaxseq pipeline's start, the best closed tour over a grid of entry points"
+                    if start else ""))
     lines.append(f"Number of iterations: {iterations}")
-    lines.append(f"Calculation time: {wall_s:.2f} s (compile {compile_s:.2f} s)")
+    lines.append(f"Calculation time: {timing}")
     for k, v in extra:
         lines.append(f"{k}: {v}")
     return "\n".join(lines)
 
 
-def table_compare(title: str, initial: dict, paper, jaxseq) -> str:
-    """Table I for two runs of the same experiment: rows T-space / Time / C-space and the
-    calculation time; columns initial (the paper's CIH solution), paper final and % of
-    initial, jaxseq final and % of initial.  ``paper``, ``jaxseq``: :class:`Result`."""
-    head = f"{'Metric':<18}{'initial':>10}{'paper final':>14}{'%':>8}{'jaxseq final':>14}{'%':>8}"
+def table_compare(title: str, initial: dict, paper, jaxseq, timing: str) -> str:
+    """Table I for two runs of the same experiment: rows T-space / Time / C-space; columns
+    initial (the paper's initial solution, the reference of every %), paper final and %,
+    jaxseq grid-DP start and %, jaxseq final and %.  ``paper``, ``jaxseq``: :class:`Result`
+    (their :attr:`~jaxseq._optimize.Result.phases` give each run's time); ``timing``: the
+    command's breakdown (:meth:`jaxseq._phases.Phases.line`)."""
+    start = jaxseq.initial
+    head = (f"{'Metric':<18}{'initial':>10}{'paper final':>14}{'%':>8}{'jaxseq grid DP':>16}{'%':>8}"
+            f"{'jaxseq final':>14}{'%':>8}")
     lines = [title, head]
     for label, key, unit in _ROWS:
-        i, a, b = initial[key], paper.final[key], jaxseq.final[key]
+        i, a, g, b = initial[key], paper.final[key], start[key], jaxseq.final[key]
         lines.append(f"{label + ' (' + unit + ')':<18}{i:>10.3f}{a:>14.3f}{_pct(a, i, 1):>8}"
-                     f"{b:>14.3f}{_pct(b, i, 1):>8}")
+                     f"{g:>16.3f}{_pct(g, i, 1):>8}{b:>14.3f}{_pct(b, i, 1):>8}")
 
     def calc(r):
-        return f"{r.init_time_s + r.wall_time_s:.2f} s"
+        return f"{sum(s for _, s in r.phases):.2f} s"
 
-    lines.append(f"{'calculation time':<18}{'':>10}{calc(paper):>14}{'':>8}{calc(jaxseq):>14}")
+    lines.append(f"{'calculation time':<18}{'':>10}{calc(paper):>14}{'':>8}{'':>16}{'':>8}{calc(jaxseq):>14}")
     for r in (paper, jaxseq):
-        lines.append(f"{r.pipeline}: objective {r.objective.describe()}; initial solution {r.init_time_s:.2f} s, "
-                     f"loop {r.wall_time_s:.2f} s (polish {r.polish_time_s:.2f} s), {r.iterations} iterations, "
-                     f"compile {r.compile_time_s:.2f} s apart")
+        parts = " + ".join(f"{name} {s:.1f}" for name, s in merged(r.phases))
+        lines.append(f"{r.pipeline}: objective {r.objective.describe()}; iterations "
+                     f"{iterations_line(r.rba_iterations, r.iterations, len(r.polish))}; {parts} s")
+    lines.append(f"Calculation time: {timing}")
     return "\n".join(lines)
 
 

@@ -453,9 +453,10 @@ def _outputs(sweep: SweepConfig, robot, problems: dict, ck: dict):
 
 
 def sweep_png(rows: list, title: str) -> bytes:
-    """Improvement of each cell's objective (%, mean over instances, tool lengths, c
-    ranges and seeds) against the ``a`` half-width, one line per metric and ``b``
-    half-width: the plot of how much freedom of execution buys."""
+    """Each cell's final objective as % of its initial one (the meaning of "% of initial"
+    in Table I and ``convergence.png``; mean over instances, tool lengths, c ranges and
+    seeds) against the ``a`` half-width, one line per metric and ``b`` half-width: the
+    plot of how much freedom of execution buys (lower is better)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -467,25 +468,38 @@ def sweep_png(rows: list, title: str) -> bytes:
     lines = {}
     for r in rows:
         lines.setdefault((r["metric"], r["b_half_width_deg"]), {}).setdefault(r["a_half_width_deg"], []).append(
-            r["improvement_pct"])
+            _final_pct(r))
     for (metric, bh), pts in sorted(lines.items()):
         xs = sorted(pts)
         ax.plot(xs, [float(np.mean(pts[x])) for x in xs], marker="o", label=f"{metric}, b ±{bh:g}°")
     ax.set_xlabel("half-width of the a window around 90° (deg)")
-    ax.set_ylabel("improvement of the objective (% of initial)")
+    ax.set_ylabel("final objective (% of initial)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title(title, fontsize=10)
     return _png(fig)
 
 
+def _final_pct(row: dict) -> float:
+    """Final objective as % of initial (100 for a zero initial: nothing to improve)."""
+    m = row["metric"]
+    i0 = row["initial_" + m]
+    return 100.0 * row["final_" + m] / i0 if i0 else 100.0
+
+
+_UNITS = {"tspace": "m", "cspace": "rad", "time": "s"}
+
+
 def table(rows: list) -> str:
-    """A short text table of the cells for the terminal."""
-    head = f"{'cell':>4} {'metric':<7}{'a ±':>6}{'b ±':>6}{'c':>12}{'seed':>5}{'initial':>10}{'final':>10}{'impr %':>8}{'iter':>6}"
+    """A short text table of the cells for the terminal: windows in degrees, the cell's
+    metric in its unit (m, rad or s, column ``unit``), final as % of initial."""
+    head = (f"{'cell':>4} {'metric':<7}{'a ±deg':>7}{'b ±deg':>7}{'c deg':>10}{'seed':>5}{'initial':>10}{'final':>10}"
+            f"{'unit':>5}{'% of init':>10}{'iter':>6}")
     lines = [head]
     for r in rows:
         m = r["metric"]
-        lines.append(f"{r['cell']:>4} {m:<7}{r['a_half_width_deg']:>6g}{r['b_half_width_deg']:>6g}"
-                     f"{'[' + format(r['c_lo_deg'], 'g') + ', ' + format(r['c_hi_deg'], 'g') + ']':>12}{r['seed']:>5}"
-                     f"{r['initial_' + m]:>10.4f}{r['final_' + m]:>10.4f}{r['improvement_pct']:>8.1f}{r['iterations']:>6}")
+        lines.append(f"{r['cell']:>4} {m:<7}{r['a_half_width_deg']:>7g}{r['b_half_width_deg']:>7g}"
+                     f"{'[' + format(r['c_lo_deg'], 'g') + ', ' + format(r['c_hi_deg'], 'g') + ']':>10}{r['seed']:>5}"
+                     f"{r['initial_' + m]:>10.4f}{r['final_' + m]:>10.4f}{_UNITS[m]:>5}{_final_pct(r):>10.1f}"
+                     f"{r['iterations']:>6}")
     return "\n".join(lines)

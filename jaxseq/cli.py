@@ -36,23 +36,29 @@ def _setup_jax() -> None:
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
-def _progress(total: int, quiet: bool):
-    if quiet:
-        return None, None
+def _progress(total: int, phases):
+    """The rubber band's bar (None when quiet): opened on its first callback, closed when
+    the phase "rubber band" ends, so the polish's own lines follow a finished bar."""
+    if phases.out is None:
+        return None
     from tqdm import tqdm
 
     holder = {}
 
     def callback(state):
         row = state.history[-1]
-        if state.iteration == 0:  # compile and initial solution are done: start the bar
-            holder["bar"] = tqdm(total=total, unit="it", dynamic_ncols=True, file=sys.stderr, desc="RBA")
-            holder["bar"].set_postfix_str(f"cost {row.objective:.4f}")
-            return
-        holder["bar"].update(1)
+        if state.iteration == 0:
+            holder["bar"] = tqdm(total=total, unit="it", dynamic_ncols=True, file=sys.stderr, desc="rubber band")
+        else:
+            holder["bar"].update(1)
         holder["bar"].set_postfix_str(f"cost {row.objective:.4f}")
 
-    return holder, callback
+    def close(name):
+        if name == "rubber band" and "bar" in holder:
+            holder.pop("bar").close()
+
+    phases.on_end = close
+    return callback
 
 
 def _note_removed(out, removed) -> None:
@@ -77,37 +83,47 @@ def _claimed(*folders):
     return stack
 
 
-def _run_one(cfg, robot, problem, settings, out, quiet):
+def _run_one(cfg, robot, problem, settings, out, phases):
     from jaxseq._optimize import optimize
-    from jaxseq._report import result_files, write_outputs
 
     rba = settings.rubber_band(cfg.metric, cfg.ik_config(), cfg.stop)
     total = rba.max_iterations if rba.max_iterations < 10**9 else None
-    if not quiet:
-        print(f"jaxseq: {problem.name} ({len(problem.task_names)} tasks), objective {rba.objective.describe()}, "
-              f"pipeline {settings.pipeline}; initial solution and compile ...", file=sys.stderr)
-    holder, callback = _progress(total, quiet)
-    try:
-        res = optimize(problem, cfg, robot=robot, rba=rba, settings=settings, callback=callback)
-    finally:
-        if holder and "bar" in holder:
-            holder["bar"].close()
-    title = f"{problem.name}: min {cfg.metric} ({settings.pipeline} pipeline)"
-    _note_removed(out, write_outputs(out, result_files(res, robot, title), keep=()))
+    phases.say(f"{problem.name} ({len(problem.task_names)} tasks), objective {rba.objective.describe()}, "
+               f"pipeline {settings.pipeline}")
+    res = optimize(problem, cfg, robot=robot, rba=rba, settings=settings, callback=_progress(total, phases),
+                   phases=phases)
+    title = f"{problem.name}: min {res.objective.describe()} ({settings.pipeline} pipeline)"
+    _write(res, robot, out, title, phases)
     return res
+
+
+def _write(res, robot, out, title, phases, extra=None):
+    from jaxseq._report import result_files, write_outputs
+
+    with phases("validation and outputs", f"(FK, limits, clearance by MuJoCo; summary, plots -> {out})"):
+        files = result_files(res, robot, title, extra=extra)
+        removed = write_outputs(out, files, keep=())
+    _note_removed(out, removed)
 
 
 # [optimizer] keys of the paper's method itself; --compare gives the paper run only these
 _PAPER_KEYS = ("samples_per_contour", "dk0", "dk_min", "stall_rtol", "orientation_tol_deg", "orientation_max_iters")
 
 
+def _load(args, config):
+    """Config, robot, problem, timed as the phase "startup" (with the imports)."""
+    with args.phases("startup", "(set up jax, load the config, robot model and instance)"):
+        import jaxseq
+
+        _setup_jax()
+        cfg = jaxseq.load_config(config)
+        return cfg, cfg.load_robot(), cfg.load_problem()
+
+
 def cmd_run(args) -> int:
-    import jaxseq
     from jaxseq._optimize import OptimizerSettings
 
-    cfg = jaxseq.load_config(args.config or _default_config())
-    robot = cfg.load_robot()
-    problem = cfg.load_problem()
+    cfg, robot, problem = _load(args, args.config or _default_config())
     settings = OptimizerSettings.from_table(cfg.optimizer, str(cfg.path))
     out = pathlib.Path(args.out) if args.out else cfg.output_dir
     with _claimed(*((out / "paper", out / "jaxseq") if args.compare else (out,))):
@@ -116,7 +132,7 @@ def cmd_run(args) -> int:
 
 def _run_claimed(args, cfg, robot, problem, settings, out) -> int:
     from jaxseq._optimize import OptimizerSettings
-    from jaxseq._report import table_compare, table_one
+    from jaxseq._report import iterations_line, table_compare, table_one
     from jaxseq._rubber_band import Status
 
     if args.compare:
@@ -126,34 +142,30 @@ def _run_claimed(args, cfg, robot, problem, settings, out) -> int:
         runs = {}
         for name, table in (("paper", paper_table), ("jaxseq", jaxseq_table)):
             s = OptimizerSettings.from_table(table, str(cfg.path))
-            runs[name] = _run_one(cfg, robot, problem, s, out / name, args.quiet)
+            runs[name] = _run_one(cfg, robot, problem, s, out / name, args.phases)
             if runs[name].status is Status.INTERRUPTED:
                 return 130
-        print(table_compare(f"Test {problem.name}, objective: {cfg.metric} (results in {out})",
-                            runs["paper"].initial, runs["paper"], runs["jaxseq"]))
+        print(table_compare(f"Test {problem.name}, metric: {cfg.metric} (results in {out})",
+                            runs["paper"].initial, runs["paper"], runs["jaxseq"], args.phases.line()))
         return 0
-    res = _run_one(cfg, robot, problem, settings, out, args.quiet)
-    extra = [("Pipeline", settings.pipeline)]
-    if res.paper_initial:  # the jaxseq pipeline's initial column is its grid-DP start
-        m = res.paper_initial
-        extra.append(("Paper initial solution (CIH + DP)",
-                      f"T-space {m['tspace']:.3f} m, time {m['time']:.3f} s, C-space {m['cspace']:.3f} rad"))
-    extra += [("Initial solution time", f"{res.init_time_s:.2f} s"),
-              ("Gradient polish", _polish_line(settings.polish, res.polish, res.polish_time_s, res.status)),
-              ("Collision check", _collision_line(res)), ("Status", res.status.value), ("Results", str(out))]
-    print(table_one(f"Test {problem.name}, objective: {res.objective.describe()}", res.initial, res.final,
-                    res.iterations, res.wall_time_s, res.compile_time_s, extra=extra))
+    res = _run_one(cfg, robot, problem, settings, out, args.phases)
+    extra = [("Pipeline", settings.pipeline),
+             ("Gradient polish", _polish_line(settings.polish, res.polish, res.status)),
+             ("Collision check", _collision_line(res)), ("Status", res.status.value), ("Results", str(out))]
+    print(table_one(f"Test {problem.name}, objective: {res.objective.describe()}", res.paper_initial or res.initial,
+                    res.final, iterations_line(res.rba_iterations, res.iterations, len(res.polish)),
+                    args.phases.line(), extra=extra, start=res.initial if res.paper_initial else None))
     return 130 if res.status is Status.INTERRUPTED else 0
 
 
-def _polish_line(enabled: bool, rounds, seconds: float, status) -> str:
+def _polish_line(enabled: bool, rounds, status) -> str:
     """The Table's polish line: "off" only when the settings turned it off (a polish that
-    was on but finished no round, e.g. interrupted, says so)."""
+    was on but finished no round, e.g. interrupted, says so); its time is in the breakdown."""
     if not enabled:
         return "off"
     if not rounds:
         return f"on, no round completed (status {status.value})"
-    return f"{len(rounds)} rounds, {seconds:.2f} s"
+    return f"{len(rounds)} round{'s' if len(rounds) > 1 else ''}, cost {rounds[0].cost_in:.4f} -> {rounds[-1].cost_out:.4f}"
 
 
 def _collision_line(res) -> str:
@@ -166,27 +178,24 @@ def _collision_line(res) -> str:
 
 
 def cmd_init(args) -> int:
-    import jaxseq
     from jaxseq._optimize import OptimizerSettings, optimize
-    from jaxseq._report import result_files, write_outputs
 
-    cfg = jaxseq.load_config(args.config)
-    robot = cfg.load_robot()
-    problem = cfg.load_problem()
+    cfg, robot, problem = _load(args, args.config)
     settings = OptimizerSettings.from_table(cfg.optimizer, str(cfg.path))
     rba = settings.rubber_band(cfg.metric, cfg.ik_config(), cfg.stop)
     import dataclasses
 
     out = pathlib.Path(args.out) if args.out else cfg.output_dir.with_name(cfg.output_dir.name + "_init")
     with _claimed(out):
-        res = optimize(problem, cfg, robot=robot, rba=dataclasses.replace(rba, max_iterations=0), settings=settings)
+        res = optimize(problem, cfg, robot=robot, rba=dataclasses.replace(rba, max_iterations=0), settings=settings,
+                       phases=args.phases)
         how = "CIH + 2-opt + DP" if settings.pipeline == "paper" else "CIH + 2-opt, then the grid DP"
         # its own status: no stop rule ended it (and no convergence plot: nothing iterated)
-        files = result_files(res, robot, f"{problem.name}: initial solution ({how})", extra=dict(status=INIT_STATUS))
-        _note_removed(out, write_outputs(out, files, keep=()))
+        _write(res, robot, out, f"{problem.name}: initial solution ({how})", args.phases,
+               extra=dict(status=INIT_STATUS))
     m = res.initial
     print(f"initial solution of {problem.name}: tspace {m['tspace']:.4f} m, cspace {m['cspace']:.4f} rad, "
-          f"time {m['time']:.4f} s ({res.init_time_s:.2f} s) -> {out}")
+          f"time {m['time']:.4f} s -> {out}\nCalculation time: {args.phases.line()}")
     return 0
 
 
@@ -262,7 +271,13 @@ def main(argv=None) -> int:
     add_arguments(c)
     c.set_defaults(fn=contours_cli)
     args = ap.parse_args(argv)
-    _setup_jax()
+    from jaxseq._phases import Phases, stderr_phases
+
+    # run and init announce their phases on stderr; the one clock starts here
+    timed = args.command in ("run", "init")
+    args.phases = stderr_phases(getattr(args, "quiet", False)) if timed else Phases()
+    if not timed:  # run and init set jax up inside their phase "startup"
+        _setup_jax()
     from jaxseq._config import ConfigError
     from jaxseq._outdir import OutputError
     from jaxseq._problem import ProblemError

@@ -41,8 +41,15 @@ def test_run_writes_results_and_table(tmp_path, capsys):
     text = captured.out
     # the run owns its folder: the earlier programs are gone, named in a one-line note
     assert f"removed 2 file(s) of an earlier run from {out}: T.dat, T.src" in captured.err
-    for row in ("T-space (m)", "Time (s)", "C-space (rad)", "Number of iterations: 4", "Calculation time"):
+    for row in ("T-space (m)", "Time (s)", "C-space (rad)", "Number of iterations: 4 (rubber band", "Calculation time"):
         assert row in text
+    # one breakdown: "wall W s = a x + b y + ... + other z", the parts summing to the wall clock
+    wall, parts = text.split("Calculation time: wall ")[1].splitlines()[0].split(" s = ")
+    names_s = [p.rsplit(" ", 1) for p in parts.split(" + ")]
+    assert [n for n, _ in names_s] == ["startup", "initial solution", "compile", "rubber band",
+                                      "validation and outputs", "other"]
+    assert abs(sum(float(v) for _, v in names_s) - float(wall)) <= 0.05 * len(names_s) + 1e-9
+    assert -0.05 <= float(names_s[-1][1]) < 0.5  # the phases cover the run: nothing big unaccounted
     s = json.loads((out / "summary.json").read_text())
     assert s["metric"] == "time" and s["iterations"] == 4
     assert s["final"]["time"] <= s["initial"]["time"]
@@ -262,10 +269,13 @@ def test_polish_line_says_off_only_when_off():
     """An interrupted polish (on, no round finished) is not reported as "off"."""
     from jaxseq._rubber_band import Status
 
-    assert cli._polish_line(False, (), 0.0, Status.MAX_ITERATIONS) == "off"
-    line = cli._polish_line(True, (), 0.0, Status.INTERRUPTED)
+    from jaxseq._polish import PolishInfo
+
+    assert cli._polish_line(False, (), Status.MAX_ITERATIONS) == "off"
+    line = cli._polish_line(True, (), Status.INTERRUPTED)
     assert "off" not in line and "interrupted" in line
-    assert cli._polish_line(True, ("r1", "r2"), 1.5, Status.CONVERGED) == "2 rounds, 1.50 s"
+    rounds = (PolishInfo(True, 2.0, 1.5, 0, 10, 1.0), PolishInfo(False, 1.5, 1.5, -1, 10, 1.0))
+    assert cli._polish_line(True, rounds, Status.CONVERGED) == "2 rounds, cost 2.0000 -> 1.5000"
 
 
 def test_export_through_main_adds_programs_to_the_run_folder(tmp_path, capsys):

@@ -150,9 +150,9 @@ def test_zero_length_tour_reports_cleanly():
     zero = dict(tspace=0.0, cspace=0.0, time=0.0)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        text = table_one("t", zero, zero, 3, 0.1, 0.0)
+        text = table_one("t", zero, zero, "3", "wall 0.1 s")
         assert convergence_png(_rows([0.0, 0.0, 0.0]), "time", "t") is None
         assert convergence_png(_rows([1.0]), "time", "t") is None  # `jaxseq init`: nothing iterated
         assert convergence_png(_rows([2.0, 1.0]), "time", "t")[:4] == b"\x89PNG"
     assert "nan" not in text and text.splitlines()[2].split()[-1] == "-"
-    assert table_one("t", dict(zero, time=2.0), dict(zero, time=1.0), 1, 0, 0).splitlines()[3].endswith("50.00%")
+    assert table_one("t", dict(zero, time=2.0), dict(zero, time=1.0), "1", "").splitlines()[3].endswith("50.00%")

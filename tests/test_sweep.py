@@ -303,7 +303,7 @@ def test_cli_sweep_prints_table(done, sweep_dir, capsys):
 
     assert cli.main(["sweep", str(sweep_dir / "sweep.toml"), "--out", str(sweep_dir / "out"), "--quiet"]) == 0
     text = capsys.readouterr().out
-    assert "impr %" in text and len([l for l in text.splitlines() if l.strip().startswith(("0 ", "7 "))]) == 2
+    assert "% of init" in text and "unit" in text and len([l for l in text.splitlines() if l.strip().startswith(("0 ", "7 "))]) == 2
 
 
 def test_sigkill_during_a_batch_leaves_a_consistent_resumable_folder(robot, done, tmp_path):

@@ -1,0 +1,82 @@
+"""The wall clock of one command split into phases, and their progress lines.
+
+One clock (:func:`time.perf_counter`) from the moment the :class:`Phases` object is made:
+each phase is a ``with phases("name"):`` block, phases do not nest (an inner block
+inside an open phase is timed by the outer one only, so nothing is counted twice), and
+the remainder of the wall clock that no phase covered is reported as ``other``.  The
+parts of :meth:`Phases.breakdown` therefore sum to :meth:`Phases.elapsed` exactly.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+import time
+from typing import Optional, TextIO
+
+
+class Phases:
+    """Timed phases of a command.  ``out``: where progress lines go (None: silent)."""
+
+    def __init__(self, out: Optional[TextIO] = None, clock=time.perf_counter):
+        self.out, self.clock = out, clock
+        self.t0 = clock()
+        self.parts: list = []  # [(name, seconds)] in the order the phases ran
+        self._open: Optional[str] = None
+        self.on_end = None  # callable(name) run as each phase ends (the CLI closes its progress bar)
+
+    def say(self, text: str) -> None:
+        """One progress line (stderr in the CLI), when not silent."""
+        if self.out is not None:
+            print(f"jaxseq: {text}", file=self.out, flush=True)
+
+    @contextlib.contextmanager
+    def __call__(self, name: str, detail: str = ""):
+        """Time the block as phase ``name``; prints ``name detail ...`` before and
+        ``name: S s`` after it.  Inside another open phase the block is not timed apart."""
+        if self._open is not None:
+            yield
+            return
+        self._open = name
+        self.say(f"{name}{' ' + detail if detail else ''} ...")
+        t = self.clock()
+        try:
+            yield
+        finally:
+            s = self.clock() - t
+            self._open = None
+            self.parts.append((name, s))
+            if self.on_end is not None:
+                self.on_end(name)
+            self.say(f"{name}: {s:.1f} s")
+
+    def elapsed(self) -> float:
+        """Seconds since the object was made."""
+        return self.clock() - self.t0
+
+    def breakdown(self) -> list:
+        """``[(name, seconds)]``: the phases (a name that ran more than once summed, in
+        first-run order), then ``other`` (the wall clock no phase covered); they sum to
+        :meth:`elapsed` at the time of the call."""
+        total = self.elapsed()
+        parts = merged(self.parts)
+        return parts + [("other", total - sum(s for _, s in parts))]
+
+    def line(self) -> str:
+        """``'wall 81.2 s = initial solution 12.0 + ... + other 0.3'``."""
+        parts = self.breakdown()
+        total = sum(s for _, s in parts)
+        return f"wall {total:.1f} s = " + " + ".join(f"{name} {s:.1f}" for name, s in parts)
+
+
+def merged(parts) -> list:
+    """``[(name, s)]`` with a name that ran more than once summed, in first-run order."""
+    out: dict = {}
+    for name, s in parts:
+        out[name] = out.get(name, 0.0) + s
+    return list(out.items())
+
+
+def stderr_phases(quiet: bool) -> Phases:
+    """The CLI's phases: progress lines on stderr unless ``quiet``."""
+    return Phases(None if quiet else sys.stderr)
