@@ -10,19 +10,8 @@ import os as _os
 # Compiling the IK kernels makes XLA log a harmless "algebraic simplifier is likely stuck"
 # ERROR line each time; unless the user set a level, keep XLA's C++ log to fatal messages
 # (XLA failures that matter still raise Python exceptions).  Effective when jaxseq is
-# imported before jax, as in the `jaxseq` command, and (through jaxlib's absl setter)
-# when jax came first.
-if "TF_CPP_MIN_LOG_LEVEL" not in _os.environ:
-    _os.environ["TF_CPP_MIN_LOG_LEVEL"] = "3"
-    import sys as _sys
-
-    if "jax" in _sys.modules:  # jax came first: the variable was read already, set the level itself
-        try:
-            from jax._src.lib import utils as _jax_utils
-
-            _jax_utils.absl_set_min_log_level(3)
-        except (ImportError, AttributeError):  # another jaxlib: the lines stay (harmless, see docs/api.md)
-            pass
+# imported before jax, as in the `jaxseq` command.
+_os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 # MuJoCo picks its OpenGL backend from MUJOCO_GL once, when it is first imported (here,
 # through _robot): headless EGL unless the user chose, so `jaxseq render` works without a
 # display.  A missing EGL library only disables rendering (MuJoCo catches the ImportError).
@@ -41,7 +30,7 @@ from ._part import Contour, ContourError, part_instance, pose_matrix, read_conto
 from ._polish import PolishSettings, polish
 from ._position import PositionSettings
 from ._problem import Problem, ProblemError, load_problem
-from ._report import ResultError
+from ._report import ResultError, write_run
 from ._robot import ModelError, Robot, load_robot
 from ._rubber_band import RubberBand, Status
 
@@ -51,6 +40,6 @@ __all__ = [
     "OptimizerSettings", "OrientationSettings", "PolishSettings", "PositionSettings", "Problem", "ProblemArrays",
     "ProblemError", "Result", "ResultError", "Robot", "RubberBand", "Status", "add_2pi_variants",
     "fk", "fk_jacobian", "get_goal", "ik_refine", "ik_solve", "load_config", "load_problem",
-    "load_robot", "optimize", "part_instance", "polish", "pose_matrix", "read_contours", "run_batch",
+    "load_robot", "optimize", "part_instance", "polish", "pose_matrix", "read_contours", "run_batch", "write_run",
 ]
 __version__ = "0.1.0"

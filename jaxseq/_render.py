@@ -4,7 +4,9 @@ The scene is the run's robot model, the instance's environment
 (:func:`jaxseq._scene.scene_xml`) and the contours as thin visual capsules (no
 collision).  Writes into the run folder (or ``--out``):
 
-* ``contact_sheet.png``: the robot at every entry point, in tour order (a matplotlib grid);
+* ``contact_sheet.png``: the robot at every entry point, in tour order (a matplotlib grid),
+  each panel framed on its entry point (red sphere) from beside the arm, with the tool
+  (orange, flange to entry point) and the contours (blue) drawn;
 * ``tour.gif``: the closed tour through its PTP moves, joint-space linear interpolation
   between consecutive configurations (home first and last when the instance has one),
   written with Pillow (matplotlib's own dependency).
@@ -25,7 +27,9 @@ import pathlib
 
 import numpy as np
 
-CONTOUR_RADIUS = 0.004  # m, visual capsules along the contours
+CONTOUR_RADIUS = 0.006  # m, visual capsules along the contours (visible in a close-up panel)
+TOOL_RADIUS = 0.012  # m: the tool drawn from the flange to the entry point
+PANEL_DISTANCE = 1.3  # m: camera distance of a contact-sheet panel from its entry point
 SHEET_COLUMNS = 4
 FRAMES_PER_MOVE = 10  # animation frames per PTP move
 FRAME_MS = 80  # ms per animation frame
@@ -72,15 +76,49 @@ def _renderer(model, width: int, height: int):
     raise RenderError(msg)
 
 
-def _camera(lookat):
+def _camera(lookat, distance: float = 4.4, azimuth: float = 245.0, elevation: float = -16.0):
+    """A free camera on ``lookat`` (m); default: the whole cell from the robot's right
+    front, a little above (the arm, the workpiece and the clamps in view)."""
     import mujoco
 
     cam = mujoco.MjvCamera()
     cam.type = mujoco.mjtCamera.mjCAMERA_FREE
     cam.lookat[:] = lookat
-    # from the robot's right front, a little above: the arm, the workpiece and the clamps in view
-    cam.distance, cam.azimuth, cam.elevation = 4.4, 245.0, -16.0
+    cam.distance, cam.azimuth, cam.elevation = distance, azimuth, elevation
     return cam
+
+
+def _panel_camera(entry, flange):
+    """A contact-sheet panel's camera: on the point between the entry point and the flange
+    (m), from beyond the workpiece looking back at the robot, and from above, so the
+    wrist, the tool and the contour around the entry point fill the panel (side clamps
+    and fixtures stay out of the line of sight)."""
+    toward = float(np.degrees(np.arctan2(entry[1], entry[0])))  # base -> entry point, in x-y
+    return _camera(0.6 * np.asarray(entry) + 0.4 * np.asarray(flange), PANEL_DISTANCE, toward + 180.0 + 25.0, -50.0)
+
+
+def _add_marks(scene, tool_from, tool_to, entry=None):
+    """The tool (a capsule ``tool_from`` -> ``tool_to``, m) and optionally a red sphere on the
+    entry point, as extra geoms of the rendered scene (nothing of the model changes)."""
+    import mujoco
+
+    def geom(kind, rgba, size):
+        if scene.ngeom >= scene.maxgeom:
+            return None
+        g = scene.geoms[scene.ngeom]
+        mujoco.mjv_initGeom(g, kind, np.array(size, np.float64), np.zeros(3), np.eye(3).ravel(),
+                            np.array(rgba, np.float32))
+        scene.ngeom += 1
+        return g
+
+    g = geom(mujoco.mjtGeom.mjGEOM_CAPSULE, (1.0, 0.55, 0.0, 1.0), (TOOL_RADIUS, 0, 0))
+    if g is not None:
+        mujoco.mjv_connector(g, mujoco.mjtGeom.mjGEOM_CAPSULE, TOOL_RADIUS, np.asarray(tool_from, np.float64),
+                             np.asarray(tool_to, np.float64))
+    if entry is not None:
+        g = geom(mujoco.mjtGeom.mjGEOM_SPHERE, (0.9, 0.1, 0.1, 1.0), (2.2 * TOOL_RADIUS, 0, 0))
+        if g is not None:
+            g.pos[:] = entry
 
 
 def _load_run(run_dir: pathlib.Path):
@@ -96,9 +134,19 @@ def _load_run(run_dir: pathlib.Path):
     return s, q, names
 
 
+def _bar(total: int, progress: bool):
+    """A frame counter on stderr (rendering the GIF takes a minute on a CPU renderer)."""
+    import sys
+
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="frame", desc="render", file=sys.stderr, dynamic_ncols=True, disable=not progress)
+
+
 def render_run(run_dir, out_dir=None, width: int = 480, height: int = 360, frames_per_move: int = FRAMES_PER_MOVE,
-               animation: bool = True) -> list:
-    """Render the run in ``run_dir``; returns the paths written (module docstring)."""
+               animation: bool = True, progress: bool = False) -> list:
+    """Render the run in ``run_dir``; returns the paths written (module docstring).
+    ``progress``: a frame counter on stderr."""
     import mujoco
 
     from ._problem import load_problem
@@ -108,6 +156,12 @@ def render_run(run_dir, out_dir=None, width: int = 480, height: int = 360, frame
     run_dir = pathlib.Path(run_dir)
     out_dir = pathlib.Path(out_dir) if out_dir else run_dir
     s, q, names = _load_run(run_dir)
+    try:  # the tool in the flange frame, from the first entry point's goal and node frame
+        goal0, node0 = (np.array(s["entry_points"][0][k], np.float64) for k in ("goal", "node_frame"))
+        entries = np.array([e["node_frame"] for e in s["entry_points"]], np.float64)[:, :3, 3]
+    except (KeyError, TypeError, ValueError) as e:
+        raise RenderError(f"{run_dir / 'summary.json'}: entry points without goal/node_frame ({e})") from None
+    tool_local = goal0[:3, :3].T @ (node0[:3, 3] - goal0[:3, 3])
     problem = load_problem(s["instance_path"])
     robot = load_robot(s.get("robot_model"))
     contours = [problem.points[problem.task_names.index(n)] for n in names]
@@ -119,14 +173,29 @@ def render_run(run_dir, out_dir=None, width: int = 480, height: int = 360, frame
     model.vis.headlight.diffuse[:] = 0.55
     renderer = _renderer(model, width, height)
 
-    def frame(qk):
+    site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "flange")
+
+    def frame(qk, camera=cam, entry=None):
         data.qpos[:] = qk
         mujoco.mj_kinematics(model, data)
-        renderer.update_scene(data, camera=cam)
+        flange, R = data.site_xpos[site].copy(), data.site_xmat[site].reshape(3, 3)
+        renderer.update_scene(data, camera=camera)
+        _add_marks(renderer.scene, flange, flange + R @ tool_local, entry)
         return renderer.render().copy()
 
+    def flange_at(qk):
+        data.qpos[:] = qk
+        mujoco.mj_kinematics(model, data)
+        return data.site_xpos[site].copy()
+
+    moves = len(q) + (0 if s.get("home") is None else 1)  # closed tour; from and to home when there is one
+    n_frames = len(q) + (frames_per_move * moves + 1 if animation else 0)
+    bar = _bar(n_frames, progress)
     try:
-        shots = [frame(qk) for qk in q]
+        shots = []
+        for qk, e in zip(q, entries):
+            shots.append(frame(qk, _panel_camera(e, flange_at(qk)), e))
+            bar.update(1)
         written = [out_dir / "contact_sheet.png"]
         sheet = _contact_sheet(shots, [f"{i + 1}: {n}" for i, n in enumerate(names)], problem.name)
         gif = None
@@ -138,10 +207,13 @@ def render_run(run_dir, out_dir=None, width: int = 480, height: int = 360, frame
             for a, b in zip(stops[:-1], stops[1:]):
                 for t in np.linspace(0.0, 1.0, frames_per_move, endpoint=False):
                     frames.append(frame((1.0 - t) * a + t * b))
+                    bar.update(1)
             frames.append(frame(stops[-1]))
+            bar.update(1)
             gif = _gif(frames)
             written.append(out_dir / "tour.gif")
     finally:
+        bar.close()
         renderer.close()
     out_dir.mkdir(parents=True, exist_ok=True)
     written[0].write_bytes(sheet)
@@ -189,7 +261,7 @@ def run_cli(args) -> int:
     if min(args.width, args.height, args.frames) < 1:
         raise RenderError("--width, --height and --frames must be >= 1")
     paths = render_run(args.run_dir, args.out, width=args.width, height=args.height,
-                       frames_per_move=args.frames, animation=not args.no_animation)
+                       frames_per_move=args.frames, animation=not args.no_animation, progress=True)
     for p in paths:
         print(f"wrote {p}")
     return 0

@@ -88,15 +88,38 @@ def entry_point_records(robot, task_names: Sequence[str], eps, node_frames, goal
     return records
 
 
-HISTORY_FIELDS = ("iteration", "task", "objective", "tspace", "cspace", "time", "wall_s", "improved")
+# history.csv: one row per iteration, with units in the header (the objective's is its
+# metric's: s for time, with the C-space tie-breaker in s/rad x rad); ``stage`` says what
+# the row is: "initial" (the start, task -1), "rubber band" (one task per iteration),
+# "polish" (after a gradient polish, task -2; no iteration of its own, so its iteration
+# cell is empty) and "sweep after polish" (the rubber-band sweep that follows it).
+HISTORY_FIELDS = ("iteration", "stage", "task", "objective", "tspace_m", "cspace_rad", "time_s", "wall_s",
+                  "improved")
+TASK_INITIAL, TASK_POLISH = -1, -2  # HistoryRow.task codes of the rows that are not an iteration
+
+
+def history_stages(history) -> list:
+    """The ``stage`` of each :class:`~jaxseq._rubber_band.HistoryRow` (see HISTORY_FIELDS)."""
+    out, polished = [], False
+    for row in history:
+        if row.task == TASK_INITIAL:
+            out.append("initial")
+        elif row.task == TASK_POLISH:
+            polished = True
+            out.append("polish")
+        else:
+            out.append("sweep after polish" if polished else "rubber band")
+    return out
 
 
 def history_csv(history) -> str:
+    """``history.csv`` (columns :data:`HISTORY_FIELDS`; task = tour position, 0-based)."""
     buf = io.StringIO()
     w = csv.writer(buf)
     w.writerow(HISTORY_FIELDS)
-    for row in history:
-        w.writerow([getattr(row, f) for f in HISTORY_FIELDS])
+    for row, stage in zip(history, history_stages(history)):
+        it = "" if row.task == TASK_POLISH else row.iteration
+        w.writerow([it, stage, row.task, row.objective, row.tspace, row.cspace, row.time, row.wall_s, row.improved])
     return buf.getvalue()
 
 
@@ -180,48 +203,131 @@ def _png(fig) -> bytes:
     return buf.getvalue()
 
 
-def tour_png(contours: Sequence[np.ndarray], records: list, title: str) -> bytes:
-    """A 3-D plot like the paper's Fig. 3: contours, entry points, tool approach
-    directions and the closed flange path in tour order."""
+def _footprints(environment) -> list:
+    """Top-view outlines ``[(name, (m, 2) xy)]`` of the environment's boxes and cylinders
+    (a mesh by its collision stand-in box, :func:`jaxseq._problem.kernel_geoms`)."""
+    from ._cih import _hull_2d
+    from ._problem import kernel_geoms
+
+    out = []
+    for g, (kind, R, p, size) in zip(environment, kernel_geoms(environment)):
+        if kind == "box":
+            local = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * size
+        else:  # cylinder: radius size[0], half height size[1] along its local z
+            t = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+            ring = np.stack([size[0] * np.cos(t), size[0] * np.sin(t), np.zeros_like(t)], 1)
+            local = np.vstack([ring + [0, 0, -size[1]], ring + [0, 0, size[1]]])
+        xy = (local @ np.asarray(R).T + p)[:, :2]
+        out.append((g.name, xy[_hull_2d(xy)]))
+    return out
+
+
+def _arm_points(robot, q) -> np.ndarray:
+    """World positions ``(m, 3)`` m of the robot's bodies from the base to the flange at ``q (6,)``."""
+    m = robot.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = q
+    mujoco.mj_kinematics(m, d)
+    return np.vstack([np.zeros(3), d.xpos[1:], d.site_xpos[robot.site_id]])
+
+
+def _label_offsets(pts: np.ndarray, scale: float) -> np.ndarray:
+    """Label positions ``(n, 3)``: each point pushed away from the points' centroid in x-y
+    by ``scale`` m, so the order numbers sit outside the tour instead of on its lines."""
+    d = pts[:, :2] - pts[:, :2].mean(0)
+    norm = np.linalg.norm(d, axis=1, keepdims=True)
+    d = np.where(norm > 1e-9, d / np.maximum(norm, 1e-12), np.array([[1.0, 0.0]]))
+    out = pts.copy()
+    out[:, :2] += scale * d
+    return out
+
+
+def tour_png(contours: Sequence[np.ndarray], records: list, title: str, robot=None, environment=()) -> bytes:
+    """The tour like the paper's Fig. 3, beside a top view of the cell.
+
+    Left (3-D): contours, entry points, the tool of each entry point (entry point to
+    flange), the closed flange path with its order numbers.  Right (top view, x-y):
+    the robot's base and its arm at entry point 1 (``robot``), the environment's
+    footprints, contours and the tour.  ``contours``: ``[(m_i, 3)]`` m in tour order;
+    ``records``: :func:`entry_point_records`."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig = plt.figure(figsize=(8, 6.5))
-    ax = fig.add_subplot(projection="3d")
-    for pts in contours:
-        c = np.vstack([pts, pts[:1]])
-        ax.plot(c[:, 0], c[:, 1], c[:, 2], color="0.35", lw=1.0)
+    fig = plt.figure(figsize=(13, 6.2))
+    ax = fig.add_subplot(1, 2, 1, projection="3d")
+    top = fig.add_subplot(1, 2, 2)
     ep = np.array([r["node_frame"] for r in records])[:, :3, 3]
     fl = np.array([r["goal"] for r in records])[:, :3, 3]
-    ax.scatter(ep[:, 0], ep[:, 1], ep[:, 2], color="tab:red", s=18, label="entry points", depthshade=False)
-    for a, b in zip(ep, fl):
-        ax.plot([a[0], b[0]], [a[1], b[1]], [a[2], b[2]], color="tab:orange", lw=1.2)
-    path = np.vstack([fl, fl[:1]])
-    ax.plot(path[:, 0], path[:, 1], path[:, 2], color="tab:blue", lw=1.0, ls="--", label="flange path")
-    for i, (p, r) in enumerate(zip(fl, records)):
-        ax.text(p[0], p[1], p[2], f" {i + 1}", fontsize=7, color="tab:blue")
     lo, hi = np.minimum(ep.min(0), fl.min(0)), np.maximum(ep.max(0), fl.max(0))
     mid, half = 0.5 * (lo + hi), 0.5 * max(float(np.max(hi - lo)), 1e-3)
+    path = np.vstack([fl, fl[:1]])
+    labels = _label_offsets(fl, 0.12 * half)
+    box = dict(boxstyle="round,pad=0.15", fc="white", ec="tab:blue", lw=0.5, alpha=0.85)
+    for j, pts in enumerate(contours):
+        c = np.vstack([pts, pts[:1]])
+        ax.plot(c[:, 0], c[:, 1], c[:, 2], color="0.35", lw=1.0, label="contours (tasks)" if j == 0 else None)
+        top.plot(c[:, 0], c[:, 1], color="0.35", lw=1.0)
+    ax.scatter(ep[:, 0], ep[:, 1], ep[:, 2], color="tab:red", s=18, label="entry points", depthshade=False)
+    for j, (a, b) in enumerate(zip(ep, fl)):
+        ax.plot([a[0], b[0]], [a[1], b[1]], [a[2], b[2]], color="tab:orange", lw=1.2,
+                label="tool (entry point to flange)" if j == 0 else None)
+    ax.plot(path[:, 0], path[:, 1], path[:, 2], color="tab:blue", lw=1.0, ls="--", label="flange path (PTP moves)")
+    for i, p in enumerate(labels):
+        ax.text(p[0], p[1], p[2], str(i + 1), fontsize=7, color="tab:blue", ha="center", va="center", bbox=box)
+    ax.plot([], [], ls="none", marker="s", mfc="white", mec="tab:blue", label="n: tour order")
     ax.set_xlim(mid[0] - half, mid[0] + half)
     ax.set_ylim(mid[1] - half, mid[1] + half)
     ax.set_zlim(mid[2] - half, mid[2] + half)
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_zlabel("z (m)")
-    ax.set_title(title, fontsize=10)
-    ax.legend(loc="upper left", fontsize=8)
+    ax.set_title("tour (robot frame)", fontsize=9)
+    ax.legend(loc="upper left", fontsize=7)
+
+    for j, (name, xy) in enumerate(_footprints(environment)):  # a floor or table is drawn under the rest
+        top.fill(xy[:, 0], xy[:, 1], fc="0.88", ec="0.55", lw=0.8, alpha=0.6, zorder=0,
+                 label="environment (footprint)" if j == 0 else None)
+    top.plot(ep[:, 0], ep[:, 1], "o", color="tab:red", ms=3)
+    top.plot(path[:, 0], path[:, 1], color="tab:blue", lw=1.0, ls="--")
+    seen = np.vstack([ep[:, :2], fl[:, :2], [[-0.4, -0.4], [0.4, 0.4]]])  # the tour and the robot's base
+    if robot is not None:
+        arm = _arm_points(robot, records[0]["q"])
+        top.plot(arm[:, 0], arm[:, 1], "-o", color="0.15", lw=2.5, ms=3, label="arm at entry point 1")
+        g = mujoco.mj_name2id(robot.mj_model, mujoco.mjtObj.mjOBJ_GEOM, "base")
+        hx, hy = robot.mj_model.geom_size[g][:2] if g >= 0 else (0.3, 0.3)  # the model's base block
+        top.add_patch(matplotlib.patches.Rectangle((-hx, -hy), 2 * hx, 2 * hy, fc="0.2", ec="none", alpha=0.8))
+        top.plot([0], [0], "+", color="white", ms=9, mew=1.5)
+        top.plot([], [], "s", color="0.2", ms=8, label="robot base (A1 axis +)")
+        seen = np.vstack([seen, arm[:, :2]])
+    span_lo, span_hi = seen.min(0), seen.max(0)
+    pad = 0.15 * float(np.max(span_hi - span_lo))
+    top.set_xlim(span_lo[0] - pad, span_hi[0] + pad)  # the cell around robot and tour, not a whole floor
+    top.set_ylim(span_lo[1] - pad, span_hi[1] + pad)
+    top.set_aspect("equal", adjustable="box")
+    top.set_xlabel("x (m)")
+    top.set_ylabel("y (m)")
+    top.grid(alpha=0.3)
+    top.set_title("cell, top view", fontsize=9)
+    top.legend(loc="best", fontsize=7)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
     return _png(fig)
 
 
-def convergence_png(history, objective: str, title: str) -> bytes | None:
-    """Like the paper's Fig. 4: each metric against the iteration, as % of its initial value.
+def convergence_png(history, objective: str, title: str, reference: dict | None = None) -> bytes | None:
+    """Like the paper's Fig. 4: each metric against the iteration, as % of its initial
+    value, the meaning of "% of initial" in Table I: final / initial.  ``reference``: the
+    paper's initial solution ``{tspace, cspace, time}`` where the run started elsewhere
+    (the jaxseq pipeline's grid DP, whose curve then starts below 100 %); default the
+    first row.  Polish rounds are marked.
 
     A metric whose initial value is 0 has no percentage and is left out; None (no plot)
     when no iteration ran or no metric is left (a tour of length 0)."""
+    ref = reference or {key: getattr(history[0], key) for _, key, _ in _ROWS}
     rows = [(label, key, np.array([getattr(r, key) for r in history], np.float64)) for label, key, _ in _ROWS]
-    rows = [(label, key, v) for label, key, v in rows if v[0] != 0]
+    rows = [(label, key, v) for label, key, v in rows if ref[key] != 0]
     if len(history) < 2 or not rows:
         return None
     import matplotlib
@@ -232,10 +338,12 @@ def convergence_png(history, objective: str, title: str) -> bytes | None:
     it = np.array([r.iteration for r in history])
     fig, ax = plt.subplots(figsize=(7, 4))
     for label, key, v in rows:
-        ax.plot(it, 100.0 * v / v[0], label=label + (" (objective)" if key == objective else ""),
+        ax.plot(it, 100.0 * v / ref[key], label=label + (" (objective)" if key == objective else ""),
                 lw=2.0 if key == objective else 1.2)
-    ax.set_xlabel("iteration (one task each)")
-    ax.set_ylabel("% of initial")
+    for j, x in enumerate(r.iteration for r in history if r.task == TASK_POLISH):
+        ax.axvline(x, color="0.4", ls=":", lw=1.0, label="gradient polish" if j == 0 else None)
+    ax.set_xlabel("iteration (one task each; the sweeps after a polish count on)")
+    ax.set_ylabel("% of the paper's initial solution" if reference else "% of initial")
     ax.grid(alpha=0.3)
     ax.legend()
     ax.set_title(title, fontsize=10)
@@ -370,7 +478,28 @@ def result_files(result, robot, title: str, extra: dict | None = None) -> dict:
     files = {
         "summary.json": summary_json(summary),
         "history.csv": history_csv(result.history),
-        "tour.png": tour_png(contours, records, title),
-        "convergence.png": convergence_png(result.history, result.objective.metric, title),
+        "tour.png": tour_png(contours, records, title, robot, result.problem.environment),
+        "convergence.png": convergence_png(result.history, result.objective.metric, title, result.paper_initial),
     }
     return {name: data for name, data in files.items() if data is not None}
+
+
+def write_run(result, out_dir, robot=None, title: str | None = None) -> list:
+    """Write a :class:`~jaxseq._optimize.Result` as ``jaxseq run`` does: ``summary.json``,
+    ``history.csv``, ``tour.png`` and ``convergence.png`` (when something iterated) into
+    ``out_dir``, validated first (:func:`result_summary`; :class:`ResultError`, nothing
+    written, when a check fails) and swapped in whole (:func:`jaxseq._outdir.write_outputs`;
+    files of an earlier run there are replaced).  ``robot``: the model the result was
+    optimised with (default: :func:`jaxseq.load_robot`'s).  Returns the paths written;
+    ``jaxseq export`` / ``jaxseq render`` take ``out_dir`` as their RUN_DIR."""
+    import pathlib
+
+    from ._robot import load_robot
+
+    robot = robot if robot is not None else load_robot()
+    out_dir = pathlib.Path(out_dir)
+    if title is None:
+        title = f"{result.problem.name}: min {result.objective.describe()} ({result.pipeline} pipeline)"
+    files = result_files(result, robot, title)
+    write_outputs(out_dir, files, keep=())
+    return [out_dir / name for name in files]

@@ -156,3 +156,24 @@ def test_zero_length_tour_reports_cleanly():
         assert convergence_png(_rows([2.0, 1.0]), "time", "t")[:4] == b"\x89PNG"
     assert "nan" not in text and text.splitlines()[2].split()[-1] == "-"
     assert table_one("t", dict(zero, time=2.0), dict(zero, time=1.0), "1", "").splitlines()[3].endswith("50.00%")
+
+
+def test_history_csv_has_units_stages_and_no_doubled_iteration():
+    """history.csv: unit headers, a stage per row, the polish row (task -2) without an
+    iteration number of its own, so no iteration appears twice."""
+    import csv
+    import io
+
+    from jaxseq._report import convergence_png, history_csv
+    from jaxseq._rubber_band import HistoryRow
+
+    rows = [HistoryRow(0, -1, 3.0, 1, 1, 3.0, 0.0, False), HistoryRow(1, 0, 2.0, 1, 1, 2.0, 0.1, True),
+            HistoryRow(2, 1, 1.9, 1, 1, 1.9, 0.2, True), HistoryRow(2, -2, 1.8, 1, 1, 1.8, 0.3, True),
+            HistoryRow(3, 0, 1.7, 1, 1, 1.7, 0.4, True)]
+    table = list(csv.DictReader(io.StringIO(history_csv(rows))))
+    assert {"tspace_m", "cspace_rad", "time_s", "wall_s", "stage"} <= set(table[0])
+    assert [r["stage"] for r in table] == ["initial", "rubber band", "rubber band", "polish", "sweep after polish"]
+    its = [r["iteration"] for r in table if r["iteration"] != ""]
+    assert its == ["0", "1", "2", "3"] and table[3]["iteration"] == "" and table[3]["task"] == "-2"
+    # % of the paper's initial solution: a run that started below it (grid DP) still plots
+    assert convergence_png(rows, "time", "t", reference=dict(tspace=2.0, cspace=2.0, time=6.0))[:4] == b"\x89PNG"

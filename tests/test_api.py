@@ -1,0 +1,28 @@
+"""docs/api.md's example runs as written (output folder replaced by a temporary one) and
+`jaxseq.write_run` writes what `jaxseq run` writes, validated."""
+
+import json
+import pathlib
+import re
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def test_api_example_runs_and_writes_the_run_folder(tmp_path, monkeypatch):
+    text = (ROOT / "docs" / "api.md").read_text()
+    code = re.search(r"```python\n(.*?)```", text, re.S).group(1)
+    assert '"runs/api_example"' in code and "jaxseq.write_run(" in code
+    out = tmp_path / "api_example"
+    monkeypatch.chdir(ROOT)  # the example's config path is relative to the repository root
+    ns = {}
+    exec(compile(code.replace('"runs/api_example"', repr(str(out))), "docs/api.md", "exec"), ns)
+    res = ns["result"]
+    assert res.rba_iterations == res.iterations == 3 and res.final["time"] <= res.initial["time"]
+    assert ns["result"].final_eps.q.shape == (len(res.task_names), 6)
+    assert sorted(p.name for p in ns["paths"]) == ["convergence.png", "history.csv", "summary.json", "tour.png"]
+    assert all(p.parent == out and p.is_file() for p in ns["paths"])
+    s = json.loads((out / "summary.json").read_text())
+    assert s["sequence"] == res.task_names and s["iterations"] == 3
+    # the result's phases, one clock: the ones optimize ran, each once, none negative
+    assert [n for n, _ in res.phases] == ["initial solution", "compile", "rubber band"]
+    assert all(t >= 0 for _, t in res.phases)
