@@ -237,7 +237,8 @@ def _contact_sheet(images, titles, name: str) -> bytes:
     for ax, img, title in zip(axes.ravel(), images, titles):
         ax.imshow(img)
         ax.set_title(title, fontsize=8)
-    fig.suptitle(f"{name}: the robot at each entry point (tour order)", fontsize=10)
+    fig.suptitle(f"{name}: the robot at each entry point (tour order); red: entry point, orange: tool, "
+                 "blue: contours", fontsize=10)
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)

@@ -33,8 +33,9 @@ DP.  A task whose drawn goal the robot cannot reach keeps its unperturbed entry 
 
 Outputs (all-or-nothing, after validating every entry point of every cell like
 ``jaxseq run``): ``sweep.csv`` (one row per cell: axis values, initial and final
-metrics, iterations, status, times), ``sweep.png`` (improvement of the objective
-against the window's ``a`` half-width, one line per metric and ``b`` half-width) and
+metrics, ``improvement_pct`` = 100 - final as % of initial, iterations, status, times),
+``sweep.png`` (the final objective as % of initial, as in Table I, against the window's
+``a`` half-width, one line per metric and ``b`` half-width) and
 ``sweep.json`` (per cell: its axis values and ``jaxseq run``'s summary with entry
 points).  ``checkpoint.pkl`` in the output folder is rewritten atomically after each
 initial solution, during a batch at most every 5 s (and at once on Ctrl-C), and after it; running the same sweep again
@@ -473,7 +474,7 @@ def sweep_png(rows: list, title: str) -> bytes:
         xs = sorted(pts)
         ax.plot(xs, [float(np.mean(pts[x])) for x in xs], marker="o", label=f"{metric}, b ±{bh:g}°")
     ax.set_xlabel("half-width of the a window around 90° (deg)")
-    ax.set_ylabel("final objective (% of initial)")
+    ax.set_ylabel("final objective (% of initial; lower is better)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title(title, fontsize=10)

@@ -34,6 +34,20 @@ def test_missing_gl_backend_is_one_line_exit_2(run_dir, monkeypatch, capsys):
     assert sorted(p.name for p in run_dir.iterdir()) == ["summary.json"]  # nothing written
 
 
+def test_osmesa_without_its_library_is_one_line(run_dir):
+    """MUJOCO_GL=osmesa where libOSMesa is missing: the one line, no "Exception ignored"
+    traceback of MuJoCo's half-made GLContext after it."""
+    env = dict(os.environ, MUJOCO_GL="osmesa")
+    env.pop("JAXSEQ_NO_GL", None)
+    p = subprocess.run([sys.executable, "-m", "jaxseq.cli", "render", str(run_dir), "--no-animation",
+                        "--width", "32", "--height", "24"], capture_output=True, text=True, env=env, timeout=300)
+    if p.returncode == 0:
+        pytest.skip("osmesa works here")
+    err = [l for l in p.stderr.splitlines() if l.strip() and not l.startswith("render:")]
+    assert p.returncode == 2 and len(err) == 1 and "OpenGL backend" in err[0], p.stderr
+    assert "Exception ignored" not in p.stderr and "Traceback" not in p.stderr
+
+
 def test_not_a_run_folder(tmp_path, capsys):
     assert cli.main(["render", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
