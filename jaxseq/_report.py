@@ -185,7 +185,7 @@ def table_compare(title: str, initial: dict, paper, jaxseq, timing: str) -> str:
     def calc(r):
         return f"{sum(s for _, s in r.phases):.2f} s"
 
-    lines.append(f"{'calculation time':<18}{'':>10}{calc(paper):>14}{'':>8}{'':>16}{'':>8}{calc(jaxseq):>14}")
+    lines.append(f"{'optimisation time':<18}{'':>10}{calc(paper):>14}{'':>8}{'':>16}{'':>8}{calc(jaxseq):>14}")
     for r in (paper, jaxseq):
         parts = " + ".join(f"{name} {s:.1f}" for name, s in merged(r.phases))
         lines.append(f"{r.pipeline}: objective {r.objective.describe()}; iterations "
@@ -340,6 +340,8 @@ def convergence_png(history, objective: str, title: str, reference: dict | None 
     for label, key, v in rows:
         ax.plot(it, 100.0 * v / ref[key], label=label + (" (objective)" if key == objective else ""),
                 lw=2.0 if key == objective else 1.2)
+    if reference:
+        ax.axhline(100.0, color="0.5", lw=0.8, ls="--", label="paper's initial solution (100 %)")
     for j, x in enumerate(r.iteration for r in history if r.task == TASK_POLISH):
         ax.axvline(x, color="0.4", ls=":", lw=1.0, label="gradient polish" if j == 0 else None)
     ax.set_xlabel("iteration (one task each; the sweeps after a polish count on)")

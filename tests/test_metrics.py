@@ -177,3 +177,47 @@ def test_history_csv_has_units_stages_and_no_doubled_iteration():
     assert its == ["0", "1", "2", "3"] and table[3]["iteration"] == "" and table[3]["task"] == "-2"
     # % of the paper's initial solution: a run that started below it (grid DP) still plots
     assert convergence_png(rows, "time", "t", reference=dict(tspace=2.0, cspace=2.0, time=6.0))[:4] == b"\x89PNG"
+
+
+def test_tour_picture_parts(robot):
+    """tour.png's top view: a box's footprint is its rotated rectangle, a cylinder's its
+    disc; order labels sit outside the tour (farther from its centroid than the points);
+    the arm starts at the robot's base and ends at the flange of entry point 1."""
+    import numpy as np
+
+    from jaxseq._problem import EnvGeom
+    from jaxseq._report import _arm_points, _footprints, _label_offsets
+
+    c, s = np.cos(np.pi / 4), np.sin(np.pi / 4)
+    box = EnvGeom("b", "box", (1.0, 0.0, 0.3), (np.cos(np.pi / 8), 0.0, 0.0, np.sin(np.pi / 8)), (0.5, 0.2, 0.3))
+    cyl = EnvGeom("c", "cylinder", (0.0, 2.0, 0.5), (1.0, 0.0, 0.0, 0.0), (0.1, 0.5, 0.0))
+    (_, fb), (_, fc) = _footprints([box, cyl])
+    want = np.array([[sx * 0.5 * c - sy * 0.2 * s + 1.0, sx * 0.5 * s + sy * 0.2 * c]
+                     for sx in (-1, 1) for sy in (-1, 1)])
+    assert len(fb) == 4 and all(np.min(np.linalg.norm(fb - w, axis=1)) < 1e-12 for w in want)
+    assert np.allclose(np.linalg.norm(fc - [0.0, 2.0], axis=1), 0.1)
+    pts = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 1.0], [0.5, 1.0, 1.0]])
+    lab = _label_offsets(pts, 0.1)
+    mid = pts[:, :2].mean(0)
+    assert np.all(np.linalg.norm(lab[:, :2] - mid, axis=1) > np.linalg.norm(pts[:, :2] - mid, axis=1) + 0.099)
+    q = np.array([0.3, -1.2, 1.4, 0.2, 0.5, -0.1])
+    arm = _arm_points(robot, q)
+    from jaxseq import fk
+
+    assert np.allclose(arm[0], 0.0) and np.allclose(arm[-1], np.asarray(fk(robot, q)[0]), atol=1e-6)
+
+
+def test_table_one_is_relative_to_the_paper_initial_solution():
+    """Table I's % column is final / the paper's initial solution; the grid-DP start is a
+    column of its own (jaxseq pipeline), not the reference."""
+    from jaxseq._report import iterations_line, table_one
+
+    paper = dict(tspace=2.0, cspace=10.0, time=8.0)
+    grid = dict(tspace=1.5, cspace=5.0, time=2.0)
+    final = dict(tspace=1.0, cspace=4.0, time=1.0)
+    lines = table_one("t", paper, final, iterations_line(100, 115, 2), "wall 1.0 s = other 1.0", start=grid).splitlines()
+    assert lines[1].split() == ["Metric", "initial", "grid", "DP", "final", "%", "of", "initial"]
+    assert lines[3].split() == ["Time", "(s)", "8.000", "2.000", "1.000", "12.50%"]
+    assert "Number of iterations: 100 (rubber band" in "\n".join(lines)
+    assert "2 polish rounds and 15 iterations of the sweeps after them" in "\n".join(lines)
+    assert "grid" not in table_one("t", paper, final, "1", "").splitlines()[1]  # paper pipeline: no such column
