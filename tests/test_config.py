@@ -290,3 +290,15 @@ def test_schema_walk_every_key_wrong_type_and_out_of_range(tmp_path, key):
         assert rest[0] in ":[." and "unknown key" not in rest, (kind, value, msg)
         if kind == "type":
             assert "expected" in rest, msg
+
+
+def test_no_cspace_tie_breaker_on_the_cspace_metric():
+    """The jaxseq pipeline's C-space tie-breaker (0.01 s/rad) applies to time and tspace;
+    on cspace itself it would only scale the objective: the printed objective is "cspace"."""
+    from jaxseq._config import StopRule
+    from jaxseq._ik import IKConfig
+    from jaxseq._optimize import OptimizerSettings
+
+    s = OptimizerSettings.for_pipeline("jaxseq")
+    assert s.rubber_band("cspace", IKConfig(), StopRule()).objective.describe() == "cspace"
+    assert s.rubber_band("time", IKConfig(), StopRule()).objective.describe() == "time + 0.01 x cspace"

@@ -395,3 +395,13 @@ def test_failed_export_keeps_previous_files(synth_run, robot):
         cmd_export(run, "krl", robot=robot)
     assert (src.read_bytes(), dat.read_bytes()) == old
     assert sorted(p.name for p in run.iterdir()) == sorted(["summary.json", src.name, dat.name])
+
+
+def test_krl_header_names_the_objective_the_run_minimised(real_run, robot, tmp_path):
+    """A jaxseq-pipeline run minimised time + 0.01 x cspace: the program header says so,
+    not only the metric."""
+    run, summary = real_run
+    summary = dict(summary, metric="time", objective="time + 0.01 x cspace")
+    (run / "summary.json").write_text(json.dumps(summary))
+    src = cmd_export(run, "krl", tmp_path / "p", robot=robot)[0].read_text()
+    assert "; objective time + 0.01 x cspace; final " in src

@@ -47,7 +47,8 @@ polish_learning_rate = 0.01
     out = tmp_path / "cmp"
     assert cli.main(["run", str(cfg), "--out", str(out), "--quiet", "--compare"]) == 0
     text = capsys.readouterr().out
-    for row in ("T-space (m)", "Time (s)", "C-space (rad)", "calculation time", "paper final", "jaxseq final"):
+    for row in ("T-space (m)", "Time (s)", "C-space (rad)", "optimisation time", "paper final", "jaxseq grid DP",
+                "jaxseq final", "Calculation time: wall "):
         assert row in text
     paper = json.loads((out / "paper" / "summary.json").read_text())
     ours = json.loads((out / "jaxseq" / "summary.json").read_text())
@@ -57,3 +58,7 @@ polish_learning_rate = 0.01
     assert ours["paper_initial"] == pytest.approx(paper["initial"], rel=1e-6)  # the same CIH start
     # the printed finals are the written ones
     assert f"{paper['final']['time']:.3f}" in text and f"{ours['final']['time']:.3f}" in text
+    # every % against the paper's initial solution, the grid-DP start among them
+    time_row = next(line for line in text.splitlines() if line.startswith("Time (s)")).split()
+    assert time_row[6] == f"{100 * ours['initial']['time'] / paper['initial']['time']:.1f}%"
+    assert time_row[8] == f"{100 * ours['final']['time'] / paper['initial']['time']:.1f}%"
