@@ -347,10 +347,10 @@ def start(robot, problem: Problem, rba: RubberBand, settings: OptimizerSettings,
     if settings.pipeline == "jaxseq":
         from ._global import global_initial_solution
 
-        paper_initial = dict(zip(("tspace", "cspace", "time"), (float(x) for x in _exact_metrics(prob, eps0))))
         g = settings.grid()
         with phases("grid DP", f"(best closed tour over {g.n_k} x {g.n_a} x {g.n_b} x {g.n_c} entry points "
                                "per task; compile included)"):
+            paper_initial = dict(zip(("tspace", "cspace", "time"), (float(x) for x in _exact_metrics(prob, eps0))))
             eps0 = global_initial_solution(robot, prob, eps0, rba.objective, rba.ik, g)
             jax.block_until_ready(eps0)
     return Start(order, prob, eps0, time.perf_counter() - t0, paper_initial, removed)
