@@ -453,6 +453,9 @@ def result_summary(result, robot, extra: dict | None = None):
         wall_time_s=result.wall_time_s,
         compile_time_s=result.compile_time_s,
         init_time_s=result.init_time_s,
+        # the run's wall-clock phases, one clock (jaxseq._phases): what the printed breakdown sums
+        phases_s=dict(merged(result.phases)),
+        rba_iterations=result.rba_iterations,
         evaluations=result.evaluations,
         sequence=names,
         tool_length=result.problem.tool_length,

@@ -22,7 +22,8 @@ def test_api_example_runs_and_writes_the_run_folder(tmp_path, monkeypatch):
     assert sorted(p.name for p in ns["paths"]) == ["convergence.png", "history.csv", "summary.json", "tour.png"]
     assert all(p.parent == out and p.is_file() for p in ns["paths"])
     s = json.loads((out / "summary.json").read_text())
-    assert s["sequence"] == res.task_names and s["iterations"] == 3
+    assert s["sequence"] == res.task_names and s["iterations"] == s["rba_iterations"] == 3
+    assert s["phases_s"] == dict(res.phases)
     # the result's phases, one clock: the ones optimize ran, each once, none negative
     assert [n for n, _ in res.phases] == ["initial solution", "compile", "rubber band"]
     assert all(t >= 0 for _, t in res.phases)
