@@ -31,7 +31,7 @@ _EXPORTS = {  # public name -> the private module that defines it
     **dict.fromkeys(("PolishSettings", "polish"), "._polish"),
     **dict.fromkeys(("PositionSettings",), "._position"),
     **dict.fromkeys(("Problem", "ProblemError", "load_problem"), "._problem"),
-    **dict.fromkeys(("ResultError",), "._report"),
+    **dict.fromkeys(("ResultError", "write_run"), "._report"),
     **dict.fromkeys(("ModelError", "Robot", "load_robot"), "._robot"),
     **dict.fromkeys(("RubberBand", "Status"), "._rubber_band"),
 }
@@ -58,6 +58,6 @@ __all__ = [
     "OptimizerSettings", "OrientationSettings", "PolishSettings", "PositionSettings", "Problem", "ProblemArrays",
     "ProblemError", "Result", "ResultError", "Robot", "RubberBand", "Status", "add_2pi_variants",
     "fk", "fk_jacobian", "get_goal", "ik_refine", "ik_solve", "load_config", "load_problem",
-    "load_robot", "optimize", "part_instance", "polish", "pose_matrix", "read_contours", "run_batch",
+    "load_robot", "optimize", "part_instance", "polish", "pose_matrix", "read_contours", "run_batch", "write_run",
 ]
 __version__ = "0.1.0"

@@ -3,8 +3,8 @@ and persistent-cache loads.
 
 ``jaxseq run --profile`` prints :meth:`Profile.table` and writes ``profile.json``;
 ``scripts/bench_startup.py`` collects it from fresh processes.  The library marks its
-phases with :func:`phase` (a no-op context unless a profile is active), so a phase costs
-nothing when nobody measures.
+phases with :class:`jaxseq._phases.Phases` (the run's one clock and progress lines), which
+reports each phase here while a profile is active.
 
 JAX reports its work through :mod:`jax.monitoring` as durations that end when the listener
 is called; nested jits report nested (overlapping) intervals, so each kind is the *union*
@@ -147,11 +147,6 @@ class Profile:
 def active() -> Optional[Profile]:
     """The running :class:`Profile`, if any."""
     return _active
-
-
-def phase(name: str):
-    """``with phase("grid DP"): ...``: timed when a :class:`Profile` is active, else nothing."""
-    return _active.phase(name) if _active is not None else contextlib.nullcontext()
 
 
 def process_start() -> float:

@@ -20,6 +20,7 @@ from . import reference
 from ._config import CollisionSettings, ConfigError
 from ._ik import IKConfig
 from ._optimize import OptimizerSettings, Result, start
+from ._phases import Phases
 from ._rubber_band import RubberBand, Status
 
 
@@ -47,23 +48,27 @@ class _Progress(NamedTuple):
 
 def optimize_reference(problem, *, robot, rba: RubberBand, settings: OptimizerSettings,
                        collision: CollisionSettings, ik_config: IKConfig,
-                       callback: Optional[Callable] = None) -> Result:
+                       callback: Optional[Callable] = None, phases=None) -> Result:
     """The paper pipeline's start, then :func:`jaxseq.reference.reference_run` (raises
     :class:`ConfigError` with :func:`refusal`'s line for what it does not implement).
     ``callback(state)`` gets ``state.iteration`` and ``state.history[-1]`` like
-    :meth:`jaxseq.RubberBand.run`'s."""
+    :meth:`jaxseq.RubberBand.run`'s; ``phases``: a :class:`jaxseq._phases.Phases`, as for
+    :func:`jaxseq.optimize`."""
     why = refusal(settings, ik_config)
     if why:
         raise ConfigError(f"--reference: {why}")
-    st = start(robot, problem, rba, settings, collision)
+    phases = phases if phases is not None else Phases()
+    first_phase = len(phases.parts)
+    st = start(robot, problem, rba, settings, collision, phases)
     valid = None
     if collision.enabled:
         valid = reference.ClearanceRule(robot, problem.environment, collision.margin_m, collision.self_check)
     cb = None if callback is None else (lambda row: callback(_Progress(row.iteration, (row,))))
-    run = reference.reference_run(
-        robot, problem, st.order, st.eps0, rba.objective.metric, rba.max_iterations,
-        settings=reference.ReferenceSettings.from_rubber_band(rba), max_time_s=rba.max_time_s,
-        rel_tol=rba.rel_tol, callback=cb, valid=valid)
+    with phases("rubber band", "(jaxseq.reference: NumPy, closed-form IK, one probe at a time)"):
+        run = reference.reference_run(
+            robot, problem, st.order, st.eps0, rba.objective.metric, rba.max_iterations,
+            settings=reference.ReferenceSettings.from_rubber_band(rba), max_time_s=rba.max_time_s,
+            rel_tol=rba.rel_tol, callback=cb, valid=valid)
     metrics = lambda r: {"tspace": r.tspace, "cspace": r.cspace, "time": r.time}
     return Result(
         problem=problem, objective=rba.objective, order=np.asarray(st.order), prob=st.prob,
@@ -74,5 +79,6 @@ def optimize_reference(problem, *, robot, rba: RubberBand, settings: OptimizerSe
         evaluations=run.evaluations, pipeline=settings.pipeline, collision=collision,
         removed_initial=st.removed,
         # checked in cost order up to the first valid one: the colliding vectors it met, not all
-        removed_stage3=run.rejected, engine="reference",
+        removed_stage3=run.rejected, engine="reference", start_deviations=st.deviations,
+        rba_iterations=len(run.history) - 1, phases=tuple(phases.parts[first_phase:]),
     )
