@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _ik
+from ._buckets import on_task_rows
 from ._collision import CollisionArrays, robot_collision_free
 from ._configuration import base_config
 from ._contour import window_middle
@@ -146,10 +147,14 @@ def task_feasibility(robot, problem: Problem, ik_config: Optional[_ik.IKConfig] 
 
         coll_arrays = collision_arrays(problem, collision, dtype)
     k = np.arange(n_k) / n_k
-    p, R = middle_goals(problem, n_k)
-    sols = _ik.ik_solve(robot, p, R, base_config(ik_config))
+    p, R = middle_goals(problem, n_k)  # (n, n_k, 3), (n, n_k, 3, 3)
+    # the IK and collision batches run on the task count rounded up to a bucket, so that
+    # instances of other sizes share their executables (jaxseq._buckets)
+    n = problem.n_tasks
+    sols = on_task_rows(lambda p, R: _ik.ik_solve(robot, p, R, base_config(ik_config)), n, p, R)
     valid = np.asarray(sols.valid)
-    free = valid if collision is None else valid & np.asarray(_free(robot, sols.q, coll_arrays))
+    free = valid if collision is None else valid & np.asarray(on_task_rows(
+        lambda q: _free(robot, q, coll_arrays), n, sols.q))
     middle = free.any(-1)
     mid = np.asarray(window_middle(problem.tasks), np.float64)
     abc = np.where(middle[..., None], mid[:, None, :], np.nan)

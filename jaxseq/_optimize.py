@@ -422,10 +422,7 @@ def optimize(problem: Problem, config: Optional[Config] = None, *, robot=None, r
         collision = config.collision if config is not None else CollisionSettings()
     st = start(robot, problem, rba, settings, collision, phases)
     order, prob, eps0, init_time = st.order, st.prob, st.eps0, st.seconds
-    # the rubber band runs on the task count rounded up to a bucket, so its kernels are
-    # shared by instances of other sizes (jaxseq._buckets); padded tasks weigh zero
     n = len(order)
-    prob_b = pad_problem(prob, eps0, bucket(n), int(prob.tasks.coeffs.shape[1]))[0]
     padded = lambda e: pad_rows(e, bucket(n))
     real = lambda e: jax.tree.map(lambda x: x[:n], e)
 
@@ -433,13 +430,16 @@ def optimize(problem: Problem, config: Optional[Config] = None, *, robot=None, r
     iterate = rba.max_iterations > 0
     timed = phases if iterate else lambda *a: contextlib.nullcontext()  # `jaxseq init`: no such phases
     with timed("compile", "(the rubber band's Stage-1 step and metrics; XLA)"):
+        # the rubber band runs on the task count rounded up to a bucket, so its kernels are
+        # shared by instances of other sizes (jaxseq._buckets); padded tasks weigh zero
+        prob_b, eps0_b = pad_problem(prob, eps0, bucket(n), int(prob.tasks.coeffs.shape[1]))
         if iterate:
             compiled, compile_time = compiled_position_probes(robot, rba.ik, rba.objective, rba.orientation, prob_b,
-                                                              padded(eps0))
-        rba.init(prob_b, padded(eps0))  # compiles the metric evaluation outside the timed loop
+                                                              eps0_b)
+        rba.init(prob_b, eps0_b)  # compiles the metric evaluation outside the timed loop
 
     with timed("rubber band", _iterations_detail(rba.max_iterations)):
-        run_state = rba.run(robot, prob_b, padded(eps0), callback=callback, step_fn=compiled)
+        run_state = rba.run(robot, prob_b, eps0_b, callback=callback, step_fn=compiled)
     hist, status, iterations = run_state.history, run_state.status, run_state.iteration
     evaluations, eps, removed_stage3 = run_state.evaluations, real(run_state.eps), run_state.removed
     polish_infos, polish_s = [], 0.0

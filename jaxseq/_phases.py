@@ -2,7 +2,7 @@
 
 One clock (:func:`time.perf_counter`) from the moment the :class:`Phases` object is made:
 the library marks its phases only here, and ``jaxseq run --profile``'s
-:class:`jaxseq._profile.Profile`, when active, receives the same phases and splits each into
+:class:`jaxseq._profile.Profile`, when given as ``profile``, receives the same phases and splits each into
 JAX's tracing, compiling and cache loads.
 each phase is a ``with phases("name"):`` block, phases do not nest (an inner block
 inside an open phase is timed by the outer one only, so nothing is counted twice), and
@@ -19,10 +19,11 @@ from typing import Optional, TextIO
 
 
 class Phases:
-    """Timed phases of a command.  ``out``: where progress lines go (None: silent)."""
+    """Timed phases of a command.  ``out``: where progress lines go (None: silent);
+    ``profile``: a started :class:`jaxseq._profile.Profile` that times the same phases."""
 
-    def __init__(self, out: Optional[TextIO] = None, clock=time.perf_counter):
-        self.out, self.clock = out, clock
+    def __init__(self, out: Optional[TextIO] = None, clock=time.perf_counter, profile=None):
+        self.out, self.clock, self.profile = out, clock, profile
         self.t0 = clock()
         self.parts: list = []  # [(name, seconds)] in the order the phases ran
         self._open: Optional[str] = None
@@ -34,28 +35,32 @@ class Phases:
             print(f"jaxseq: {text}", file=self.out, flush=True)
 
     @contextlib.contextmanager
-    def __call__(self, name: str, detail: str = ""):
+    def __call__(self, name: str, detail: str = "", announce: bool = True):
         """Time the block as phase ``name``; prints ``name detail ...`` before and
-        ``name: S s`` after it.  Inside another open phase the block is not timed apart."""
+        ``name: S s`` after it (``announce=False``: timed only).  Inside another open phase
+        the block is not timed apart.  A block that raises is timed but not announced as
+        finished: the error's one line follows instead."""
         if self._open is not None:
             yield
             return
-        from ._profile import active
-
         self._open = name
-        self.say(f"{name}{' ' + detail if detail else ''} ...")
+        if announce:
+            self.say(f"{name}{' ' + detail if detail else ''} ...")
         t = self.clock()
-        profiled = active().phase(name) if active() is not None else contextlib.nullcontext()
+        profiled = self.profile.phase(name) if self.profile is not None else contextlib.nullcontext()
+        ok = False
         try:
             with profiled:
                 yield
+            ok = True
         finally:
             s = self.clock() - t
             self._open = None
             self.parts.append((name, s))
             if self.on_end is not None:
                 self.on_end(name)
-            self.say(f"{name}: {s:.1f} s")
+            if announce and ok:
+                self.say(f"{name}: {s:.1f} s")
 
     def elapsed(self) -> float:
         """Seconds since the object was made."""

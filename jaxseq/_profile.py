@@ -29,9 +29,6 @@ _HIT_EVENT = "/jax/compilation_cache/cache_hits"
 _MISS_EVENT = "/jax/compilation_cache/cache_misses"
 KINDS = ("trace", "compile", "cache load")
 
-_active: Optional["Profile"] = None
-
-
 def _union_within(intervals, lo: float, hi: float) -> float:
     """Length of the union of ``(start, end)`` intervals clipped to ``[lo, hi]`` (s)."""
     spans = sorted((max(a, lo), min(b, hi)) for a, b in intervals if b > lo and a < hi)
@@ -82,10 +79,8 @@ class Profile:
     def start(self) -> "Profile":
         import jax.monitoring
 
-        global _active
         jax.monitoring.register_event_duration_secs_listener(self._on_duration)
         jax.monitoring.register_event_listener(self._on_event)
-        _active = self
         return self
 
     # -- phases
@@ -142,11 +137,6 @@ class Profile:
 
     def json(self) -> str:
         return json.dumps(self.summary(), indent=1)
-
-
-def active() -> Optional[Profile]:
-    """The running :class:`Profile`, if any."""
-    return _active
 
 
 def process_start() -> float:

@@ -113,13 +113,12 @@ def _print_deviations(res) -> None:
 
 
 def _write(res, robot, out, title, phases, extra=None):
-    from jaxseq._profile import active
     from jaxseq._report import result_files, write_outputs
 
     with phases("validation and outputs", f"(FK, limits, clearance by MuJoCo; summary, plots -> {out})"):
         files = result_files(res, robot, title, extra=extra)
-        if active() is not None:  # --profile: the breakdown up to here, beside the results
-            files["profile.json"] = active().json()
+        if phases.profile is not None:  # --profile: the breakdown up to here, beside the results
+            files["profile.json"] = phases.profile.json()
         removed = write_outputs(out, files, keep=())
     _note_removed(out, removed)
 
@@ -130,7 +129,8 @@ _PAPER_KEYS = ("samples_per_contour", "dk0", "dk_min", "stall_rtol", "orientatio
 
 def _load(args, config):
     """Config, robot, problem, timed as the phase "startup" (with the imports)."""
-    with args.phases("startup", "(set up jax, load the config, robot model and instance)"):
+    # not announced: it is short, and a bad file's error must stay the one line on stderr
+    with args.phases("startup", announce=False):
         import jaxseq
 
         _setup_jax()
@@ -310,12 +310,13 @@ def main(argv=None) -> int:
     if getattr(args, "profile", False):
         from jaxseq._profile import Profile, process_start
 
-        profile = Profile(process_start()).start()  # jaxseq._phases reports each phase to it
+        profile = Profile(process_start()).start()
     from jaxseq._phases import Phases, stderr_phases
 
     # run and init announce their phases on stderr; the one clock starts here
     timed = args.command in ("run", "init")
     args.phases = stderr_phases(getattr(args, "quiet", False)) if timed else Phases()
+    args.phases.profile = profile  # --profile: the same phases, split into trace / compile / cache load
     if not timed:  # run and init set jax up inside their phase "startup"
         _setup_jax()
     from jaxseq._config import ConfigError

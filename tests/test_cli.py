@@ -218,7 +218,7 @@ def _one_error_line(capsys) -> str:
 
 
 def _unreachable(tmp_path):
-    """A config whose optimisation would fail with "no reachable" as soon as it started: an
+    """A config whose optimisation would fail with "out of reach" as soon as it started: an
     output error reported instead proves the output folder was checked before any compute."""
     data = random_instance(12)
     for p in data["tasks"][2]["points"]:
@@ -362,7 +362,7 @@ def test_run_without_config_uses_the_working_directory_default(tmp_path, capsys,
     monkeypatch.chdir(tmp_path)
     assert cli.main(["run", "--out", str(tmp_path / "run"), "--quiet"]) == 2
     line = _one_error_line(capsys)
-    assert "t2" in line and "no reachable" in line, line
+    assert "t2" in line and "out of reach" in line, line
     assert cli._default_config() == tmp_path / "configs" / "default.toml"
     monkeypatch.chdir(tmp_path / "configs")  # no configs/ here: the checkout's default (test B)
     assert cli._default_config() == pathlib.Path(cli.__file__).resolve().parents[1] / "configs" / "default.toml"
