@@ -20,6 +20,7 @@ FK_TOL_F64 = 1e-9  # DH product vs model chain: float64 rounding of a 6-link pro
 ORACLE_TOL = 1e-9  # the closed form re-checked by its own DH FK: rounding of atan2/acos
 TOL_POS, TOL_ROT = 1e-5, 1e-4  # acceptance of IKConfig, re-checked here by the oracle's FK
 PERTURB_POS, PERTURB_ROT = 2e-3, 0.01  # m, rad: a nearby probe pose of the optimiser
+VARIANT_TOL = 1e-12  # rad: q + 2 pi k in float64, then the helper's own recheck of limits
 WRAPPED = np.array([i in cf.WRAPPED for i in range(6)])
 
 
@@ -160,10 +161,25 @@ def test_every_valid_solution_is_real_and_distinct(robot, cases, base, with_2pi,
     assert int(np.max(valid[cases["random"]].sum(-1))) <= (48 if include_2pi else 8)
 
 
-def test_2pi_variants_helper_matches_solve(robot, base, with_2pi):
+def test_2pi_variants_helper_matches_closed_form(robot, base):
+    """`add_2pi_variants` of the base branches gives, pose by pose, exactly the in-limit
+    +-2 pi variants that the closed form's own enumeration (`closed_form_ik.two_pi_variants`,
+    independent of jaxseq) makes of the same branches: same count, each matched
+    (VARIANT_TOL: adding 2 pi in float64).  (`ik_solve(include_2pi=True)` calls this helper,
+    so it is no reference for it.)"""
     again = add_2pi_variants(robot, base, 48)
-    np.testing.assert_array_equal(np.asarray(again.valid), np.asarray(with_2pi.valid))
-    np.testing.assert_array_equal(np.asarray(again.q), np.asarray(with_2pi.q))
+    q_in, v_in = np.asarray(base.q), np.asarray(base.valid)
+    q_out, v_out = np.asarray(again.q), np.asarray(again.valid)
+    n_variants = 0
+    for i in range(q_in.shape[0]):
+        expected = cf.two_pi_variants(q_in[i][v_in[i]])
+        mine = q_out[i][v_out[i]]
+        assert len(mine) == len(expected), (i, len(mine), len(expected))
+        if len(mine):
+            d = _dist(mine[:, None], expected[None], wrap=False)  # (mine, expected)
+            assert np.all(d.min(axis=1) < VARIANT_TOL) and np.all(d.min(axis=0) < VARIANT_TOL), i
+        n_variants += len(mine) - int(v_in[i].sum())
+    assert n_variants > q_in.shape[0]  # the variants are there to compare (several per pose)
 
 
 def test_unreachable_poses_have_no_solution(cases, base, with_2pi):
