@@ -3,8 +3,12 @@
 Instances: the shipped test A and test B (their configs, 30 and 100 iterations), then
 ``--random`` generated instances of 6-20 contours with per-task windows
 (:func:`jaxseq._random_instances.benchmark_instance`, seeds 0, 1, ...), each with
-``6 n`` iterations (the paper's budget per task of test A and B).  The metric is time;
-both pipelines get the same iteration budget.  Prints, per instance, the final time,
+``6 n`` iterations (the paper's budget per task of test A and B).  The metric is time.
+Budgets: both pipelines' rubber band runs that many iterations (column ``iter``); the
+``jaxseq`` pipeline starts from its grid DP instead and then adds up to ``polish_rounds``
+(3) gradient polishes of ``polish_restarts`` (8) restarts, each followed by one more
+rubber-band sweep of ``n`` iterations while they gain (column ``j it``: the rubber-band
+iterations it ran in all, at most ``iter + 3 n``).  Prints, per instance, the final time,
 C-space and wall time of both and the ratios, then the median ratios jaxseq / paper.
 
 Wall time = initial solution (CIH + IK + configuration DP, and for jaxseq the grid DP)
@@ -78,6 +82,7 @@ def main() -> None:
     import jax
 
     import jaxseq
+    from jaxseq._optimize import OptimizerSettings
     from jaxseq._random_instances import benchmark_instance, write_instance
 
     print(f"jaxseq quality benchmark: {platform.machine()}, {jax.device_count()} x {jax.devices()[0].platform}, "
@@ -98,7 +103,11 @@ def main() -> None:
     for seed, n in enumerate(_random_sizes(args.random)):
         cases.append(random_case(seed, n))
 
-    head = (f"{'instance':<11}{'n':>3}{'iter':>5}{'paper T':>9}{'paper C':>9}{'paper s':>9}"
+    js = OptimizerSettings.for_pipeline("jaxseq")
+    print(f"budget: both rubber bands 'iter' iterations; jaxseq starts from its grid DP and adds up to "
+          f"{js.polish_rounds} polish rounds ({js.polish_restarts} restarts), each followed by one more sweep of "
+          f"n iterations while they gain ('j it': its rubber-band iterations in all, <= iter + {js.polish_rounds} n)")
+    head = (f"{'instance':<11}{'n':>3}{'iter':>5}{'j it':>5}{'paper T':>9}{'paper C':>9}{'paper s':>9}"
             f"{'jaxseq T':>10}{'jaxseq C':>10}{'jaxseq s':>10}{'T ratio':>9}{'C ratio':>9}"
             + (f"{'thor. T':>9}{'thor. s':>9}{'ratio':>7}" if args.thorough else ""))
     print(head, flush=True)
@@ -129,7 +138,7 @@ def main() -> None:
             row["thorough_time_ratio"] = row["thorough"]["time"] / row["paper"]["time"]
         rows.append(row)
         p, j = row["paper"], row["jaxseq"]
-        print(f"{label:<11}{row['n']:>3}{iters:>5}{p['time']:>9.3f}{p['cspace']:>9.3f}{p['wall_s']:>9.2f}"
+        print(f"{label:<11}{row['n']:>3}{iters:>5}{j['iterations']:>5}{p['time']:>9.3f}{p['cspace']:>9.3f}{p['wall_s']:>9.2f}"
               f"{j['time']:>10.3f}{j['cspace']:>10.3f}{j['wall_s']:>10.2f}{row['time_ratio']:>9.3f}"
               f"{row['cspace_ratio']:>9.3f}"
               + (f"{row['thorough']['time']:>9.3f}{row['thorough']['wall_s']:>9.1f}{row['thorough_time_ratio']:>7.3f}"
