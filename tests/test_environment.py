@@ -90,17 +90,107 @@ def test_environment_rotations_and_mesh_stand_in(tmp_path, cell):
     assert len(kernel_geoms(prob.environment)) == 3
 
 
+def _mjcf_pairs(xml: str, base: str = "base") -> set:
+    """The geom pairs to check, read from the MJCF text alone (not from jaxseq's collision
+    model): MuJoCo's contact filter (https://mujoco.readthedocs.io, "Contact filtering"):
+    geoms of different bodies, contype/conaffinity compatible, bodies not named by an
+    `<exclude>`, and not parent and child unless the parent is the world body; then the
+    README's one rule of its own: the base geom is not checked against link 1 (it stands on it).
+    Returns name pairs, sorted within each pair."""
+    import xml.etree.ElementTree as ET
+
+    root = ET.fromstring(xml)
+    dflt = root.find("default/geom")
+    bits = lambda g, key: int(g.get(key, dflt.get(key, "1") if dflt is not None else "1"))
+    geoms, parent = [], {"world": None}  # (name, body, contype, conaffinity); body -> parent body
+
+    def walk(elem, body):
+        for child in elem:
+            if child.tag == "geom":
+                assert child.get("class") is None, "geom classes are not modelled here"
+                geoms.append((child.get("name"), body, bits(child, "contype"), bits(child, "conaffinity")))
+            elif child.tag == "body":
+                assert child.find("joint") is not None, "a body without a joint would be welded to its parent"
+                parent[child.get("name")] = body
+                walk(child, child.get("name"))
+
+    walk(root.find("worldbody"), "world")
+    excluded = {frozenset((e.get("body1"), e.get("body2"))) for e in root.iter("exclude")}
+    pairs = set()
+    for i, (n1, b1, t1, a1) in enumerate(geoms):
+        for n2, b2, t2, a2 in geoms[i + 1:]:
+            if b1 == b2 or not (t1 & a2 or t2 & a1) or frozenset((b1, b2)) in excluded:
+                continue
+            if "world" not in (b1, b2) and (parent[b1] == b2 or parent[b2] == b1):
+                continue
+            if base in (n1, n2) and "link_1" in (b1, b2):
+                continue
+            pairs.add(tuple(sorted((n1, n2))))
+    return pairs
+
+
+def _reference_clearances(scene, pairs, q) -> tuple:
+    """Minimum over ``pairs`` of MuJoCo's C ``mj_geomDistance`` (float64) for each ``q``, with
+    one substitution: where a capsule's axis segment passes through a box (an exact slab
+    test), the pair counts as penetrating by the capsule's radius, whatever MuJoCo returns
+    (its capsule-box routine can report a positive distance for a capsule straight through
+    a thin box, tests/test_collision.py).  Returns the clearances and how many of the
+    configurations the substitution changed."""
+    from jaxseq._scene import DISTMAX, _segment_pierces_box
+
+    d = mujoco.MjData(scene)
+    ids = [(scene.geom(a).id, scene.geom(b).id) for a, b in sorted(pairs)]
+    # capsule first: the robot's geoms are capsules, the world's are not
+    ids = [(g1, g2) if scene.geom_type[g1] == mujoco.mjtGeom.mjGEOM_CAPSULE else (g2, g1) for g1, g2 in ids]
+    box = int(mujoco.mjtGeom.mjGEOM_BOX)
+    out, plain = np.full(len(q), DISTMAX), np.full(len(q), DISTMAX)
+    for k, qk in enumerate(np.asarray(q, np.float64)):
+        d.qpos[:] = qk
+        mujoco.mj_kinematics(scene, d)
+        for g1, g2 in ids:
+            dist = mujoco.mj_geomDistance(scene, d, g1, g2, DISTMAX, None)
+            plain[k] = min(plain[k], dist)
+            if dist > 0 and scene.geom_type[g2] == box and _segment_pierces_box(scene, d, g1, g2):
+                dist = -scene.geom_size[g1, 0]
+            out[k] = min(out[k], dist)
+    return out, int(np.sum(out != plain))
+
+
 @pytest.fixture(scope="module")
 def random_cell(robot, cell):
     q = np.random.default_rng(7).uniform(robot.q_lower, robot.q_upper, (N_CONFIGS, 6))
     f = jax.jit(lambda x, c: robot_clearance(robot_collision_model(robot), robot.chain, x, c))
     ours = np.asarray(f(q, _coll(cell)))
-    ref = min_clearances(robot, cell.environment, q)
-    return q, ours, ref
+    xml = scene_xml(robot, cell.environment)
+    ref, n_pierced = _reference_clearances(mujoco.MjModel.from_xml_string(xml), _mjcf_pairs(xml), q)
+    return q, ours, ref, n_pierced
+
+
+def test_checked_pairs_are_mujocos_filter(robot, cell):
+    """jaxseq's collision model (through the report's MuJoCo check, jaxseq._scene) checks
+    exactly the pairs MuJoCo's own contact filter selects from the MJCF (+ base/link 1)."""
+    from jaxseq._scene import _scene
+
+    xml = scene_xml(robot, cell.environment)
+    m, pairs_self, pairs_env = _scene(robot, tuple(cell.environment))
+    name = lambda g: mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g)
+    ours = {tuple(sorted((name(a), name(b)))) for a, b in pairs_self + pairs_env}
+    expected = _mjcf_pairs(xml)
+    assert ours == expected, (sorted(ours - expected), sorted(expected - ours))
+    n_self = sum(not (a.startswith("env_") or "base" in (a, b)) for a, b in expected)
+    # 10 capsules x 5 cell boxes, links 2-6's 8 capsules against the base, the self pairs
+    assert len(expected) == 10 * 5 + 8 + n_self and n_self > 0, sorted(expected)
 
 
 def test_kernel_verdict_matches_mujoco_in_test_b_cell(random_cell):
-    _, ours, ref = random_cell
+    """The kernel against a reference that is MuJoCo's C `mj_geomDistance` except where a
+    capsule's axis pierces a box (there: minus the capsule's radius, see
+    `_reference_clearances`), over the pairs of MuJoCo's own contact filter (`_mjcf_pairs`),
+    on 1000 random configurations in the test B cell: the verdicts (clearance >= margin)
+    agree wherever the reference is more than BAND from the margin, and where both are
+    positive the distances agree to DIST_TOL."""
+    _, ours, ref, n_pierced = random_cell
+    assert n_pierced <= 0.1 * N_CONFIGS  # what the substitution changes: the minimum of 70 of the 1000 here
     decided = np.abs(ref - MARGIN) > BAND
     assert decided.mean() > 0.99
     np.testing.assert_array_equal((ours >= MARGIN)[decided], (ref >= MARGIN)[decided])
@@ -111,7 +201,7 @@ def test_kernel_verdict_matches_mujoco_in_test_b_cell(random_cell):
 
 
 def test_self_flag_and_no_environment(robot, cell, random_cell):
-    q, ours, _ = random_cell
+    q, ours, _, _ = random_cell
     f = jax.jit(lambda x, c: robot_clearance(robot_collision_model(robot), robot.chain, x, c))
     env_only = np.asarray(f(q, _coll(cell, self_check=False)))
     ref_env = min_clearances(robot, cell.environment, q[:200], self_check=False)
