@@ -139,3 +139,76 @@ def test_bad_settings_are_one_line_errors():
         PolishSettings(restarts=0).check()
     with pytest.raises(ValueError, match="polish.temperature"):
         PolishSettings(temperature=0.0).check()
+
+
+CLEARANCE_TOL = 1e-5  # m: the JAX check (float64, exact for capsule/box) against MuJoCo C, its convex-solver tolerance
+SURE = 2e-3  # m: a candidate box must decide both verdicts below by at least this much
+
+
+def _box_in_the_way(robot, q_start, q_moved, margin):
+    """Candidate boxes (half 0.01 m, as instance JSON, with their task t), largest motion
+    first: beside a point of a robot capsule that the polish moved sideways by more than
+    1 cm at task t, half a margin off the moved capsule's surface, on the side it moved to."""
+    import mujoco
+
+    m = robot.mj_model
+    d = mujoco.MjData(m)
+    half = 0.01
+
+    def capsule_axes(q):
+        d.qpos[:] = q
+        mujoco.mj_kinematics(m, d)
+        for g in range(m.ngeom):
+            if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE and m.geom_bodyid[g] != 0:
+                ez = d.geom_xmat[g].reshape(3, 3)[:, 2] * m.geom_size[g, 1]
+                yield d.geom_xpos[g] - ez, d.geom_xpos[g] + ez, m.geom_size[g, 0]
+
+    candidates = []
+    for t in range(len(q_start)):
+        for (a_s, b_s, r), (a_m, b_m, _) in zip(list(capsule_axes(q_start[t])), list(capsule_axes(q_moved[t]))):
+            axis = (b_m - a_m) / np.linalg.norm(b_m - a_m)
+            for u in np.linspace(0.0, 1.0, 5):
+                p_m = a_m + u * (b_m - a_m)
+                shift = p_m - (a_s + u * (b_s - a_s))
+                perp = shift - (shift @ axis) * axis  # the capsule's own motion, sideways
+                if np.linalg.norm(perp) > 0.01:
+                    centre = p_m + (r + half + 0.5 * margin) * perp / np.linalg.norm(perp)
+                    candidates.append((np.linalg.norm(perp), t, centre))
+    for _, t, centre in sorted(candidates, key=lambda c: -c[0]):
+        yield {"name": "post", "pos": [float(x) for x in centre], "half_size": [half] * 3, "euler_deg": [0, 0, 0]}, t
+
+
+def test_polish_never_moves_into_a_collision(robot, cases, tmp_path):
+    """With the problem's collision check the polish keeps every joint vector clear.  A box
+    is put beside a robot capsule where the polish without the check moved it: its start
+    is clear of the box (and of itself and the base), its unchecked result is not (MuJoCo C
+    distances); with the check, its result is clear by the margin (MuJoCo C)."""
+    from jaxseq._config import CollisionSettings
+    from jaxseq._optimize import collision_arrays
+    from jaxseq._scene import min_clearances
+
+    margin = CollisionSettings().margin_m
+    found = None
+    for seed, (prob, eps) in zip((21, 22, 23), cases):
+        moved, info = polish(robot, prob, eps, OBJ, IK, FEW, return_info=True)
+        if not info.improved:
+            continue
+        q_start, q_moved = np.asarray(eps.q), np.asarray(moved.q)
+        for box, t in _box_in_the_way(robot, q_start, q_moved, margin):
+            inst = random_instance(seed, n_tasks=4)
+            inst["environment"] = {"boxes": [box]}
+            problem = jaxseq.load_problem(write_instance(tmp_path / "boxed.json", inst))
+            env = problem.environment
+            if (min_clearances(robot, env, q_start).min() >= margin + SURE
+                    and min_clearances(robot, env, q_moved[t:t + 1])[0] < margin - SURE):
+                found = prob, eps, problem
+                break
+        if found:
+            break
+    assert found, "no box both clear of the start and in the unchecked polish's way"
+    prob, eps, problem = found
+    prob_c = prob._replace(collision=collision_arrays(problem, CollisionSettings(), prob.tool_length.dtype))
+    out, info = polish(robot, prob_c, eps, OBJ, IK, FEW, return_info=True)
+    assert info.cost_out <= info.cost_in
+    clear = min_clearances(robot, problem.environment, np.asarray(out.q))
+    assert np.all(clear >= margin - CLEARANCE_TOL), clear
