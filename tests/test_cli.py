@@ -297,3 +297,82 @@ def test_run_without_config_uses_the_working_directory_default(tmp_path, capsys,
     assert cli._default_config() == tmp_path / "configs" / "default.toml"
     monkeypatch.chdir(tmp_path / "configs")  # no configs/ here: the checkout's default (test B)
     assert cli._default_config() == pathlib.Path(cli.__file__).resolve().parents[1] / "configs" / "default.toml"
+
+
+CHILD = """
+import json, sys
+import jax
+from jax import monitoring
+from jaxseq import cli
+
+counts = {"requests": 0, "hits": 0}
+names = {"/jax/compilation_cache/compile_requests_use_cache": "requests", "/jax/compilation_cache/cache_hits": "hits"}
+monitoring.register_event_listener(lambda event, **kw: names.get(event) and counts.__setitem__(
+    names[event], counts[names[event]] + 1))
+setup = cli._setup_jax
+
+
+def exact_count():  # cli's own cache settings, then every compilation persisted (not only those over 0.2 s),
+    setup()         # so the second process's count below is exact
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+
+
+cli._setup_jax = exact_count
+try:
+    rc = cli.main(sys.argv[2:])
+finally:
+    pathlib = __import__("pathlib")
+    pathlib.Path(sys.argv[1]).write_text(json.dumps(counts))
+sys.exit(rc)
+"""
+
+
+def test_cli_progress_cache_and_ctrl_c_in_real_processes(tmp_path, request):
+    """Two real `jaxseq run` processes without --quiet, JAXSEQ_CACHE_DIR set:
+
+    1. runs 2 iterations: the RBA progress bar is drawn on stderr, and the compiled kernels
+       are in JAXSEQ_CACHE_DIR;
+    2. the same problem with a long iteration budget, sent a real SIGINT once its bar has
+       counted an iteration: exit 130, and the best tour so far is written (status
+       interrupted, validated entry points); it compiled nothing: every one of its
+       compilation requests was a hit of the persistent cache (jax.monitoring events).
+
+    The cache folder is pytest's own (.pytest_cache), kept between test sessions: only the
+    first session's process 1 compiles (cold, the bulk of this test's time)."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    cache = request.config.cache.mkdir("jaxseq_xla")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path), JAXSEQ_CACHE_DIR=str(cache))
+    short = _config(tmp_path, iterations=2)
+    p1 = subprocess.run([sys.executable, "-c", CHILD, str(tmp_path / "c1.json"), "run", str(short), "--out",
+                         str(tmp_path / "one")], capture_output=True, text=True, env=env, timeout=1800)
+    assert p1.returncode == 0, p1.stderr[-3000:]
+    assert "RBA" in p1.stderr and "2/2" in p1.stderr, p1.stderr[-2000:]  # the progress bar, at its end
+    first = json.loads((tmp_path / "c1.json").read_text())
+    entries = [p for p in cache.rglob("*") if p.is_file()]
+    assert first["requests"] > 0 and entries, first
+
+    long = tmp_path / "long.toml"
+    long.write_text(short.read_text().replace("max_iterations = 2", "max_iterations = 100000"))
+    out = tmp_path / "two"
+    p2 = subprocess.Popen([sys.executable, "-c", CHILD, str(tmp_path / "c2.json"), "run", str(long), "--out",
+                           str(out)], stderr=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
+    seen = b""
+    deadline = time.monotonic() + 1800
+    while b"RBA" not in seen or not any(f"| {n}/100000".encode() in seen for n in range(1, 10)):
+        chunk = os.read(p2.stderr.fileno(), 4096)  # tqdm redraws with \r: read bytes, not lines
+        assert chunk and time.monotonic() < deadline, seen.decode(errors="replace")[-2000:]
+        seen += chunk
+    p2.send_signal(signal.SIGINT)
+    stdout, rest = p2.communicate(timeout=300)
+    assert p2.returncode == 130, (seen + rest).decode(errors="replace")[-3000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["status"] == "interrupted" and 1 <= s["iterations"] < 100000, s["status"]
+    assert s["final"]["time"] <= s["initial"]["time"] and len(s["entry_points"]) == 4
+    assert {p.name for p in out.iterdir()} == {"summary.json", "history.csv", "tour.png", "convergence.png"}
+    assert "Status: interrupted" in stdout.decode(), stdout.decode()[-2000:]
+    second = json.loads((tmp_path / "c2.json").read_text())
+    assert second["requests"] > 0 and second["hits"] == second["requests"], second

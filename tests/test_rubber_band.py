@@ -120,6 +120,44 @@ def test_interrupt_keeps_best(robot, rba, tmp_path, first_result):
     result_files(res, robot, "t")
 
 
+def test_rel_tol_stops_after_a_sweep_that_gains_less(robot, rba, tmp_path, first_result):
+    """`rel_tol`: a whole sweep (4 iterations here) that lowers the cost by at most rel_tol of
+    its start ends the run as CONVERGED; one that gains more does not.  The threshold is set
+    1 % above and below the first sweep's gain in `first_result` (same problem and settings,
+    so the same first sweep)."""
+    h = [r.objective for r in first_result.history]
+    gain = (h[0] - h[4]) / h[0]
+    assert gain > 0.0  # the first sweep improves this instance
+    res = jaxseq.optimize(_problem(tmp_path, 0), robot=robot, rba=dataclasses.replace(rba, rel_tol=1.01 * gain))
+    assert (res.status, res.iterations) == (jaxseq.Status.CONVERGED, 4)
+    res = jaxseq.optimize(_problem(tmp_path, 0), robot=robot,
+                          rba=dataclasses.replace(rba, rel_tol=0.99 * gain, max_iterations=5))
+    assert (res.status, res.iterations) == (jaxseq.Status.MAX_ITERATIONS, 5)
+
+
+def test_max_time_s_stops_the_run(robot, rba, tmp_path, first_result, monkeypatch):
+    """`max_time_s` counts the wall clock from the run's start: a clock moved past it after
+    iteration 2 (by the callback; an hour-long limit no real iteration reaches) ends the run
+    there as TIME_LIMIT, with the best tour so far."""
+    import time as real_time
+    import types
+
+    from jaxseq import _rubber_band
+
+    offset = [0.0]
+    monkeypatch.setattr(_rubber_band, "time", types.SimpleNamespace(perf_counter=lambda: real_time.perf_counter()
+                                                                    + offset[0]))
+
+    def cb(state):
+        if state.iteration == 2:
+            offset[0] = 2 * 3600.0
+
+    res = jaxseq.optimize(_problem(tmp_path, 4), robot=robot, rba=dataclasses.replace(rba, max_time_s=3600.0),
+                          callback=cb)
+    assert (res.status, res.iterations) == (jaxseq.Status.TIME_LIMIT, 2)
+    result_files(res, robot, "t")
+
+
 def test_result_validation_refuses_bad_entry_points(robot, first_result, tmp_path):
     res = first_result
     bad_q = dataclasses.replace(res, final_eps=res.final_eps._replace(q=res.final_eps.q.at[1, 0].add(0.01)))
