@@ -26,6 +26,8 @@ TINY = GridSettings(n_k=2, n_a=1, n_b=1, n_c=1, ik_chunk=CHUNK)  # 2 goals per t
 COST_RTOL = 1e-9  # float64 tour sums in different orders and IK from reference vs fused goals (~1e-12 rad)
 FK_TOL = 1e-5  # m: the IK acceptance tolerance (IKConfig.tol_pos)
 WINDOW_TOL = 1e-12  # rad: grid angles are computed inside the window, only rounding can leave it
+SURE = 2e-3  # m: a candidate box must decide both verdicts by at least this much
+CLEARANCE_TOL = 1e-5  # m: the JAX check (float64, exact for capsule/box) against MuJoCo C, its convex-solver tolerance
 
 
 def _time_cost(q_from, q_to, v, a):
@@ -157,3 +159,58 @@ def test_bad_entry_point_count(robot, case):
     short = jax.tree.map(lambda x: x[:3], eps_paper)
     with pytest.raises(ValueError, match="eps_paper has 3 entry points for 4 tasks"):
         global_initial_solution(robot, prob, short, OBJ, IK, SMALL)
+
+
+def _boxes_on(robot, q, half=0.02, names=("link_4_1", "link_6_0", "link_5_0")):
+    """Candidate boxes (instance JSON, cube of half ``half``) centred on points of the
+    capsule axes of the wrist and forearm at joint vector ``q``."""
+    import mujoco
+
+    m = robot.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = np.asarray(q, np.float64)
+    mujoco.mj_kinematics(m, d)
+    for name in names:
+        g = m.geom(name).id
+        ez = m.geom_size[g, 1] * d.geom_xmat[g].reshape(3, 3)[:, 2]
+        for u in (-1.0, 1.0):
+            yield {"name": "post", "pos": [float(x) for x in d.geom_xpos[g] + u * ez], "half_size": [half] * 3,
+                   "euler_deg": [0, 0, 0]}
+
+
+def test_grid_dp_drops_colliding_joint_vectors(robot, case, small, tmp_path):
+    """With the problem's collision check, the grid DP never returns a colliding joint
+    vector.  A box is put on a wrist capsule of the tour the SMALL grid DP picks without the
+    check, such that the paper's start computed with the check (as `jaxseq run` does) exists
+    and the grid DP from it without the check still picks a colliding tour (MuJoCo's C
+    distances); with the check the grid DP's tour is clear of the box, the base and the
+    robot itself by the margin (MuJoCo C)."""
+    from jaxseq._config import CollisionSettings
+    from jaxseq._scene import min_clearances
+
+    prob, _ = case
+    free, _ = small
+    settings = CollisionSettings()
+    margin = settings.margin_m
+    rba = jaxseq.RubberBand(objective=OBJ, ik=IK)
+    found = None
+    for t in range(len(free.q)):
+        for box in _boxes_on(robot, np.asarray(free.q)[t], names=("link_4_1", "link_6_0")):
+            inst = random_instance(11)
+            inst["environment"] = {"boxes": [box]}
+            problem = jaxseq.load_problem(write_instance(tmp_path / "boxed.json", inst))
+            try:
+                _, prob_c, eps_paper_c = initial_solution(robot, problem, rba, collision=settings)
+            except jaxseq.ProblemError:  # the box leaves a task no collision-free solution
+                continue
+            unchecked = global_initial_solution(robot, prob_c._replace(collision=None), eps_paper_c, OBJ, IK, SMALL)
+            if min_clearances(robot, problem.environment, np.asarray(unchecked.q)).min() < margin - SURE:
+                found = problem, prob_c, eps_paper_c
+                break
+        if found:
+            break
+    assert found, "no box that the unchecked grid DP's tour hits and the checked start avoids"
+    problem, prob_c, eps_paper_c = found
+    eps, info = global_initial_solution(robot, prob_c, eps_paper_c, OBJ, IK, SMALL, return_info=True)
+    clear = min_clearances(robot, problem.environment, np.asarray(eps.q))
+    assert np.all(clear >= margin - CLEARANCE_TOL), (info.source, clear)
