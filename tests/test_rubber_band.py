@@ -138,7 +138,7 @@ def test_rel_tol_stops_after_a_sweep_that_gains_less(robot, rba, tmp_path, first
 def test_max_time_s_stops_the_run(robot, rba, tmp_path, first_result, monkeypatch):
     """`max_time_s` counts the wall clock from the run's start: a clock moved past it after
     iteration 2 (by the callback; an hour-long limit no real iteration reaches) ends the run
-    there as TIME_LIMIT, with the best tour so far."""
+    there as TIME_LIMIT."""
     import time as real_time
     import types
 
@@ -154,8 +154,7 @@ def test_max_time_s_stops_the_run(robot, rba, tmp_path, first_result, monkeypatc
 
     res = jaxseq.optimize(_problem(tmp_path, 4), robot=robot, rba=dataclasses.replace(rba, max_time_s=3600.0),
                           callback=cb)
-    assert (res.status, res.iterations) == (jaxseq.Status.TIME_LIMIT, 2)
-    result_files(res, robot, "t")
+    assert (res.status, res.iterations) == (jaxseq.Status.TIME_LIMIT, 2) and len(res.history) == 3
 
 
 def test_result_validation_refuses_bad_entry_points(robot, first_result, tmp_path):
