@@ -12,6 +12,7 @@ import pathlib
 import pickle
 import subprocess
 import sys
+import time
 
 import jax
 import jax.numpy as jnp
@@ -205,14 +206,29 @@ import jax
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 assert jax.device_count() == 2, jax.devices()
-from jaxseq import _sweep
+from jaxseq import _batch, _sweep
+seen = []  # how each Stage-2 call's problem-axis arrays (inputs and result) are laid out over the devices
+
+def layout(tree):
+    return sorted({{(str(x.sharding.spec[0]) if getattr(x.sharding, "spec", ()) else None, len(x.sharding.device_set),
+                    tuple(sorted(s.data.shape[0] for s in x.addressable_shards)), x.shape[0])
+                   for x in jax.tree.leaves(tree) if getattr(x, "ndim", 0)}})
+
+def recording(*a):
+    out = advance(*a)
+    seen.append(dict(prob=layout(a[5]), eps=layout(a[6]), state=layout(a[10]), result=layout(out)))
+    return out
+
+advance, _batch.batched_advance = _batch.batched_advance, recording
 res = _sweep.run_sweep(_sweep.load_sweep({path!r}), {out!r})
-print(json.dumps([[r["final_time"], r["final_cspace"], r["iterations"]] for r in res.rows]))
+print(json.dumps(dict(finals=[[r["final_time"], r["final_cspace"], r["iterations"]] for r in res.rows],
+                      layouts=[{{k: [list(x) for x in v] for k, v in d.items()}} for d in seen])))
 """
 
 
 def test_two_host_devices_same_finals(done, sweep_dir, tmp_path):
-    """The seed-0 cells (2 per device) on 2 forced host devices end where they end on one.
+    """The seed-0 cells (2 per device) on 2 forced host devices end where they end on one,
+    and the batch's arrays are sharded over both devices (not merely equal finals).
 
     Seeded cells are left out: one of them starts at a near tie of the time metric that
     the rounding of a differently compiled batch settles either way (measured: it ends
@@ -231,7 +247,14 @@ def test_two_host_devices_same_finals(done, sweep_dir, tmp_path):
     code = _TWO_DEVICES.format(tests=str(pathlib.Path(__file__).parent), path=str(path), out=str(tmp_path / "two"))
     proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    two = json.loads(proc.stdout.strip().splitlines()[-1])
+    printed = json.loads(proc.stdout.strip().splitlines()[-1])
+    two = printed["finals"]
+    # actually sharded: every problem-axis array of every Stage-2 call, its inputs and its
+    # result, is split along "problems" over both devices, 2 of the 4 problems on each
+    assert printed["layouts"], "no batched Stage-2 call recorded"
+    for call in printed["layouts"]:
+        for name, leaves in call.items():
+            assert leaves == [["problems", 2, [2, 2], 4]], (name, leaves)
     one = [[r["final_time"], r["final_cspace"], r["iterations"]] for r in done.rows if r["seed"] == 0]
     assert len(two) == len(one) == 4
     np.testing.assert_allclose(np.array(two), np.array(one), rtol=DEVICES_RTOL)
@@ -311,7 +334,8 @@ def test_sigkill_during_a_batch_leaves_a_consistent_resumable_folder(robot, done
     compiles and runs the batch) soon after its batch begins: the folder holds a loadable
     checkpoint of this sweep and either none or all of the outputs, nothing beside it; the
     same sweep then resumes from it and ends where the uninterrupted one ended.  (Where in
-    the batch the kill lands varies; the promised at-most-5-s loss is not measured here.)"""
+    the batch the kill lands varies; the promised at-most-5-s loss is measured by
+    test_checkpoint_written_during_a_batch_at_the_promised_interval.)"""
     import random
     import signal
     import time
@@ -344,3 +368,97 @@ def test_sigkill_during_a_batch_leaves_a_consistent_resumable_folder(robot, done
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".killed.") and p.name != ".killed.lock"] == []
     for a, b in zip(resumed.rows, done.rows):
         assert (a["final_time"], a["iterations"]) == (b["final_time"], b["iterations"])
+
+
+def test_fingerprint_covers_instance_bytes_and_collision_settings(tmp_path):
+    """A checkpoint's fingerprint changes with the bytes of an instance file (same name,
+    one coordinate moved by 1 µm) and with each collision setting of the base, so a
+    checkpoint computed for other geometry or another check is refused (no compute here)."""
+    path = _write_sweep(tmp_path)
+    fp0 = _sweep.load_sweep(path).fingerprint()
+    assert _sweep.load_sweep(path).fingerprint() == fp0  # deterministic
+    inst = json.loads((tmp_path / "i3.json").read_text())
+    inst["tasks"][0]["points"][0][0] += 1e-6
+    (tmp_path / "i3.json").write_text(json.dumps(inst))
+    assert _sweep.load_sweep(path).fingerprint() != fp0, "instance bytes"
+    write_instance(tmp_path / "i3.json", random_instance(22, n_tasks=3))
+    assert _sweep.load_sweep(path).fingerprint() == fp0
+    seen = [fp0]
+    for collision in ("enabled = false", "margin_m = 0.02", "self = false"):
+        fp = _sweep.load_sweep(_write_sweep(tmp_path, base_extra=f"[collision]\n{collision}")).fingerprint()
+        assert fp not in seen, collision
+        seen.append(fp)
+
+
+def _resume_from_fixture_starts(sweep, sweep_dir, out):
+    """A checkpoint holding the fixture's initial solutions and no batch progress."""
+    full = pickle.loads((sweep_dir / "out" / _sweep.CHECKPOINT).read_bytes())
+    out.mkdir()
+    (out / _sweep.CHECKPOINT).write_bytes(pickle.dumps(dict(
+        version=_sweep.CHECKPOINT_VERSION, fingerprint=sweep.fingerprint(), starts=full["starts"], groups={})))
+    return full
+
+
+def test_cli_sweep_fresh_ignores_the_checkpoint(done, sweep_dir, tmp_path, monkeypatch, capsys):
+    """`jaxseq sweep --fresh` starts over: on a folder whose checkpoint holds the finished
+    sweep it computes initial solutions again (stopped at the first one here), where the
+    same command without --fresh reads every result from the checkpoint."""
+    import shutil
+
+    import jaxseq._optimize
+    from jaxseq import cli
+
+    class Started(Exception):
+        pass
+
+    def first_start(*a, **k):
+        raise Started
+
+    out = tmp_path / "out"
+    out.mkdir()
+    shutil.copy(sweep_dir / "out" / _sweep.CHECKPOINT, out / _sweep.CHECKPOINT)
+    monkeypatch.setattr(jaxseq._optimize, "start", first_start)
+    path = str(sweep_dir / "sweep.toml")
+    assert cli.main(["sweep", path, "--out", str(out), "--quiet"]) == 0  # no start computed
+    with pytest.raises(Started):
+        cli.main(["sweep", path, "--out", str(out), "--quiet", "--fresh"])
+
+
+def test_checkpoint_written_during_a_batch_at_the_promised_interval(robot, done, sweep_dir, tmp_path, monkeypatch,
+                                                                   capsys):
+    """`jaxseq sweep` (cli.main, without --quiet) resumed from the fixture's starts: its batch
+    shows a progress bar, and `checkpoint.pkl` is rewritten during the batch at most every
+    CHECKPOINT_EVERY_S: at every progress report the file holds the booked iterations of a
+    report made less than the interval (+ slack) before the previous one, so a SIGKILL there
+    loses at most the interval plus one batched round.  The interval is shortened to 0.3 s
+    so this 8-cell, 5-iteration batch (a few seconds) spans several; the file is written
+    mid-batch, not only at the batch's end."""
+    import functools
+
+    from jaxseq import cli
+
+    interval, slack = 0.3, 0.5  # slack: a checkpoint's pickle write and the file read here, on a loaded machine
+    monkeypatch.setattr(_sweep, "CHECKPOINT_EVERY_S", interval)
+    path = sweep_dir / "sweep.toml"
+    out = tmp_path / "ck"
+    _resume_from_fixture_starts(_sweep.load_sweep(path), sweep_dir, out)
+    reports = []  # (time, booked iterations now, booked iterations in the file)
+
+    def look(states):
+        ck = pickle.loads((out / _sweep.CHECKPOINT).read_bytes())
+        snap = ck["groups"]["time"]["snapshot"] if ck["groups"] else None
+        on_disk = -1 if snap is None else sum(s.iteration for s in snap.states)
+        reports.append((time.perf_counter(), sum(s.iteration for s in states), on_disk))
+
+    monkeypatch.setattr(_sweep, "run_sweep", functools.partial(_sweep.run_sweep, robot=robot, callback=look))
+    assert cli.main(["sweep", str(path), "--out", str(out)]) == 0
+    total = 8 * N_ITER
+    err = capsys.readouterr().err
+    assert "time (8 cells)" in err and f"{total}/{total}" in err, err[-2000:]  # the batch's progress bar
+    assert reports[0][2] == 0 and reports[-1][1] == total
+    assert any(0 < d < total for _, _, d in reports), reports  # a checkpoint inside the batch
+    for k in range(1, len(reports)):
+        on_disk = reports[k][2]
+        j = max(i for i in range(k + 1) if reports[i][1] == on_disk)  # the report whose state is on disk
+        assert j == k or reports[k - 1][0] - reports[j][0] < interval + slack, (k, j, reports)
+    assert pickle.loads((out / _sweep.CHECKPOINT).read_bytes())["groups"]["time"]["final"] is not None
