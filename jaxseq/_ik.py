@@ -55,6 +55,7 @@ Array = jax.Array
 
 _DUP_TOL = 1e-3  # rad: converged copies of one branch agree to ~1e-8; distinct branches differ by >> this
 _ARM_TOL = 1e-7  # m: wrist-centre residual to call an arm seed converged (polish takes it to ~1e-12)
+_ELBOW_MARK = 1.0  # rad: pseudo-joint separating the two elbow halves in the arm de-duplication (>> _DUP_TOL)
 _WRIST_TOL = 1e-6  # rad: orientation residual to call a wrist seed converged
 # float32 rounds a 2 m chain to ~2e-7 m and a rotation to ~1e-7 rad, so the stage tolerances above
 # sit at its noise floor; there they are 20x looser, still 5x inside the final acceptance (1e-5 m)
@@ -197,6 +198,11 @@ def _static(robot: Robot) -> _Static:
 # Arm seed pattern per A1 angle: (A2 as a fraction of its range, elbow, A3 as a fraction of that
 # elbow's half of the A3 range, measured from the stretched-arm split).  Upper arm forward / back
 # and forearm mid / folded cover the KR30's reachable space (measured against the closed form).
+# The last seed (upper arm at 97 % of A2's range, elbow down, nearly stretched) is for low, far
+# wrist centres with A2 near its +35 deg limit: seeds from further away ran into that bound and
+# stalled there (float32, 3000 poses a third biased to A2 in [0, 35], A3 in [-30, 30] deg: 64
+# closed-form solutions missed with the old (0.05, -1, 0.5) seed, 23 with this one, all 23 at a
+# singularity: A3 within 0.15 deg of the split, A5 = 0, or the wrist centre 2 mm from the A1 axis).
 _ARM_PATTERN = (
     (0.35, +1, 0.5),
     (0.35, -1, 0.5),
@@ -205,7 +211,7 @@ _ARM_PATTERN = (
     (0.95, +1, 0.9),
     (0.60, +1, 0.9),
     (0.05, +1, 0.1),
-    (0.05, -1, 0.5),
+    (0.97, -1, 0.05),
 )
 
 
@@ -613,7 +619,14 @@ def ik_solve(robot: Robot, p_goal, R_goal, config: IKConfig = IKConfig(), key: O
     q_arm = _canonical(qa.T.reshape(B, S, 3), st.wrapping)
     ok_arm = (res.reshape(B, S) < _stage_tol(_ARM_TOL, dt)) & jnp.all(jnp.isfinite(q_arm), axis=-1)
     P = max(1, config.max_branches // 2)
-    q_arm, ok_arm = _dedup(q_arm, ok_arm, st.wrapping, P)  # (B, P, 3)
+    # the elbow half is part of an arm's identity: within ~1e-3 rad of the stretched-arm split
+    # the two elbows' arms agree to under _DUP_TOL (the residual is quadratic in A3 there, so a
+    # converged arm's A3 is only good to ~3e-4 rad), yet their wrists differ by more, and
+    # merging them lost the second branch (measured: 1 of 1000 random poses of tests/test_ik.py)
+    side = jnp.broadcast_to(jnp.asarray(elbow_up, dt) * _ELBOW_MARK, (B, S))
+    q_arm, ok_arm = _dedup(jnp.concatenate([q_arm, side[..., None]], axis=-1), ok_arm,
+                           st.wrapping[:3] + (False,), P)
+    q_arm = q_arm[..., :3]  # (B, P, 3)
 
     # 2. wrist: A4-A6 on the orientation in the link-3 frame, both flips x n_wrist_seeds
     W = config.n_wrist_seeds
