@@ -32,7 +32,7 @@ class Choice(NamedTuple):
     q: jax.Array  # (6,) rad
     p: jax.Array  # (3,) m, flange position of the goal
     branches: jax.Array  # (K_base, 6) base IK solutions: the warm start for the next probes
-    branch_valid: jax.Array  # (K_base,)
+    branch_valid: jax.Array  # (K_base,) converged (outside the limits too, with IKConfig.warm_outside)
     n_solutions: jax.Array  # () int, valid joint vectors the choice was made from
     n_removed: jax.Array  # () int, joint vectors (variants included) the collision check removed
 
@@ -57,11 +57,16 @@ def optimize_configuration(robot, ik_config, pair_cost, prob: ProblemArrays, nbr
     """
     p_goal, R_goal = probe_goal(prob, i, k, abc)
     base_cfg = base_config(ik_config)
+    outside = ik_config.warm_outside
     if warm is None:
-        base = _ik.ik_solve(robot, p_goal, R_goal, base_cfg)
+        base = _ik.ik_solve(robot, p_goal, R_goal, base_cfg, outside=outside)
     else:
-        base = _ik.ik_refine(robot, p_goal, R_goal, warm[0], warm[1], base_cfg)
-    q_all, valid, n_removed = candidate_set(robot, ik_config, prob.collision, base.q, base.valid)
+        base = _ik.ik_refine(robot, p_goal, R_goal, warm[0], warm[1],
+                             base_cfg._replace(refine_iters=ik_config.warm_iters), outside=outside)
+    # the tracked set may hold branches outside the limits (IKConfig.warm_outside): they stay in
+    # the warm start, the choice is among the usable ones
+    usable = base.valid & _ik.in_limits(robot, base.q) if outside else base.valid
+    q_all, valid, n_removed = candidate_set(robot, ik_config, prob.collision, base.q, usable)
     edge = pair_cost(nbrs.q_prev, q_all, nbrs.p_prev, p_goal) + pair_cost(q_all, nbrs.q_next, p_goal, nbrs.p_next)
     edge = jnp.where(valid, edge, jnp.inf)
     j = jnp.argmin(edge)

@@ -83,6 +83,14 @@ class IKConfig(NamedTuple):
     include_2pi: bool = False  # add in-limit +-2pi variants of the joints spanning > 1 turn
     max_solutions: int = 48  # K_total after variants
     n_wrist_seeds: int = 2  # wrist seeds per arm and flip (A4 offsets spread over the turn)
+    # Stage 3's warm start (jaxseq._configuration): DLS iterations of ik_refine from the best
+    # probe's branches, and whether those branches include the ones outside the joint limits
+    # (tracked through the box of _tracking_static, so that a branch out of limits at the entry
+    # point comes back at a probe where it is in them).  Measured (scripts/bench_ik.py, float32,
+    # Stage-2 probes of generated instances): probes that lose a closed-form branch, 3 iterations
+    # in limits 21 %, outside 18 %; 10 outside 0.2 %.
+    warm_iters: int = 10
+    warm_outside: bool = True
 
 
 class IKSolutions(NamedTuple):
@@ -114,6 +122,8 @@ class _Static(NamedTuple):
     upper: np.ndarray
     wrapping: tuple[bool, ...]  # joints wrapped into [-pi, pi) for the canonical vector
     wrist_flip: bool  # (q4 + pi, 2 q5_split - q5, q6 + pi) gives the same flange rotation
+    seed_lower: np.ndarray  # the joint ranges the seed pattern is laid on (the limits, also when tracking)
+    seed_upper: np.ndarray
 
 
 def _rot_about(axis: np.ndarray, angle: float) -> np.ndarray:
@@ -192,7 +202,34 @@ def _static(robot: Robot) -> _Static:
     for q in rng.uniform(-np.pi, np.pi, size=(4, 3)):
         qf = (q[0] + np.pi, 2 * q5_split - q[1], q[2] + np.pi)
         flip &= bool(np.allclose(_chain_rotation_np(wrist_chain, q), _chain_rotation_np(wrist_chain, qf), atol=1e-12))
-    return _Static(arm_chain, wrist_chain, c_flange, float(q3_split), float(q5_split), lower, upper, wrapping, flip)
+    return _Static(arm_chain, wrist_chain, c_flange, float(q3_split), float(q5_split), lower, upper, wrapping, flip,
+                   lower, upper)
+
+
+@functools.lru_cache(maxsize=None)
+def _tracking_static(robot: Robot) -> _Static:
+    """:func:`_static` with the DLS box widened to every geometric branch (``outside=True``).
+
+    A2 over a whole turn, A3 over the whole turn around the stretched-arm split (the elbow
+    halves then meet again at the folded arm, 180 deg from it), A5 over the whole turn around
+    its wrist split (a flip ``2 q5* - q5`` stays inside); A1, A4, A6 already span a turn.
+    The seeds stay on the joint limits' ranges.
+    """
+    st = _static(robot)
+    lo, hi = st.lower.copy(), st.upper.copy()
+    for j, centre in ((1, 0.5 * (st.lower[1] + st.upper[1])), (2, st.q3_split), (4, st.q5_split)):
+        lo[j], hi[j] = min(lo[j], centre - np.pi), max(hi[j], centre + np.pi)
+    return st._replace(lower=lo, upper=hi)
+
+
+def _box_static(robot: Robot, outside: bool) -> _Static:
+    return _tracking_static(robot) if outside else _static(robot)
+
+
+def in_limits(robot: Robot, q):
+    """``(*batch,)`` bool: ``q (*batch, 6)`` rad lies inside the joint limits (closed box)."""
+    st = _static(robot)
+    return jnp.all((q >= jnp.asarray(st.lower, q.dtype)) & (q <= jnp.asarray(st.upper, q.dtype)), axis=-1)
 
 
 # Arm seed pattern per A1 angle: (A2 as a fraction of its range, elbow, A3 as a fraction of that
@@ -222,7 +259,7 @@ def _arm_seeds(st: _Static, n_seeds: int) -> np.ndarray:
         raise ValueError(f"IKConfig.n_seeds: expected a positive multiple of {n_pat}, got {n_seeds}")
     n1 = n_seeds // n_pat
     q1 = -np.pi + (np.arange(n1) + 0.5) * 2 * np.pi / n1
-    lo, hi, s3 = st.lower, st.upper, st.q3_split
+    lo, hi, s3 = st.seed_lower, st.seed_upper, st.q3_split
     arm = [
         (lo[1] + f2 * (hi[1] - lo[1]), s3 + f3 * (hi[2] - s3) if up > 0 else s3 - f3 * (s3 - lo[2]))
         for f2, up, f3 in _ARM_PATTERN
@@ -487,8 +524,8 @@ def _check_config(config: IKConfig):
         raise TypeError(f"ik: config must be an IKConfig, got {type(config).__name__}")
     if config.max_branches < 1 or config.max_solutions < 1:
         raise ValueError("IKConfig.max_branches / max_solutions: expected >= 1")
-    if config.max_iters < 0 or config.refine_iters < 0 or config.n_wrist_seeds < 1:
-        raise ValueError("IKConfig.max_iters / refine_iters: expected >= 0, n_wrist_seeds >= 1")
+    if config.max_iters < 0 or config.refine_iters < 0 or config.warm_iters < 0 or config.n_wrist_seeds < 1:
+        raise ValueError("IKConfig.max_iters / refine_iters / warm_iters: expected >= 0, n_wrist_seeds >= 1")
     if not (config.tol_pos > 0 and config.tol_rot > 0):
         raise ValueError("IKConfig.tol_pos / tol_rot: expected > 0")
 
@@ -582,17 +619,23 @@ def add_2pi_variants(robot: Robot, sols: IKSolutions, max_solutions: int) -> IKS
     return IKSolutions(*(x.reshape(*batch, max_solutions, *x.shape[2:]) for x in out))
 
 
-@functools.partial(jax.jit, static_argnames=("robot", "config"))
-def ik_solve(robot: Robot, p_goal, R_goal, config: IKConfig = IKConfig(), key: Optional[Array] = None) -> IKSolutions:
+@functools.partial(jax.jit, static_argnames=("robot", "config", "outside"))
+def ik_solve(robot: Robot, p_goal, R_goal, config: IKConfig = IKConfig(), key: Optional[Array] = None,
+             outside: bool = False) -> IKSolutions:
     """All IK branches of flange poses by staged, batched DLS from fixed seeds (module docstring).
 
     ``p_goal (*batch, 3)`` m, ``R_goal (*batch, 3, 3)`` world_from_flange.  Returns
     ``(*batch, K, ...)`` with ``K = max_solutions if include_2pi else max_branches``.
     Deterministic without ``key``; with a ``key`` the A1 seed circle is rotated randomly per pose.
+    ``outside=True``: also the branches outside the joint limits (A2, A3, A5 over a whole turn,
+    :func:`_tracking_static`), ``valid`` then meaning "a converged branch" (:func:`in_limits`
+    tells which are usable); not with ``include_2pi``.
     """
     _check_config(config)
+    if outside and config.include_2pi:
+        raise ValueError("ik_solve: outside=True returns base branches only (include_2pi=False)")
     p_goal, R_goal = _check_goal(p_goal, R_goal)
-    st = _static(robot)
+    st = _box_static(robot, outside)
     dt = p_goal.dtype
     batch = p_goal.shape[:-1]
     p = p_goal.reshape(-1, 3)
@@ -640,7 +683,8 @@ def ik_solve(robot: Robot, p_goal, R_goal, config: IKConfig = IKConfig(), key: O
     n_w = 2 * W
     q4_seed = -np.pi + (np.arange(W) + 0.5) * 2 * np.pi / W
     side = np.repeat([1.0, -1.0], W)
-    q5_seed = st.q5_split + side * 0.5 * np.where(side > 0, st.upper[4] - st.q5_split, st.q5_split - st.lower[4])
+    q5_seed = st.q5_split + side * 0.5 * np.where(side > 0, st.seed_upper[4] - st.q5_split,
+                                                  st.q5_split - st.seed_lower[4])
     wrist_seeds = np.stack([np.tile(q4_seed, 2), q5_seed, np.zeros(n_w)], axis=-1)  # (n_w, 3)
     BW = B * P * n_w
     qw0 = jnp.broadcast_to(jnp.asarray(wrist_seeds, dt), (B * P, n_w, 3)).reshape(BW, 3)
@@ -674,16 +718,19 @@ def ik_solve(robot: Robot, p_goal, R_goal, config: IKConfig = IKConfig(), key: O
     return IKSolutions(*(x.reshape(*batch, K, *x.shape[2:]) for x in sols))
 
 
-@functools.partial(jax.jit, static_argnames=("robot", "config"))
-def ik_refine(robot: Robot, p_goal, R_goal, q_init, valid_init, config: IKConfig = IKConfig()) -> IKSolutions:
+@functools.partial(jax.jit, static_argnames=("robot", "config", "outside"))
+def ik_refine(robot: Robot, p_goal, R_goal, q_init, valid_init, config: IKConfig = IKConfig(),
+              outside: bool = False) -> IKSolutions:
     """Warm start: ``refine_iters`` 6-DOF DLS steps from each known solution ``q_init (*batch, M, 6)``.
 
     Keeps the ``M`` slots in order (no de-duplication, no wrapping: a 2 pi variant stays that
-    variant); ``valid = converged & in limits & valid_init``.
+    variant); ``valid = converged & in limits & valid_init``.  ``outside=True``: the box is
+    :func:`_tracking_static`'s, so a branch may leave the limits and come back (``valid`` =
+    converged and tracked; :func:`in_limits` tells which are usable).
     """
     _check_config(config)
     p_goal, R_goal = _check_goal(p_goal, R_goal)
-    st = _static(robot)
+    st = _box_static(robot, outside)
     q_init = jnp.asarray(q_init, p_goal.dtype)
     if q_init.shape[-1] != 6 or q_init.shape[:-2] != p_goal.shape[:-1] or valid_init.shape != q_init.shape[:-1]:
         raise ValueError(

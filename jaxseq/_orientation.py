@@ -34,6 +34,11 @@ class OrientationSettings(NamedTuple):
     tol_deg: float = 0.5  # stop once every step is below this
     max_iters: int = 32  # iteration cap (each iteration = 6 probes)
     start: str = "middle"  # "middle" of the window (the paper) or "current" angles
+    # measuring only (scripts/bench_fidelity.py): evaluate every active warm-started probe a
+    # second time with full IK discovery and tally, through a host callback, the probes whose
+    # usable solution set shrank or whose choice is worse (:func:`warm_check_tally`); the
+    # search itself still follows the warm-started probes, so the run is unchanged
+    check_warm: bool = False
 
 
 class OrientationResult(NamedTuple):
@@ -51,6 +56,34 @@ class OrientationState(NamedTuple):
     steps: jax.Array  # (3,) rad, current step per angle
     it: jax.Array  # () int32, iterations done
     removed: jax.Array  # () int, colliding joint vectors removed over every evaluated probe
+
+
+# host-side tally of the warm-start check: [active probes, fewer usable solutions, worse choice]
+_WARM_CHECK = np.zeros(3, np.int64)
+_CHOICE_RTOL = 1e-6  # a warm choice this much costlier than discovery's is a different (worse) branch
+
+
+def _tally(counts):
+    _WARM_CHECK[:] += np.asarray(counts, np.int64).reshape(-1, 3).sum(axis=0)
+
+
+def warm_check_tally(reset: bool = False) -> dict:
+    """The check's counts since the last reset (``OrientationSettings.check_warm``):
+    ``{probes, fewer_solutions, worse_choice}``; ``reset`` zeroes them after reading."""
+    out = dict(zip(("probes", "fewer_solutions", "worse_choice"), (int(x) for x in _WARM_CHECK)))
+    if reset:
+        _WARM_CHECK[:] = 0
+    return out
+
+
+def _check_warm(evaluate, cand, probes: Choice, active):
+    """Tally ``probes`` (warm) against full discovery of the same candidates ``cand (6, 3)``."""
+    full = evaluate(cand, None)
+    fewer = active & (probes.n_solutions < full.n_solutions)
+    scale = jnp.maximum(jnp.abs(full.cost), 1.0)
+    worse = active & jnp.isfinite(full.cost) & (probes.cost > full.cost + _CHOICE_RTOL * scale)
+    counts = jnp.stack([jnp.sum(active), jnp.sum(fewer), jnp.sum(worse)]).astype(jnp.int32)
+    jax.debug.callback(_tally, counts)
 
 
 def orientation_init(start_choice: Choice, abc0, window) -> OrientationState:
@@ -81,6 +114,8 @@ def orientation_step(evaluate: Callable, s: OrientationState, window, settings: 
     inside = (ax_val >= window[axis, 0]) & (ax_val <= window[axis, 1])
     active = inside & (delta > tol)
     probes = evaluate(cand, (s.choice.branches, s.choice.branch_valid))
+    if settings.check_warm:  # a finished state runs the body too (batched while_loop): not counted
+        _check_warm(evaluate, cand, probes, active & ~orientation_done(s, settings))
     cost = jnp.where(active, probes.cost, jnp.inf)
     j = jnp.argmin(cost)
     improved = cost[j] < s.choice.cost

@@ -80,3 +80,44 @@ def benchmark_instance(seed: int, n_tasks: int) -> dict:
         "tasks": tasks,
         "sequence": None,
     }
+
+
+def fidelity_instance(seed: int, n_tasks: int, n_points: int = 24) -> dict:
+    """An instance spread over the KR30's workspace for ``scripts/bench_fidelity.py`` (issue 13).
+
+    Contour centres at an azimuth of +-75 deg around the base axis, in three kinds drawn in
+    turn: low and close (1.0-1.3 m from the base axis, 0.2-0.7 m high: the arm folded down
+    near its A2 / A3 limits, where warm-started IK loses branches), far (1.6-2.1 m, 0.3-1.3 m
+    high: the arm nearly stretched) and mid-range on planes tilted 30-60 deg.  Circles and
+    ellipses of 15-60 mm radius, ``n_points`` points each (one count: instances of one task
+    count share every compiled shape); every task its own window as in :func:`benchmark_instance`.
+    """
+    rng = np.random.default_rng(20_000 + seed)
+    tasks = []
+    for t in range(n_tasks):
+        kind = (t + seed) % 3
+        rho, z, tilt_deg = {
+            0: (rng.uniform(1.0, 1.3), rng.uniform(0.2, 0.7), rng.uniform(0, 30)),
+            1: (rng.uniform(1.6, 2.1), rng.uniform(0.3, 1.3), rng.uniform(0, 30)),
+            2: (rng.uniform(1.2, 1.8), rng.uniform(0.3, 1.0), rng.uniform(30, 60)),
+        }[kind]
+        phi = np.radians(rng.uniform(-75, 75))
+        centre = np.array([rho * np.cos(phi), rho * np.sin(phi), z])
+        # tilted towards the robot or sideways, not away from it (the tool must reach the face)
+        az = phi + np.pi + rng.uniform(-np.pi / 2, np.pi / 2)
+        ra = rng.uniform(0.015, 0.06)
+        rb = ra * rng.uniform(0.4, 1.0)
+        pts, normal = _ellipse(centre, np.radians(tilt_deg), az, ra, rb, n_points)
+        half_b = float(rng.choice([0.0, 10.0, 15.0, 30.0]))
+        window = {"a": [float(rng.uniform(15, 45)), float(rng.uniform(120, 160))],
+                  "b": [-half_b, half_b], "c": [0.0, float(rng.choice([0.0, 10.0, 20.0]))]}
+        tasks.append({"name": f"t{t}", "points": pts.tolist(), "normals": [normal.tolist()] * n_points,
+                      "window_deg": window})
+    return {
+        "name": f"fidelity_{seed}_{n_tasks}",
+        "tool_length": float(rng.uniform(0.2, 0.3)),
+        "window_deg": {"a": [30, 150], "b": [-15, 15], "c": [0, 10]},
+        "home": None,
+        "tasks": tasks,
+        "sequence": None,
+    }

@@ -1,0 +1,131 @@
+"""The JAX rubber band is as good as the algorithm it implements (issue 13, items 3 and 7).
+
+On generated instances spread over the workspace (``fidelity_instance``: low contours close to
+the robot, far ones, tilted ones, each task its own window), C-space metric, the paper's
+pipeline: ``jaxseq.optimize`` and the sequential ``jaxseq.reference`` start from the same
+initial solution and run the same settings; the JAX final may be at most 5 % worse than the
+reference's on any instance and not worse at the median.  One task count and one point count,
+so every instance shares the compiled Stage-1 step; one sweep each keeps the CI share small
+(``scripts/bench_fidelity.py`` runs the full table).
+
+The suite runs in float64 (conftest.py); the product runs float32, so the float32 test runs
+``optimize`` and ``run_batch`` in a subprocess with x64 off.
+"""
+
+import inspect
+import json
+import os
+import statistics
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import jaxseq
+from jaxseq import reference
+from jaxseq._config import CollisionSettings
+from jaxseq._optimize import OptimizerSettings
+from jaxseq._random_instances import fidelity_instance, write_instance
+
+N_TASKS = 6
+N_INSTANCES = 12
+N_ITER = N_TASKS  # one sweep
+RATIO_MAX, RATIO_MEDIAN = 1.05, 1.0  # the issue's bounds: every instance, the median
+COST_RTOL = 1e-12  # float64: the cost of record may only move by rounding
+F32_COST_RTOL = 1e-6  # float32: the recomputed tour sum of record, rounded
+_REF_COLLISION = "collision" in inspect.signature(reference.reference_optimize).parameters
+
+
+def _rba():
+    return jaxseq.RubberBand(objective=jaxseq.Objective("cspace"), ik=jaxseq.IKConfig(include_2pi=True),
+                             max_iterations=N_ITER)
+
+
+def _ratios(robot, tmp_path, collision: bool):
+    rba, settings = _rba(), OptimizerSettings.for_pipeline("paper")
+    coll = CollisionSettings(enabled=collision)
+    out = []
+    for seed in range(N_INSTANCES):
+        problem = jaxseq.load_problem(write_instance(tmp_path / f"f{seed}.json", fidelity_instance(seed, N_TASKS)))
+        res = jaxseq.optimize(problem, robot=robot, rba=rba, settings=settings, collision=coll)
+        cost = np.array([r.objective for r in res.history])
+        assert np.all(np.diff(cost) <= COST_RTOL * cost[0]), cost
+        kw = {"collision": coll} if collision else {}
+        _, hist, _ = reference.reference_optimize(robot, problem, res.order, res.initial_eps, "cspace", N_ITER,
+                                                  settings=reference.ReferenceSettings.from_rubber_band(rba), **kw)
+        assert hist[0].cspace == pytest.approx(res.initial["cspace"], rel=1e-9)  # the same start
+        out.append(res.final["cspace"] / hist[-1].cspace)
+    return out
+
+
+@pytest.mark.parametrize("collision", [False, pytest.param(True, marks=pytest.mark.skipif(
+    not _REF_COLLISION, reason="jaxseq.reference has no collision rule yet (issue 13 item 2)"))])
+def test_jax_as_good_as_reference(robot, tmp_path, collision):
+    ratios = _ratios(robot, tmp_path, collision)
+    assert max(ratios) <= RATIO_MAX, ratios
+    assert statistics.median(ratios) <= RATIO_MEDIAN, ratios
+
+
+_F32_SCRIPT = r"""
+import json, statistics, sys
+import numpy as np, jax, jaxseq
+from jaxseq import reference
+from jaxseq._config import CollisionSettings
+from jaxseq._optimize import OptimizerSettings
+from jaxseq._random_instances import fidelity_instance, write_instance
+import pathlib
+assert not jax.config.jax_enable_x64
+folder, n_tasks, n_iter, n_inst = pathlib.Path(sys.argv[1]), *map(int, sys.argv[2:5])
+robot = jaxseq.load_robot()
+rba = jaxseq.RubberBand(objective=jaxseq.Objective("cspace"), ik=jaxseq.IKConfig(include_2pi=True),
+                        max_iterations=n_iter)
+settings, coll = OptimizerSettings.for_pipeline("paper"), CollisionSettings(enabled=False)
+out = {"optimize": [], "batch": []}
+probs, eps0, problems = [], [], []
+for seed in range(n_inst):
+    problem = jaxseq.load_problem(write_instance(folder / f"f{seed}.json", fidelity_instance(seed, n_tasks)))
+    res = jaxseq.optimize(problem, robot=robot, rba=rba, settings=settings, collision=coll)
+    assert res.final_eps.q.dtype == np.float32, res.final_eps.q.dtype
+    _, hist, _ = reference.reference_optimize(robot, problem, res.order, res.initial_eps, "cspace", n_iter,
+                                              settings=reference.ReferenceSettings.from_rubber_band(rba))
+    eps = res.final_eps
+    p, _ = jaxseq.fk(robot, eps.q)
+    w = np.asarray(res.prob.tasks.window)
+    out["optimize"].append(dict(
+        cost=[r.objective for r in res.history], ratio=res.final["cspace"] / hist[-1].cspace,
+        in_limits=bool(np.all((np.asarray(eps.q) >= robot.q_lower - 1e-6) & (np.asarray(eps.q) <= robot.q_upper + 1e-6))),
+        fk_err=float(np.max(np.abs(np.asarray(p) - np.asarray(eps.p)))),
+        in_window=bool(np.all((np.asarray(eps.abc) >= w[:, :, 0] - 1e-5) & (np.asarray(eps.abc) <= w[:, :, 1] + 1e-5))),
+        final=res.final["cspace"]))
+    probs.append(res.prob); eps0.append(res.initial_eps)
+finals = jaxseq.run_batch(robot, rba, probs, eps0)
+for st in finals:
+    out["batch"].append(dict(cost=[r.objective for r in st.history], final=st.history[-1].cspace))
+json.dump(out, sys.stdout)
+"""
+
+
+def test_float32_optimize_and_batch_agree_with_reference(tmp_path):
+    """float32, as shipped: monotone cost of record, valid entry points, the reference's
+    quality within the same bounds, and ``run_batch`` ending where ``optimize`` ends."""
+    n_inst = 4
+    env = {**os.environ, "JAX_ENABLE_X64": "0", "TF_CPP_MIN_LOG_LEVEL": "3"}
+    proc = subprocess.run([sys.executable, "-c", _F32_SCRIPT, str(tmp_path), str(N_TASKS), str(N_ITER), str(n_inst)],
+                          check=True, env=env, capture_output=True, text=True)
+    out = json.loads(proc.stdout)
+    ratios = []
+    for run in out["optimize"]:
+        cost = np.array(run["cost"])
+        assert np.all(np.diff(cost) <= F32_COST_RTOL * cost[0]), cost
+        assert run["in_limits"] and run["in_window"]
+        assert run["fk_err"] < 1e-4  # m: float32 FK of a 2 m arm, and the stored goal
+        ratios.append(run["ratio"])
+    assert max(ratios) <= RATIO_MAX, ratios
+    assert statistics.median(ratios) <= RATIO_MEDIAN, ratios
+    for alone, batched in zip(out["optimize"], out["batch"]):
+        cost = np.array(batched["cost"])
+        assert np.all(np.diff(cost) <= F32_COST_RTOL * cost[0]), cost
+        # the batch runs other kernel shapes: float32 rounding may part the paths (issue 13
+        # item 4); here it must still reach the reference's quality
+        assert batched["final"] <= RATIO_MAX * alone["final"] / alone["ratio"], (batched, alone)
