@@ -2,7 +2,11 @@
 
 For a probe ``(k, a, b, c)`` of entry point ``i``: its goal pose, every IK solution of
 it (warm-started from known branches, or full discovery), and the solution with the
-least cost to the two neighbouring configurations.  Exhaustive over the whole set,
+least cost to the two neighbouring configurations.  With ``IKConfig.warm_outside`` (the
+default) the known branches include those outside the joint limits, tracked through a
+wider box (``_ik._tracking_static``): a branch out of limits at the best probe so far comes
+back at a probe where it is in them, as the closed form's would (issue 13: without it, and
+with 3 warm iterations, 21 % of Stage-2 probes missed a closed-form branch).  Exhaustive over the whole set,
 2pi variants included when enabled.  Unreachable probes cost ``inf``.
 
 With ``prob.collision`` set, a joint vector that collides (:mod:`jaxseq._collision`) is

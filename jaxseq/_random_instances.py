@@ -82,7 +82,21 @@ def benchmark_instance(seed: int, n_tasks: int) -> dict:
     }
 
 
-def fidelity_instance(seed: int, n_tasks: int, n_points: int = 24) -> dict:
+REACHABLE_MIN = 0.75  # fidelity_instance: fraction of k at which a task's window middle must be reachable
+
+
+def _reachable_fraction(ik, points, normal, window: dict, tool_length: float, n_k: int = 16) -> float:
+    """Fraction of ``n_k`` evenly spaced k where the window-middle goal has an in-limit IK solution."""
+    from .reference import Contour, goal_pose
+
+    con = Contour(points, np.broadcast_to(normal, points.shape))
+    mid = np.radians([0.5 * sum(window[x]) for x in "abc"])
+    hits = sum(len(ik.solutions(*goal_pose(*con.frame(k), *mid, tool_length), include_2pi=False)) > 0
+               for k in np.arange(n_k) / n_k)
+    return hits / n_k
+
+
+def fidelity_instance(seed: int, n_tasks: int, n_points: int = 24, robot=None) -> dict:
     """An instance spread over the KR30's workspace for ``scripts/bench_fidelity.py`` (issue 13).
 
     Contour centres at an azimuth of +-75 deg around the base axis, in three kinds drawn in
@@ -91,11 +105,24 @@ def fidelity_instance(seed: int, n_tasks: int, n_points: int = 24) -> dict:
     high: the arm nearly stretched) and mid-range on planes tilted 30-60 deg.  Circles and
     ellipses of 15-60 mm radius, ``n_points`` points each (one count: instances of one task
     count share every compiled shape); every task its own window as in :func:`benchmark_instance`.
+    With ``robot``, a task whose window middle is reachable at under ``REACHABLE_MIN`` of its
+    contour (closed-form IK of :mod:`jaxseq.reference`) is drawn again (the initial solution needs
+    a reachable window middle).
     """
     rng = np.random.default_rng(20_000 + seed)
+    tool_length = float(rng.uniform(0.2, 0.3))
+    ik = None
+    if robot is not None:
+        from .reference import ClosedFormIK
+
+        ik = ClosedFormIK.from_robot(robot)
     tasks = []
-    for t in range(n_tasks):
-        kind = (t + seed) % 3
+    t = 0
+    while len(tasks) < n_tasks:
+        t += 1
+        if t > 50 * n_tasks:
+            raise RuntimeError(f"fidelity_instance({seed}, {n_tasks}): no reachable tasks drawn")
+        kind = (len(tasks) + seed) % 3
         rho, z, tilt_deg = {
             0: (rng.uniform(1.0, 1.3), rng.uniform(0.2, 0.7), rng.uniform(0, 30)),
             1: (rng.uniform(1.6, 2.1), rng.uniform(0.3, 1.3), rng.uniform(0, 30)),
@@ -111,11 +138,13 @@ def fidelity_instance(seed: int, n_tasks: int, n_points: int = 24) -> dict:
         half_b = float(rng.choice([0.0, 10.0, 15.0, 30.0]))
         window = {"a": [float(rng.uniform(15, 45)), float(rng.uniform(120, 160))],
                   "b": [-half_b, half_b], "c": [0.0, float(rng.choice([0.0, 10.0, 20.0]))]}
-        tasks.append({"name": f"t{t}", "points": pts.tolist(), "normals": [normal.tolist()] * n_points,
+        if ik is not None and _reachable_fraction(ik, pts, normal, window, tool_length) < REACHABLE_MIN:
+            continue
+        tasks.append({"name": f"t{len(tasks)}", "points": pts.tolist(), "normals": [normal.tolist()] * n_points,
                       "window_deg": window})
     return {
         "name": f"fidelity_{seed}_{n_tasks}",
-        "tool_length": float(rng.uniform(0.2, 0.3)),
+        "tool_length": tool_length,
         "window_deg": {"a": [30, 150], "b": [-15, 15], "c": [0, 10]},
         "home": None,
         "tasks": tasks,

@@ -74,10 +74,11 @@ def run_instance(robot, problem, n_iter: int, collision: bool, check: bool, ik=N
     return row
 
 
-def instances(sizes, seeds, folder: pathlib.Path):
+def instances(robot, sizes, seeds, folder: pathlib.Path):
     for n in sizes:
         for s in seeds:
-            yield jaxseq.load_problem(write_instance(folder / f"fidelity_{s}_{n}.json", fidelity_instance(s, n)))
+            data = fidelity_instance(s, n, robot=robot)
+            yield jaxseq.load_problem(write_instance(folder / f"fidelity_{s}_{n}.json", data))
 
 
 def summarise(rows) -> dict:
@@ -118,7 +119,7 @@ def main() -> None:
           f"{'jax s':>7}{'ref s':>7}", flush=True)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for problem in instances(sizes, seeds, pathlib.Path(tmp)):
+        for problem in instances(robot, sizes, seeds, pathlib.Path(tmp)):
             t0 = time.perf_counter()
             r = run_instance(robot, problem, args.sweeps * problem.n_tasks, collision, not args.no_check, ik)
             rows.append(r)

@@ -47,7 +47,8 @@ def _ratios(robot, tmp_path, collision: bool):
     coll = CollisionSettings(enabled=collision)
     out = []
     for seed in range(N_INSTANCES):
-        problem = jaxseq.load_problem(write_instance(tmp_path / f"f{seed}.json", fidelity_instance(seed, N_TASKS)))
+        data = fidelity_instance(seed, N_TASKS, robot=robot)
+        problem = jaxseq.load_problem(write_instance(tmp_path / f"f{seed}.json", data))
         res = jaxseq.optimize(problem, robot=robot, rba=rba, settings=settings, collision=coll)
         cost = np.array([r.objective for r in res.history])
         assert np.all(np.diff(cost) <= COST_RTOL * cost[0]), cost
@@ -84,7 +85,8 @@ settings, coll = OptimizerSettings.for_pipeline("paper"), CollisionSettings(enab
 out = {"optimize": [], "batch": []}
 probs, eps0, problems = [], [], []
 for seed in range(n_inst):
-    problem = jaxseq.load_problem(write_instance(folder / f"f{seed}.json", fidelity_instance(seed, n_tasks)))
+    data = fidelity_instance(seed, n_tasks, robot=robot)
+    problem = jaxseq.load_problem(write_instance(folder / f"f{seed}.json", data))
     res = jaxseq.optimize(problem, robot=robot, rba=rba, settings=settings, collision=coll)
     assert res.final_eps.q.dtype == np.float32, res.final_eps.q.dtype
     _, hist, _ = reference.reference_optimize(robot, problem, res.order, res.initial_eps, "cspace", n_iter,

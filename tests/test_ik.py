@@ -20,6 +20,7 @@ FK_TOL_F64 = 1e-9  # DH product vs model chain: float64 rounding of a 6-link pro
 ORACLE_TOL = 1e-9  # the closed form re-checked by its own DH FK: rounding of atan2/acos
 TOL_POS, TOL_ROT = 1e-5, 1e-4  # acceptance of IKConfig, re-checked here by the oracle's FK
 PERTURB_POS, PERTURB_ROT = 2e-3, 0.01  # m, rad: a nearby probe pose of the optimiser
+TRACK_MIN = 0.98  # branches tracked outside the limits that re-converge (see the outside test)
 WRAPPED = np.array([i in cf.WRAPPED for i in range(6)])
 
 
@@ -305,3 +306,37 @@ def test_float32_discovery(cases, tmp_path):
             total += 1
             found += len(mine) > 0 and np.min(_dist(mine, x, wrap=True)) < 10 * MATCH_TOL
     assert found / total >= F32_COVERAGE, found / total
+
+
+def test_outside_keeps_in_limit_branches_and_tracks_the_others(robot, cases, base):
+    """``outside=True`` (Stage 3's warm set): the in-limit branches are those of the strict
+    solve, the others reach the pose too, inside the tracking box; a refine from them keeps
+    a branch that leaves the limits under a perturbation, and it comes back."""
+    from jaxseq._ik import _tracking_static, in_limits
+
+    P, R = cases["P"][:N_RANDOM], cases["R"][:N_RANDOM]
+    out = ik_solve(robot, P, R, IKConfig(), outside=True)
+    q_o, v_o = np.asarray(out.q), np.asarray(out.valid)
+    inl = v_o & np.asarray(in_limits(robot, out.q))
+    q_b, v_b = np.asarray(base.q)[:N_RANDOM], np.asarray(base.valid)[:N_RANDOM]
+    st = _tracking_static(robot)
+    n_outside = 0
+    for i in range(N_RANDOM):
+        a, b = q_o[i][inl[i]], q_b[i][v_b[i]]
+        assert len(a) == len(b), i
+        if len(a):
+            assert np.max(np.min(_dist(a[:, None], b[None], wrap=True), axis=1)) < MATCH_TOL, i
+        for s in q_o[i][v_o[i] & ~inl[i]]:
+            n_outside += 1
+            assert np.all((s >= st.lower) & (s <= st.upper))
+            p_s, R_s = cf.dh_fk(s)
+            assert np.linalg.norm(p_s - P[i]) <= TOL_POS
+    assert n_outside > N_RANDOM  # most poses have branches outside the KR30's A2 / A3 / A5 ranges
+    # a perturbed pose: every tracked branch stays tracked (refine from outside the limits)
+    Pp, Rp = _perturbed(cases, 200)
+    ref = ik_refine(robot, Pp, Rp, out.q[:200], out.valid[:200], IKConfig(refine_iters=6), outside=True)
+    kept, was_in = np.asarray(ref.valid), inl[:200]
+    assert kept[was_in].sum() / was_in.sum() >= COVERAGE_MIN
+    # outside the limits lie the branches near the folded arm, A3 = split + 180 deg, at the
+    # tracking box's edge, where 6 steps do not always re-converge (measured 99.1 % in all)
+    assert kept[v_o[:200]].sum() / v_o[:200].sum() >= TRACK_MIN
