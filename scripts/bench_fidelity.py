@@ -13,7 +13,8 @@ discovery's, "worse" = its choice costs more than discovery's best; discovery it
 the closed form by tests/test_ik.py), and both loop walls (the JAX one warm: compile apart).
 
     python scripts/bench_fidelity.py [--sizes 6,12,20] [--seeds 0,1,2,3] [--sweeps 3]
-                                     [--collision off|on] [--no-check] [--json out.json]
+                                     [--collision off|on] [--no-check] [--warm-iters N]
+                                     [--warm-outside on|off] [--x64] [--json out.json]
 
 ``--collision on`` needs a reference with the same collision rule (``reference_optimize``
 taking ``collision=``); without it the script says so and stops.
@@ -102,8 +103,13 @@ def main() -> None:
     ap.add_argument("--warm-iters", type=int, default=jaxseq.IKConfig().warm_iters,
                     help="IKConfig.warm_iters (3 with --warm-outside off: the warm start before issue 13)")
     ap.add_argument("--warm-outside", choices=("on", "off"), default="on" if jaxseq.IKConfig().warm_outside else "off")
+    ap.add_argument("--x64", action="store_true", help="run jaxseq in float64 (default float32, as shipped)")
     ap.add_argument("--json")
     args = ap.parse_args()
+    if args.x64:
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
     ik = jaxseq.IKConfig(include_2pi=True, warm_iters=args.warm_iters, warm_outside=args.warm_outside == "on")
     collision = args.collision == "on"
     if collision and "collision" not in inspect.signature(reference.reference_optimize).parameters:
