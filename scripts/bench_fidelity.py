@@ -16,20 +16,18 @@ the closed form by tests/test_ik.py), and both loop walls (the JAX one warm: com
                                      [--collision off|on] [--no-check] [--warm-iters N]
                                      [--warm-outside on|off] [--x64] [--json out.json]
 
-``--collision on`` needs a reference with the same collision rule (``reference_optimize``
-taking ``collision=``); without it the script says so and stops.
+``--collision on`` checks self-collision (and any environment) on both sides: the JAX kernel,
+and the reference's :class:`jaxseq.reference.ClearanceRule` (MuJoCo C distances, same pairs).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import inspect
 import json
 import os
 import pathlib
 import statistics
-import sys
 import tempfile
 import time
 
@@ -65,8 +63,8 @@ def run_instance(robot, problem, n_iter: int, collision: bool, check: bool, ik=N
         row.update(probes_checked=t["probes"], fewer_pct=100.0 * t["fewer_solutions"] / max(t["probes"], 1),
                    worse_pct=100.0 * t["worse_choice"] / max(t["probes"], 1))
     kw = {}
-    if collision:
-        kw["collision"] = coll
+    if collision:  # the same validity rule: MuJoCo C distances on the JAX check's pairs
+        kw["valid"] = reference.ClearanceRule(robot, problem.environment, coll.margin_m, coll.self_check)
     eps, hist, ref_wall = reference.reference_optimize(
         robot, problem, res.order, res.initial_eps, "cspace", n_iter,
         settings=reference.ReferenceSettings.from_rubber_band(rba), **kw)
@@ -112,8 +110,6 @@ def main() -> None:
         jax.config.update("jax_enable_x64", True)
     ik = jaxseq.IKConfig(include_2pi=True, warm_iters=args.warm_iters, warm_outside=args.warm_outside == "on")
     collision = args.collision == "on"
-    if collision and "collision" not in inspect.signature(reference.reference_optimize).parameters:
-        sys.exit("bench_fidelity: --collision on: this jaxseq.reference has no collision rule (issue 13 item 2)")
     import jax
 
     robot = jaxseq.load_robot()

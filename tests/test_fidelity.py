@@ -12,7 +12,6 @@ The suite runs in float64 (conftest.py); the product runs float32, so the float3
 ``optimize`` and ``run_batch`` in a subprocess with x64 off.
 """
 
-import inspect
 import json
 import os
 import statistics
@@ -34,7 +33,6 @@ N_ITER = N_TASKS  # one sweep
 RATIO_MAX, RATIO_MEDIAN = 1.05, 1.0  # the issue's bounds: every instance, the median
 COST_RTOL = 1e-12  # float64: the cost of record may only move by rounding
 F32_COST_RTOL = 1e-6  # float32: the recomputed tour sum of record, rounded
-_REF_COLLISION = "collision" in inspect.signature(reference.reference_optimize).parameters
 
 
 def _rba():
@@ -52,16 +50,17 @@ def _ratios(robot, tmp_path, collision: bool):
         res = jaxseq.optimize(problem, robot=robot, rba=rba, settings=settings, collision=coll)
         cost = np.array([r.objective for r in res.history])
         assert np.all(np.diff(cost) <= COST_RTOL * cost[0]), cost
-        kw = {"collision": coll} if collision else {}
+        # the reference's validity rule: MuJoCo C distances on the JAX check's pairs
+        valid = reference.ClearanceRule(robot, problem.environment, coll.margin_m, coll.self_check) if collision else None
         _, hist, _ = reference.reference_optimize(robot, problem, res.order, res.initial_eps, "cspace", N_ITER,
-                                                  settings=reference.ReferenceSettings.from_rubber_band(rba), **kw)
+                                                  settings=reference.ReferenceSettings.from_rubber_band(rba),
+                                                  valid=valid)
         assert hist[0].cspace == pytest.approx(res.initial["cspace"], rel=1e-9)  # the same start
         out.append(res.final["cspace"] / hist[-1].cspace)
     return out
 
 
-@pytest.mark.parametrize("collision", [False, pytest.param(True, marks=pytest.mark.skipif(
-    not _REF_COLLISION, reason="jaxseq.reference has no collision rule yet (issue 13 item 2)"))])
+@pytest.mark.parametrize("collision", [False, True])
 def test_jax_as_good_as_reference(robot, tmp_path, collision):
     ratios = _ratios(robot, tmp_path, collision)
     assert max(ratios) <= RATIO_MAX, ratios
