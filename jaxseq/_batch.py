@@ -15,16 +15,20 @@ short chunk keeps the lanes that finished early from idling for long (they decid
 start their next step in the next call), and the gathering keeps problems that have
 stopped off the lanes: a sweep's cells differ in work, and its last ones run alone.
 
-The Python loop decides, for each problem whose two probes are done, with the same
-:func:`jaxseq._position.decide` as :func:`jaxseq._position.optimize_position`; problem
-``p`` works on its OWN task ``iteration_p mod n_p`` with its own ``dk`` and stall
-memory.  A problem that has decided books its iteration with the same
-:meth:`jaxseq.RubberBand.advance` (exact recheck, convergence) and, unless
-:meth:`jaxseq.RubberBand.terminate` stops it, starts its next iteration in the next
-call, without waiting for the others.  So each problem's sequence of tasks, decisions
-and results is the one it gets alone through :meth:`jaxseq.RubberBand.run` (up to the
-rounding of a batched reduction); problems only drift apart in how many iterations
-they have done at a given moment.
+The host side is ONE driver (:class:`Driver`) of the per-problem decisions, for a
+sweep's batch and for a single run alike (:meth:`jaxseq.RubberBand.run` is a batch of
+one): each problem whose two probes are done decides with
+:func:`jaxseq._position.decide`; problem ``p`` works on its OWN task ``iteration_p mod
+n_p`` with its own ``dk`` and stall memory (a :class:`Lane`).  A problem that has
+decided books its iteration with :meth:`jaxseq.RubberBand.advance` (exact recheck,
+convergence) and, unless :meth:`jaxseq.RubberBand.terminate` stops it, begins its next
+iteration in the next call, without waiting for the others.  The kernels' arithmetic
+per row does not depend on the other rows or on how many there are (tour sums in a
+fixed order, :func:`jaxseq._entry_points.ordered_sum`; nothing reduces across rows),
+and every "improves" carries the rounding tolerance
+:data:`jaxseq._objective.IMPROVE_RTOL`: so each problem's sequence of tasks, decisions
+and results is the one it gets alone; problems only drift apart in how many
+iterations they have done at a given moment.
 
 Padding: problems with fewer tasks (or spline pieces) are padded by repeating their
 last real task; ``ProblemArrays.n_tasks`` keeps the real count, so padded tasks add
@@ -38,6 +42,7 @@ which is embarrassingly parallel over problems.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import time
 from typing import Callable, NamedTuple, Optional, Sequence
@@ -47,11 +52,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._collision import pad_env
-from ._entry_points import EntryPoints, ProblemArrays
+from ._entry_points import EntryPoints, ProblemArrays, tour_cost
+from ._objective import tour_metrics
 from ._orientation import OrientationState, orientation_done, orientation_result
-from ._position import (ACCEPT, CONTINUE, ROLLBACK, Probes, accept_probe, advance_probes, decide, probe_evaluations,
-                        start_probes)
-from ._rubber_band import RBAState, RubberBand, Status, _costs
+from ._position import ACCEPT, CONTINUE, Probes, accept_probe, advance_probes, decide, probe_evaluations, start_probes
+from ._rubber_band import HistoryRow, RBAState, RubberBand, Status
 
 AXIS = "problems"
 
@@ -190,12 +195,9 @@ def _buckets(P_pad: int, n_devices: int) -> list:
     all problems, and a quarter and a sixteenth of them where that is at least 4, so a
     few compilations serve every call and a sweep's tail (few problems still running)
     runs on few lanes.  Sharded over several devices: all problems only (a gather
-    across devices would move the batch).
-
-    A call's row count can change its compiled reductions' rounding (last ulp); with one
-    bucket (up to 15 problems) a problem's results do not depend on which others ran
-    with it, so an interrupted and resumed batch ends bit for bit where an
-    uninterrupted one ends."""
+    across devices would move the batch).  A row's arithmetic does not depend on the
+    call's row count (module docstring), so the bucket a problem runs in does not
+    change its results."""
     if n_devices > 1:
         return [P_pad]
     return sorted({P_pad} | {P_pad // d for d in (4, 16) if P_pad // d >= 4})
@@ -238,13 +240,19 @@ def _select(mask, new, old):
     return jax.tree.map(pick, new, old)
 
 
+def exact_costs(objective, prob: ProblemArrays, eps: EntryPoints):
+    """Exact ``(objective, tspace, cspace, time)`` of one problem's tour, each ``()``:
+    the costs of record.  Traceable."""
+    return (tour_cost(prob, eps, objective.pair_cost(prob)), *tour_metrics(prob, eps))
+
+
 @functools.partial(jax.jit, static_argnames=("objective",))
 def batched_costs(objective, prob, eps):
-    """Exact ``(objective, tspace, cspace, time)``, each ``(P,)``, of every problem."""
-    return jax.vmap(lambda p, e: _costs(objective, p, e))(prob, eps)
+    """:func:`exact_costs` of every problem: four ``(P,)`` arrays."""
+    return jax.vmap(functools.partial(exact_costs, objective))(prob, eps)
 
 
-# ----------------------------------------------------------------------------- Alg. 1, batched
+# ----------------------------------------------------------------------------- Alg. 1: the driver
 
 STAGE2_CHUNK = 4  # Stage-2 iterations per batched call: 4 measured best of 2, 4, 8 on bench_sweep (README)
 
@@ -255,34 +263,225 @@ def _kernels(robot, rba: RubberBand, stage2_chunk: int):
             functools.partial(batched_advance, *static, stage2_chunk))
 
 
+class Lane(NamedTuple):
+    """One problem's host record between batched calls."""
+
+    state: RBAState  # its booked iterations (``eps`` None: the stacked entry points hold the tour)
+    n: int  # real tasks
+    dk: float = 0.0  # Stage-1 step of the step under way
+    last: Optional[list] = None  # the previous Stage-1 step's probe costs, for the stall test
+    evals: int = 0  # Stage-3 probes of the iteration under way
+    removed: int = 0  # colliding joint vectors Stage 3 removed in it
+    mid: bool = False  # an iteration is under way: Stage 1 has not decided yet
+    need_start: bool = False  # its next Stage-1 probes are still to be started (the IK discovery)
+
+    @property
+    def task(self) -> int:
+        """The tour position this problem's current iteration works on."""
+        return self.state.iteration % self.n
+
+
+class DriverState(NamedTuple):
+    """Everything between two batched rounds, replaced as a whole (one assignment): an
+    interrupt always leaves ``eps`` and ``lanes`` (the booked picture) consistent."""
+
+    eps: EntryPoints  # (P_pad, n, ...) the booked entry points
+    ks: Optional[jax.Array]  # (P_pad, 2) the Stage-1 probes under way (None before the first round)
+    probes: Optional[OrientationState]  # (P_pad, 2, ...) their Stage 2
+    lanes: tuple  # of Lane, one per real problem
+    t_start: float  # perf_counter of the loop's start (earlier by the elapsed time of a resumed run)
+
+
+@dataclasses.dataclass(frozen=True)
+class Driver:
+    """The one host driver of Alg. 1: the per-problem decisions (begin, accept, halve, roll
+    back, book, stop) around the jitted kernels, for ``P`` problems stacked along a
+    leading axis.  A single run (:meth:`RubberBand.run`) is a batch of one.
+
+    Rules (:mod:`jaxseq.reference` mirrors them; :data:`jaxseq._objective.IMPROVE_RTOL`
+    is the tolerance of every "improves"):
+
+    * a problem between iterations stops when :meth:`RubberBand.terminate` says so, else
+      begins iteration ``it`` on task ``it mod n`` with ``dk = dk0``;
+    * a Stage-1 step evaluates ``k -+ dk`` (each with its Stage 2) and decides with
+      :func:`jaxseq._position.decide`: accept the better probe (``k + dk`` only if it
+      improves on ``k - dk``) if it improves on the cost of record, else halve ``dk``;
+      roll back when both probe costs repeat within ``stall_rtol`` or ``dk < dk_min``;
+    * an accepted step is booked only if its exact recomputed cost improves on the
+      cost of record (:meth:`RubberBand.advance`), else the old tour is kept.
+
+    Hyper-parameters and static shapes only; the state is a :class:`DriverState`.
+    """
+
+    robot: object
+    rba: RubberBand
+    prob: ProblemArrays  # (P_pad, ...) stacked
+    n_real: tuple  # real tasks per problem
+    put: Callable  # places a (P_pad, ...) tree on the devices
+    buckets: tuple  # row counts of the gathered calls (_buckets)
+    start_kernel: Callable
+    advance_kernel: Callable
+
+    @classmethod
+    def create(cls, robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: Sequence[EntryPoints],
+               devices=None, stage2_chunk: int = STAGE2_CHUNK):
+        """``(driver, eps (P_pad, ...))`` for these problems and starts, stacked and placed."""
+        devices = list(jax.devices() if devices is None else devices)
+        if len(probs) == 0 or len(eps0) != len(probs):
+            raise ValueError(f"run_batch: {len(probs)} problems and {len(eps0)} starts")
+        put = _placer(devices)
+        prob_b, eps_b = put(stack_problems(probs, [jax.tree.map(jnp.asarray, e) for e in eps0], len(devices)))
+        start, advance = _kernels(robot, rba, stage2_chunk)
+        return cls(robot, rba, prob_b, tuple(int(p.n_tasks) for p in probs), put,
+                   tuple(_buckets(int(eps_b.k.shape[0]), len(devices))), start, advance), eps_b
+
+    @property
+    def P_pad(self) -> int:
+        return int(self.prob.n_tasks.shape[0])
+
+    def init(self, eps: EntryPoints, states: Optional[Sequence[RBAState]] = None,
+             elapsed_s: float = 0.0) -> DriverState:
+        """The state before the first round: each problem's initial exact costs, or the
+        booked ``states`` of a snapshot whose loop had run ``elapsed_s``."""
+        t0 = time.perf_counter()
+        if states is None:
+            c = np.asarray(jax.device_get(batched_costs(self.rba.objective, self.prob, eps)), np.float64)  # (4, P_pad)
+            states = [self.rba.init_from_row(None, HistoryRow(0, -1, *map(float, c[:, p]), 0.0, False), t0)
+                      for p in range(len(self.n_real))]
+            t_start = t0
+        else:
+            t_start = t0 - elapsed_s
+            states = [s._replace(eps=None, t_start=t_start) for s in states]
+        return DriverState(eps, None, None, tuple(Lane(s, n) for s, n in zip(states, self.n_real)), t_start)
+
+    def begin(self, ds: DriverState) -> DriverState:
+        """Problems between iterations stop (their status recorded) or begin their next."""
+        now = time.perf_counter()
+        lanes = []
+        for lane in ds.lanes:
+            if not lane.mid:
+                status = self.rba.terminate(lane.state, now)
+                if status is Status.RUNNING:
+                    lane = Lane(lane.state, lane.n, self.rba.position.dk0, mid=True, need_start=True)
+                elif status is not lane.state.status:
+                    lane = lane._replace(state=lane.state._replace(status=status))
+            lanes.append(lane)
+        return ds._replace(lanes=tuple(lanes))
+
+    @staticmethod
+    def running(ds: DriverState) -> bool:
+        return any(lane.mid for lane in ds.lanes)
+
+    def _rows(self, lanes, flag: str) -> jax.Array:
+        return _gather_index(np.array([p for p, lane in enumerate(lanes) if getattr(lane, flag)], np.int64),
+                             self.buckets, self.P_pad)
+
+    def _padded(self, values, fill, dtype):
+        return self.put(jnp.asarray(np.array(list(values) + [fill] * (self.P_pad - len(values)), dtype)))
+
+    def step(self, ds: DriverState) -> tuple:
+        """One batched round: start the probes that need it, advance every running
+        problem's Stage 2 by at most a chunk, decide for those whose probes are done, and
+        book the iterations that ended.  Returns ``(ds, booked)``."""
+        lanes = list(ds.lanes)
+        i = self._padded([lane.task for lane in lanes], 0, np.int32)
+        ks, probes = ds.ks, ds.probes
+        if ks is None:  # the first round: arrays for the probes' shapes (traced once, not compiled)
+            ks, probes = self.put(_empty_probes(self.robot, self.rba, self.prob, ds.eps))
+        if any(lane.need_start for lane in lanes):
+            dk = self._padded([lane.dk for lane in lanes], self.rba.position.dk0, ds.eps.k.dtype)
+            ks, probes = self.start_kernel(self.prob, ds.eps, self._rows(lanes, "need_start"), i, dk, ks, probes)
+            lanes = [lane._replace(need_start=False) for lane in lanes]
+        probes, done2 = self.advance_kernel(self.prob, ds.eps, self._rows(lanes, "mid"), i, ks, probes)
+        done2, costs, iters, n_rem = jax.device_get((done2, probes.choice.cost, probes.it, probes.removed))
+        decided = {}  # problem -> (accepted, probe)
+        for p, lane in enumerate(lanes):
+            if not (lane.mid and done2[p].all()):
+                continue
+            action, j, dk, last = decide(costs[p], lane.state.cost, lane.last, lane.dk, self.rba.position)
+            lanes[p] = lane._replace(dk=dk, last=last, evals=lane.evals + probe_evaluations(iters[p]),
+                                     removed=lane.removed + int(n_rem[p].sum()), need_start=action == CONTINUE)
+            if action != CONTINUE:
+                decided[p] = (action == ACCEPT, j)
+        eps = ds.eps
+        if decided:
+            eps, lanes = self._book(ds, Probes(ks, orientation_result(probes)), i, lanes, decided)
+        return DriverState(eps, ks, probes, tuple(lanes), ds.t_start), bool(decided)
+
+    def _book(self, ds: DriverState, probes: Probes, i, lanes: list, decided: dict):
+        """The decided problems' iterations, booked (:meth:`RubberBand.advance`): the
+        accepted probes' tours are recomputed exactly and kept if they improve."""
+        accept = np.zeros(self.P_pad, bool)
+        j = np.zeros(self.P_pad, np.int32)
+        for p, (acc, jp) in decided.items():
+            accept[p], j[p] = acc, jp
+        eps_acc, new_costs = ds.eps, None
+        if accept.any():
+            eps_acc = _accept_masked(ds.eps, i, probes, self.put(jnp.asarray(j)), self.put(jnp.asarray(accept)))
+            new_costs = np.asarray(jax.device_get(batched_costs(self.rba.objective, self.prob, eps_acc)), np.float64)
+        wall = time.perf_counter() - ds.t_start
+        keep = np.zeros(self.P_pad, bool)
+        for p in decided:
+            lane = lanes[p]
+            state = self.rba.advance(lane.state, lane.n, lane.task, None if new_costs is None else new_costs[:, p],
+                                     bool(accept[p]), lane.evals, wall, lane.removed)
+            keep[p] = state.history[-1].improved
+            lanes[p] = Lane(state, lane.n)
+        eps = _select(self.put(jnp.asarray(keep)), eps_acc, ds.eps) if keep.any() else ds.eps
+        return eps, lanes
+
+    def snapshot(self, ds: DriverState) -> "BatchSnapshot":
+        eps_np = jax.device_get(ds.eps)
+        return BatchSnapshot(tuple(unstack(eps_np, p, n) for p, n in enumerate(self.n_real)),
+                             tuple(lane.state for lane in ds.lanes), time.perf_counter() - ds.t_start)
+
+    def finish(self, ds: DriverState, interrupted: bool) -> list:
+        """The final :class:`RBAState` per problem, its entry points unstacked; problems still
+        running when ``interrupted`` are INTERRUPTED."""
+        now = time.perf_counter()
+        eps_np = jax.device_get(ds.eps)
+        out = []
+        for p, lane in enumerate(ds.lanes):
+            status = self.rba.terminate(lane.state, now)
+            if interrupted and status is Status.RUNNING:
+                status = Status.INTERRUPTED
+            out.append(lane.state._replace(eps=jax.tree.map(jnp.asarray, unstack(eps_np, p, lane.n)), status=status))
+        return out
+
+
+def _jit_cache_sizes() -> int:
+    return sum(f._cache_size() for f in (batched_start, batched_advance, _accept_masked, _select, batched_costs))
+
+
 def compile_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: Sequence[EntryPoints],
                   devices=None, stage2_chunk: int = STAGE2_CHUNK) -> float:
     """Compile :func:`run_batch`'s kernels for these problems' stacked shapes, apart from
     the run; returns the seconds spent (a warm-up of every kernel and start bucket,
-    minus a second, compiled pass).  A later :func:`run_batch` on the same shapes,
-    devices and ``stage2_chunk`` then starts compiled."""
-    devices = list(jax.devices() if devices is None else devices)
-    put = _placer(devices)
-    prob_b, eps_b = put(stack_problems(probs, [jax.tree.map(jnp.asarray, e) for e in eps0], len(devices)))
-    P = eps_b.k.shape[0]
-    start, advance = _kernels(robot, rba, stage2_chunk)
-    i = put(jnp.zeros(P, jnp.int32))
-    dk = put(jnp.full(P, 0.5, eps_b.k.dtype))
-    mask = put(jnp.zeros(P, bool))
-    ks, state = put(_empty_probes(robot, rba, prob_b, eps_b))
+    minus a second, compiled pass), 0 when everything was compiled already.  A later
+    :func:`run_batch` on the same shapes, devices and ``stage2_chunk`` then starts
+    compiled."""
+    drv, eps_b = Driver.create(robot, rba, probs, eps0, devices, stage2_chunk)
+    P = drv.P_pad
+    i = drv.put(jnp.zeros(P, jnp.int32))
+    dk = drv.put(jnp.full(P, 0.5, eps_b.k.dtype))
+    mask = drv.put(jnp.zeros(P, bool))
+    ks, state = drv.put(_empty_probes(robot, rba, drv.prob, eps_b))
 
     def once():
         out = []
-        for b in _buckets(P, len(devices)):
+        for b in drv.buckets:
             none = jnp.full(b, P, jnp.int32)  # every row padding: compiles the bucket, changes nothing
-            out.append(start(prob_b, eps_b, none, i, dk, ks, state))
-            out.append(advance(prob_b, eps_b, none, i, ks, state))
-        eps = _accept_masked(eps_b, i, Probes(ks, orientation_result(state)), put(jnp.zeros(P, jnp.int32)), mask)
-        return jax.block_until_ready((out, batched_costs(rba.objective, prob_b, _select(mask, eps, eps_b))))
+            out.append(drv.start_kernel(drv.prob, eps_b, none, i, dk, ks, state))
+            out.append(drv.advance_kernel(drv.prob, eps_b, none, i, ks, state))
+        eps = _accept_masked(eps_b, i, Probes(ks, orientation_result(state)), drv.put(jnp.zeros(P, jnp.int32)), mask)
+        return jax.block_until_ready((out, batched_costs(rba.objective, drv.prob, _select(mask, eps, eps_b))))
 
+    n_before = _jit_cache_sizes()
     t0 = time.perf_counter()
     once()
     t1 = time.perf_counter()
+    if _jit_cache_sizes() == n_before:
+        return 0.0
     once()
     t2 = time.perf_counter()
     return max(0.0, (t1 - t0) - (t2 - t1))
@@ -304,7 +503,8 @@ def run_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: Sequ
               callback: Optional[Callable] = None, checkpoint: Optional[Callable] = None,
               states: Optional[Sequence[RBAState]] = None, elapsed_s: float = 0.0, devices=None,
               checkpoint_every_s: float = 0.0, stage2_chunk: int = STAGE2_CHUNK) -> list:
-    """Run Alg. 1 on every problem at once; returns one final :class:`RBAState` per problem.
+    """Run Alg. 1 on every problem at once (:class:`Driver`); returns one final
+    :class:`RBAState` per problem.
 
     ``probs``/``eps0``: one problem (tour order) and its start per entry, any task
     counts.  Static settings come from ``rba`` (one objective, IK config, ... for all).
@@ -322,124 +522,36 @@ def run_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: Sequ
     (or a ``KeyboardInterrupt`` from a callback) returns the states of the last
     booked iterations, the running ones marked INTERRUPTED; a resumed run redoes only
     the iterations that were under way (Stage 1 of an iteration depends on the booked
-    state only, so they end the same; with 16 problems or more, to the last ulp, see
-    :func:`_buckets`).
+    state only, so they end the same).
     """
-    devices = list(jax.devices() if devices is None else devices)
-    put = _placer(devices)
-    P = len(probs)
-    if P == 0 or len(eps0) != P:
-        raise ValueError(f"run_batch: {P} problems and {len(eps0)} starts")
-    n_real = [int(p.n_tasks) for p in probs]
-    prob_b, eps_b = put(stack_problems(probs, [jax.tree.map(jnp.asarray, e) for e in eps0], len(devices)))
-    start, advance = _kernels(robot, rba, stage2_chunk)
-
-    t0 = time.perf_counter()
-    if states is None:
-        c = np.asarray(jax.device_get(batched_costs(rba.objective, prob_b, eps_b)), np.float64)  # (4, P_pad)
-        from ._rubber_band import HistoryRow
-
-        states = [rba.init_from_row(None, HistoryRow(0, -1, *map(float, c[:, p]), 0.0, False), t0)
-                  for p in range(P)]
-        t_start = t0
-    else:
-        t_start = t0 - elapsed_s
-        states = [s._replace(eps=None, t_start=t_start) for s in states]
-
-    def snapshot():
-        eps_np = jax.device_get(eps_b)
-        return BatchSnapshot(tuple(unstack(eps_np, p, n_real[p]) for p in range(P)), tuple(states),
-                             time.perf_counter() - t_start)
-
-    last_checkpoint = [-float("inf")]
+    drv, eps_b = Driver.create(robot, rba, probs, eps0, devices, stage2_chunk)
+    ds = drv.init(eps_b, states, elapsed_s)
+    last_save = -float("inf")
 
     def save(force=False):
+        nonlocal last_save
         now = time.perf_counter()
-        if checkpoint is not None and (force or now - last_checkpoint[0] >= checkpoint_every_s):
-            checkpoint(snapshot())
-            last_checkpoint[0] = now
+        if checkpoint is not None and (force or now - last_save >= checkpoint_every_s):
+            checkpoint(drv.snapshot(ds))
+            last_save = now
 
     def report():
         save()
         if callback is not None:
-            callback(tuple(states))
+            callback(tuple(lane.state for lane in ds.lanes))
 
-    # Stage 1 of every problem, its Stage 2 carried across batched calls: each call runs
-    # at most `stage2_chunk` Stage-2 iterations of the running problems (gathered); a problem
-    # whose two probes are done decides (its Stage-1 step is over) and, on CONTINUE or a
-    # new iteration, gets its next probes' start (the IK discovery) in a call over the
-    # problems that need one only.  So nobody waits for the slowest halving or the
-    # slowest Stage 2 (measured on 64 cells of test B: the slowest of 128 Stage-2
-    # searches ran 28 iterations per step on average, the mean lane ~7).
-    P_pad = int(eps_b.k.shape[0])
-    buckets = _buckets(P_pad, len(devices))
-    ks_b, st_b = put(_empty_probes(robot, rba, prob_b, eps_b))
-    dk = np.full(P_pad, rba.position.dk0, np.float64)
-    last = [None] * P_pad
-    evals = np.zeros(P_pad, np.int64)
-    removed = np.zeros(P_pad, np.int64)  # colliding joint vectors Stage 3 removed in this iteration
-    mid = np.zeros(P_pad, bool)  # inside an iteration: Stage 1 has not decided yet
-    need_start = np.zeros(P_pad, bool)  # its next Stage-1 probes have not started
-    final_status = [None] * P
+    interrupted = False
     try:
         report()
         while True:
-            now = time.perf_counter()
-            status = [Status.RUNNING if mid[p] else rba.terminate(s, now) for p, s in enumerate(states)]
-            states = [s if st is s.status or st is Status.RUNNING else s._replace(status=st)
-                      for s, st in zip(states, status)]  # record who has stopped
-            active = np.array([st is Status.RUNNING for st in status] + [False] * (P_pad - P))
-            if not active.any():
-                final_status = status
+            ds = drv.begin(ds)
+            if not drv.running(ds):
                 break
-            need_start |= active & ~mid
-            mid |= active
-            i = np.array([s.iteration % n for s, n in zip(states, n_real)] + [0] * (P_pad - P), np.int32)
-            i_arr = put(jnp.asarray(i))
-            if need_start.any():
-                ks_b, st_b = start(prob_b, eps_b, _gather_index(np.flatnonzero(need_start), buckets, P_pad), i_arr,
-                                   put(jnp.asarray(dk, eps_b.k.dtype)), ks_b, st_b)
-                need_start[:] = False
-            st_b, done2 = advance(prob_b, eps_b, _gather_index(np.flatnonzero(active), buckets, P_pad), i_arr, ks_b,
-                                  st_b)
-            done2, costs, iters, n_rem = jax.device_get((done2, st_b.choice.cost, st_b.it, st_b.removed))
-            accept = np.zeros(P_pad, bool)
-            done = np.zeros(P_pad, bool)
-            j_arr = np.zeros(P_pad, np.int32)
-            for p in np.flatnonzero(active & done2.all(axis=1)):
-                evals[p] += probe_evaluations(iters[p])
-                removed[p] += int(n_rem[p].sum())
-                action, j, dk[p], last[p] = decide(costs[p], states[p].cost, last[p], dk[p], rba.position)
-                accept[p], j_arr[p], done[p] = action == ACCEPT, j, action in (ACCEPT, ROLLBACK)
-                need_start[p] = action == CONTINUE
-            if not done.any():
-                continue
-            probes = Probes(ks_b, orientation_result(st_b))
-            new_costs = None
-            eps_acc = eps_b
-            if accept.any():
-                eps_acc = _accept_masked(eps_b, i_arr, probes, put(jnp.asarray(j_arr)), put(jnp.asarray(accept)))
-                new_costs = np.asarray(jax.device_get(batched_costs(rba.objective, prob_b, eps_acc)), np.float64)
-            wall = time.perf_counter() - t_start
-            keep = np.zeros(P_pad, bool)
-            new_states = list(states)
-            for p in np.flatnonzero(done):
-                new_states[p] = rba.advance(states[p], n_real[p], int(i[p]), None,
-                                            None if new_costs is None else new_costs[:, p], bool(accept[p]),
-                                            int(evals[p]), wall, int(removed[p]))
-                keep[p] = new_states[p].history[-1].improved
-            new_eps = _select(put(jnp.asarray(keep)), eps_acc, eps_b) if keep.any() else eps_b
-            states, eps_b = new_states, new_eps  # together: an interrupt leaves both consistent
-            dk[done], evals[done], removed[done], mid[done] = rba.position.dk0, 0, 0, False
-            for p in np.flatnonzero(done):
-                last[p] = None
-            report()
+            ds, booked = drv.step(ds)
+            if booked:
+                report()
         save(force=True)
-    except KeyboardInterrupt:
-        save(force=True)  # states and eps_b are always assigned together: a consistent picture
-        now = time.perf_counter()
-        final_status = [Status.INTERRUPTED if rba.terminate(s, now) is Status.RUNNING else rba.terminate(s, now)
-                        for s in states]
-    eps_np = jax.device_get(eps_b)
-    return [s._replace(eps=jax.tree.map(jnp.asarray, unstack(eps_np, p, n_real[p])), status=st)
-            for p, (s, st) in enumerate(zip(states, final_status))]
+    except KeyboardInterrupt:  # the one interrupt path, for a single run and a batch
+        interrupted = True
+        save(force=True)  # ds is replaced as a whole: a consistent picture of the booked iterations
+    return drv.finish(ds, interrupted)

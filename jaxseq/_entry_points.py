@@ -75,6 +75,19 @@ class Neighbours(NamedTuple):
     others: jax.Array  # () cost of every move that does not touch entry point i
 
 
+def ordered_sum(x):
+    """``x (*b, m)`` summed over its last axis strictly left to right (m static).
+
+    ``jnp.sum`` lets XLA reassociate, and its vectorised CPU reduction groups terms by
+    the array's shape: the rounding then depends on the batch a row is in and on
+    padding.  Element-wise adds in a fixed order round the same for every row whatever
+    its mates, and the zeros of padded tasks add exactly nothing wherever they sit."""
+    out = x[..., 0]
+    for j in range(1, x.shape[-1]):
+        out = out + x[..., j]
+    return out
+
+
 def tour_nodes(prob: ProblemArrays, eps: EntryPoints):
     """Joint vectors ``(n + 1, 6)`` and flange positions ``(n + 1, 3)``: node 0 is home,
     node ``i + 1`` is entry point ``i``.  Home is always in the arrays so that shapes
@@ -116,7 +129,7 @@ def move_costs(prob: ProblemArrays, eps: EntryPoints, pair_cost):
 def tour_cost(prob: ProblemArrays, eps: EntryPoints, pair_cost) -> jax.Array:
     """Cost of the whole closed tour under ``pair_cost``."""
     c, w, _, _ = move_costs(prob, eps, pair_cost)
-    return jnp.sum(w * c)
+    return ordered_sum(w * c)
 
 
 def neighbours(prob: ProblemArrays, eps: EntryPoints, i, pair_cost) -> Neighbours:
@@ -132,5 +145,5 @@ def neighbours(prob: ProblemArrays, eps: EntryPoints, i, pair_cost) -> Neighbour
     nxt = jnp.where(last, jnp.where(prob.has_home, 0, 1), node + 1)
     c, w, src, dst = move_costs(prob, eps, pair_cost)
     untouched = (src != node) & (dst != node)
-    others = jnp.sum(jnp.where(untouched, w * c, 0.0))
+    others = ordered_sum(jnp.where(untouched, w * c, 0.0))
     return Neighbours(q[prev], p[prev], q[nxt], p[nxt], others)

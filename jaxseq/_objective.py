@@ -31,6 +31,34 @@ import numpy as np
 from . import _metrics
 
 
+# A step must lower the cost by more than this fraction of it to count as a gain (Stage 1's
+# accept, Stage 2's move, the exact recheck of record, the stall test).  Why: float32
+# rounds a tour sum of m moves by up to m/2 ulp (2^-23 ~ 1.2e-7) of the total, and the
+# probe's cost (``others + edge``) is summed in another order than the exact recheck;
+# with the time metric many probes tie exactly (a move lasts as long as its slowest
+# joint), so a threshold at zero lets that rounding, which differs between kernel
+# shapes, decide.  1e-5 is ~84 ulp: above the rounding of tours up to ~150 moves, and
+# far below a gain worth moving for (10 us on a 1 s tour).  The same in float64.
+IMPROVE_RTOL = 1e-5
+
+
+def improves(new, old):
+    """``new`` beats ``old`` by more than :data:`IMPROVE_RTOL` of ``old`` (costs are >= 0;
+    ``old = inf`` is beaten by any finite ``new``).  Floats or arrays, traceable."""
+    return new < old * (1.0 - IMPROVE_RTOL)
+
+
+def best_index(costs):
+    """The best of ``costs (m,)`` (m static), near-equal ones in index order: scanning in
+    order, a cost replaces the incumbent only if it :func:`improves` on it.  So rounding
+    cannot reorder probes whose costs tie to within :data:`IMPROVE_RTOL`.  Traceable."""
+    j, best = jnp.zeros((), jnp.int32), costs[0]
+    for idx in range(1, costs.shape[0]):
+        better = improves(costs[idx], best)
+        j, best = jnp.where(better, idx, j), jnp.where(better, costs[idx], best)
+    return j
+
+
 class Objective(NamedTuple):
     """Static (hashable) description of the minimised cost.
 

@@ -39,7 +39,7 @@ from ._initial import initial_configurations
 from ._kinematics import fk
 from ._objective import Objective, tour_metrics
 from ._orientation import OrientationSettings
-from ._position import PositionSettings, compiled_position_probes
+from ._position import PositionSettings
 from ._problem import Problem, ProblemError, kernel_geoms
 from ._rubber_band import RBAState, RubberBand, Status
 
@@ -189,6 +189,20 @@ class Result:
     collision: CollisionSettings = CollisionSettings()
     removed_initial: int = 0  # colliding joint vectors the initial DP's check removed (variants included)
     removed_stage3: int = 0  # colliding joint vectors removed over every Stage-3 probe
+
+    @classmethod
+    def of_run(cls, problem: Problem, objective: Objective, order, prob: ProblemArrays, initial_eps: EntryPoints,
+               state: RBAState, **info) -> "Result":
+        """The result of a rubber-band run whose final :class:`RBAState` is ``state`` (its
+        ``eps`` the final entry points, its history from the initial solution on): the one
+        place where a run becomes a :class:`Result`, for ``jaxseq run`` and a sweep's cells.
+        ``info``: the remaining fields (pipeline, times, polish, collision, counts)."""
+        hist = state.history
+        return cls(problem=problem, objective=objective, order=np.asarray(order), prob=prob,
+                   initial_eps=initial_eps, final_eps=state.eps, initial=_metrics_dict(hist[0]),
+                   final=_metrics_dict(hist[-1]), history=hist, status=state.status, iterations=state.iteration,
+                   wall_time_s=hist[-1].wall_s, evaluations=state.evaluations, removed_stage3=state.removed,
+                   **{"compile_time_s": 0.0, "init_time_s": 0.0, **info})
 
     @property
     def task_names(self) -> list:
@@ -368,12 +382,12 @@ def optimize(problem: Problem, config: Optional[Config] = None, *, robot=None, r
     st = start(robot, problem, rba, settings, collision)
     order, prob, eps0, init_time = st.order, st.prob, st.eps0, st.seconds
 
-    compiled, compile_time = None, 0.0
-    if rba.max_iterations > 0:
-        compiled, compile_time = compiled_position_probes(robot, rba.ik, rba.objective, rba.orientation, prob, eps0)
-    rba.init(prob, eps0)  # compiles the metric evaluation outside the timed loop
+    from ._batch import compile_batch
 
-    run_state = rba.run(robot, prob, eps0, callback=callback, step_fn=compiled)
+    # a single run is a batch of one (RubberBand.run): compile its kernels outside the timed loop
+    compile_time = compile_batch(robot, rba, [prob], [eps0], devices=jax.devices()[:1]) if rba.max_iterations else 0.0
+
+    run_state = rba.run(robot, prob, eps0, callback=callback)
     hist, status, iterations = run_state.history, run_state.status, run_state.iteration
     evaluations, eps, removed_stage3 = run_state.evaluations, run_state.eps, run_state.removed
     polish_infos, polish_s = [], 0.0
@@ -400,7 +414,7 @@ def optimize(problem: Problem, config: Optional[Config] = None, *, robot=None, r
             offset = hist[-1].wall_s + info.wall_s
             sweep = dataclasses.replace(rba, max_iterations=n, max_time_s=max(rba.max_time_s - offset, 0.0),
                                         rel_tol=0.0)
-            sw = sweep.run(robot, prob, eps_p, step_fn=compiled)
+            sw = sweep.run(robot, prob, eps_p)
             rows = [r._replace(iteration=r.iteration + iterations, wall_s=r.wall_s + offset) for r in sw.history]
             hist = hist + (rows[0]._replace(task=-2, improved=True),) + tuple(rows[1:])
             iterations += sw.iteration
@@ -413,13 +427,9 @@ def optimize(problem: Problem, config: Optional[Config] = None, *, robot=None, r
                 break
             if not gained:
                 break
-    return Result(
-        problem=problem, objective=rba.objective, order=order, prob=prob,
-        initial_eps=eps0, final_eps=eps,
-        initial=_metrics_dict(hist[0]), final=_metrics_dict(hist[-1]), history=hist,
-        status=status, iterations=iterations,
-        wall_time_s=hist[-1].wall_s, compile_time_s=compile_time, init_time_s=init_time,
-        evaluations=evaluations, pipeline=settings.pipeline, polish=tuple(polish_infos), polish_time_s=polish_s,
-        paper_initial=st.paper_initial, collision=collision, removed_initial=st.removed,
-        removed_stage3=removed_stage3,
-    )
+    final = run_state._replace(eps=eps, history=hist, status=status, iteration=iterations,
+                               evaluations=evaluations, removed=removed_stage3)
+    return Result.of_run(problem, rba.objective, order, prob, eps0, final, pipeline=settings.pipeline,
+                         compile_time_s=compile_time, init_time_s=init_time, paper_initial=st.paper_initial,
+                         removed_initial=st.removed, collision=collision, polish=tuple(polish_infos),
+                         polish_time_s=polish_s)

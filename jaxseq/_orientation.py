@@ -2,7 +2,9 @@
 
 From a start orientation, each iteration probes the six moves ``+-Delta`` on one angle
 at a time, all six evaluated together by Stage 3 (one vmapped call), and moves to the
-best probe if it beats the current cost.  A probe outside the window is not evaluated
+best probe if it beats the current cost by more than the rounding tolerance
+(:func:`jaxseq._objective.improves`; near-equal probes go to the first in the order
+a-, a+, b-, b+, c-, c+).  A probe outside the window is not evaluated
 and halves its angle's step; an iteration with no improvement halves every step.
 Initial steps are half the window widths.  Stops when every step is below ``tol`` or
 after ``max_iters`` iterations.
@@ -22,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._configuration import Choice
+from ._objective import best_index, improves
 
 # The six probe directions (a-, a+, b-, b+, c-, c+) as signs per axis.
 _MOVES = np.array([[-1, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0], [0, 0, -1], [0, 0, 1]], np.float64)
@@ -82,8 +85,8 @@ def orientation_step(evaluate: Callable, s: OrientationState, window, settings: 
     active = inside & (delta > tol)
     probes = evaluate(cand, (s.choice.branches, s.choice.branch_valid))
     cost = jnp.where(active, probes.cost, jnp.inf)
-    j = jnp.argmin(cost)
-    improved = cost[j] < s.choice.cost
+    j = best_index(cost)  # near-ties go to the earlier move, not to rounding
+    improved = improves(cost[j], s.choice.cost)
     best = jax.tree.map(lambda new, old: jnp.where(improved, new[j], old), probes, s.choice)
     abc = jnp.where(improved, cand[j], s.abc)
     # out-of-window probes halve their own step; no improvement halves all steps

@@ -2,15 +2,16 @@
 
 One step tries ``k - dk`` and ``k + dk``; each probe runs a whole Stage 2 search from
 its start orientation.  Both probes, with their nested Stage 2 and Stage 3 work, are
-ONE jit-compiled, vmapped call (:func:`position_probes`).  The loop around it
-(:func:`optimize_position`) is plain Python: accept the better probe as soon as one
-beats the current cost, else halve ``dk``; when the probes' costs stop changing (or
-``dk`` falls below ``dk_min``) roll back to the entry point we started from.
+traceable pieces here (:func:`start_probes`: the probes' IK discovery,
+:func:`advance_probes`: their Stage 2), which :mod:`jaxseq._batch` vmaps over problems
+and jits; a single run is a batch of one.  The decision after a step is host Python
+(:func:`decide`): accept the better probe as soon as one beats the current cost, else
+halve ``dk``; when the probes' costs stop changing (or ``dk`` falls below ``dk_min``)
+roll back to the entry point we started from.
 """
 
 from __future__ import annotations
 
-import functools
 from typing import NamedTuple
 
 import jax
@@ -18,6 +19,7 @@ import jax.numpy as jnp
 
 from ._configuration import optimize_configuration
 from ._entry_points import EntryPoints, ProblemArrays, neighbours, replace_entry
+from ._objective import IMPROVE_RTOL, improves
 from ._orientation import (OrientationResult, OrientationSettings, OrientationState, orientation_init,
                            orientation_result, orientation_run)
 
@@ -27,7 +29,9 @@ class PositionSettings(NamedTuple):
 
     dk0: float = 0.25  # initial step, a fraction of the contour, in (0, 1]
     dk_min: float = 1e-4  # give up below this step
-    stall_rtol: float = 1e-9  # "no changes in cost_k-dk, cost_k+dk between iterations"
+    # "no changes in cost_k-dk, cost_k+dk between iterations", relative to the current cost
+    # (at least 1): changes below the rounding tolerance of a gain are no changes
+    stall_rtol: float = IMPROVE_RTOL
 
 
 class Probes(NamedTuple):
@@ -78,59 +82,11 @@ def advance_probes(robot, ik_config, objective, orientation: OrientationSettings
     return jax.vmap(one)(ks, state)
 
 
-@functools.partial(jax.jit, static_argnames=("robot", "ik_config", "objective", "orientation"))
-def position_probes(robot, ik_config, objective, orientation: OrientationSettings,
-                    prob: ProblemArrays, eps: EntryPoints, i, dk) -> Probes:
-    """Evaluate ``k_i - dk`` and ``k_i + dk`` of entry point ``i``, each with its Stage 2.
-
-    ``i`` and ``dk`` are traced: one compilation serves every task and step size.
-    """
-    ks, s0 = start_probes(robot, ik_config, objective, orientation, prob, eps, i, dk)
-    s = advance_probes(robot, ik_config, objective, orientation, prob, eps, i, ks, s0)
-    return Probes(ks, orientation_result(s))
-
-
 def accept_probe(eps: EntryPoints, i, probes: Probes, j) -> EntryPoints:
     """``eps`` with entry point ``i`` replaced by probe ``j`` (0: ``k - dk``, 1: ``k + dk``);
     ``i``, ``j`` traced.  Traceable; vmapped over problems by :mod:`jaxseq._batch`."""
     ch, abc = probes.result.choice, probes.result.abc
     return replace_entry(eps, i, probes.k[j], abc[j], ch.q[j], ch.p[j], ch.branches[j], ch.branch_valid[j])
-
-
-_accept = jax.jit(accept_probe)
-
-
-def compiled_position_probes(robot, ik_config, objective, orientation, prob: ProblemArrays, eps: EntryPoints):
-    """:func:`position_probes` for these settings, compiled for these array shapes.
-
-    Returns ``(step(prob, eps, i, dk) -> Probes, compile_seconds)``.  Compiles through
-    the ordinary jit path (so JAX's persistent cache serves later processes, when the
-    CLI enables it) by one warm-up call; ``compile_seconds`` is that call's time minus
-    a second, compiled call's, and 0 when the step was already compiled in-process.
-    """
-    import time
-
-    step = functools.partial(position_probes, robot, ik_config, objective, orientation)
-    i0 = jnp.asarray(0, jnp.int32)
-    dk = jnp.asarray(0.5, eps.k.dtype)
-    n_before = position_probes._cache_size()
-    t0 = time.perf_counter()
-    jax.block_until_ready(step(prob, eps, i0, dk))
-    t1 = time.perf_counter()
-    if position_probes._cache_size() == n_before:
-        return step, 0.0
-    jax.block_until_ready(step(prob, eps, i0, dk))
-    t2 = time.perf_counter()
-    return step, max(0.0, (t1 - t0) - (t2 - t1))
-
-
-class PositionOutcome(NamedTuple):
-    eps: EntryPoints
-    cost: float
-    improved: bool
-    steps: int  # Stage-1 steps (jitted calls) taken
-    evaluations: int  # Stage-3 probes evaluated
-    removed: int = 0  # colliding candidate joint vectors the Stage-3 probes removed
 
 
 ACCEPT, ROLLBACK, CONTINUE = "accept", "rollback", "continue"
@@ -144,16 +100,17 @@ def probe_evaluations(iterations) -> int:
 def decide(costs, cost_cur: float, last, dk: float, settings: PositionSettings):
     """One decision of Alg. 2 after the probes ``k -+ dk`` cost ``costs`` (2 floats).
 
-    Returns ``(action, j, dk, last)``: ``ACCEPT`` probe ``j`` (it beats ``cost_cur``),
-    ``ROLLBACK`` (the probes' costs stopped changing, or ``dk`` fell below ``dk_min``:
-    the entry point stays), or ``CONTINUE`` with the halved ``dk``, remembering these
-    costs as ``last`` for the stall test.  The single and the batched Stage-1 loops
-    (:func:`optimize_position`, :func:`jaxseq._batch.run_batch`) both
-    decide here, so they follow the same rule.
+    Returns ``(action, j, dk, last)``: ``ACCEPT`` probe ``j`` (it :func:`improves` on
+    ``cost_cur``), ``ROLLBACK`` (the probes' costs stopped changing, or ``dk`` fell below
+    ``dk_min``: the entry point stays), or ``CONTINUE`` with the halved ``dk``,
+    remembering these costs as ``last`` for the stall test.  ``j``: the better probe,
+    ``k + dk`` only if it improves on ``k - dk`` (near-ties go to ``k - dk``, as in
+    :func:`jaxseq._objective.best_index`).  Every problem, alone or in a batch, decides
+    here (:func:`jaxseq._batch.run_batch`).
     """
     costs = [float(c) for c in costs]
-    j = 0 if costs[0] < costs[1] else 1
-    if costs[j] < cost_cur:
+    j = 1 if improves(costs[1], costs[0]) else 0
+    if improves(costs[j], cost_cur):
         return ACCEPT, j, dk, last
     dk *= 0.5
     scale = settings.stall_rtol * max(abs(cost_cur), 1.0)
@@ -161,25 +118,3 @@ def decide(costs, cost_cur: float, last, dk: float, settings: PositionSettings):
     if stalled or dk < settings.dk_min:
         return ROLLBACK, j, dk, last
     return CONTINUE, j, dk, costs
-
-
-def optimize_position(step, prob: ProblemArrays, eps: EntryPoints, i: int, cost_cur: float,
-                      settings: PositionSettings) -> PositionOutcome:
-    """Alg. 2 around the jitted ``step(prob, eps, i, dk) -> Probes``.  Never raises the cost."""
-    dk = settings.dk0
-    last = None
-    n_steps = n_evals = n_removed = 0
-    i_arr = jnp.asarray(i, jnp.int32)
-    while True:
-        probes = step(prob, eps, i_arr, jnp.asarray(dk, eps.k.dtype))
-        n_steps += 1
-        costs, iters, removed = jax.device_get(
-            (probes.result.choice.cost, probes.result.iterations, probes.result.n_removed))
-        n_evals += probe_evaluations(iters)
-        n_removed += int(removed.sum())
-        action, j, dk, last = decide(costs, cost_cur, last, dk, settings)
-        if action == ACCEPT:
-            return PositionOutcome(_accept(eps, i_arr, probes, jnp.asarray(j, jnp.int32)), float(costs[j]), True,
-                                   n_steps, n_evals, n_removed)
-        if action == ROLLBACK:
-            return PositionOutcome(eps, cost_cur, False, n_steps, n_evals, n_removed)  # EP_i unchanged

@@ -7,25 +7,26 @@ checkpoint and watch it; all the work inside an iteration is jit-compiled and re
 across tasks and iterations.
 
 The optimiser is a frozen object of hyper-parameters (:class:`RubberBand`) with a
-separate state (:class:`RBAState`): ``init / step / terminate``, and ``run`` for all.
+separate per-problem state (:class:`RBAState`): ``init_from_row`` (the state before the
+first iteration), ``advance`` (book one iteration: the rule of record) and
+``terminate`` (the stopping rules).  :meth:`RubberBand.run` drives one problem as a
+batch of one through :func:`jaxseq._batch.run_batch`, the one host driver of the
+per-problem decisions: a problem ends where it ends whatever batch it is in.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import enum
-import functools
 import math
 import time
 from typing import Callable, NamedTuple, Optional
 
-import jax
-
 from . import _ik
-from ._entry_points import EntryPoints, ProblemArrays, tour_cost
-from ._objective import Objective, tour_metrics
+from ._entry_points import EntryPoints, ProblemArrays
+from ._objective import Objective, improves
 from ._orientation import OrientationSettings
-from ._position import PositionSettings, optimize_position, position_probes
+from ._position import PositionSettings
 
 
 class Status(enum.Enum):
@@ -59,11 +60,6 @@ class RBAState(NamedTuple):
     removed: int = 0  # colliding candidate joint vectors Stage 3 removed so far
 
 
-@functools.partial(jax.jit, static_argnames=("objective",))
-def _costs(objective, prob, eps):
-    return (tour_cost(prob, eps, objective.pair_cost(prob)), *tour_metrics(prob, eps))
-
-
 @dataclasses.dataclass(frozen=True)
 class RubberBand:
     """Hyper-parameters of the rubber-band optimiser (all static)."""
@@ -76,34 +72,23 @@ class RubberBand:
     max_time_s: float = math.inf
     rel_tol: float = 0.0  # stop when a full sweep improves the cost by less than this fraction
 
-    def step_fn(self, robot) -> Callable:
-        """The jitted Stage-1 step ``(prob, eps, i, dk) -> Probes`` shared by every task."""
-        return functools.partial(position_probes, robot, self.ik, self.objective, self.orientation)
-
-    def _row(self, prob, eps, iteration, task, wall, improved) -> HistoryRow:
-        c = [float(x) for x in _costs(self.objective, prob, eps)]
-        return HistoryRow(iteration, task, c[0], c[1], c[2], c[3], wall, improved)
-
-    def init(self, prob: ProblemArrays, eps: EntryPoints) -> RBAState:
-        row = self._row(prob, eps, 0, -1, 0.0, False)
-        return self.init_from_row(eps, row, time.perf_counter())
-
     @staticmethod
     def init_from_row(eps, row: HistoryRow, t_start: float) -> RBAState:
         """The state before the first iteration, whose exact costs are ``row``."""
         return RBAState(eps, row.objective, 0, row.objective, t_start, (row,), 0, Status.RUNNING)
 
-    def advance(self, state: RBAState, n: int, i: int, eps_new, costs_new, improved: bool,
-                evaluations: int, wall: float, removed: int = 0) -> RBAState:
+    def advance(self, state: RBAState, n: int, i: int, costs_new, improved: bool, evaluations: int, wall: float,
+                removed: int = 0) -> RBAState:
         """Book one finished iteration on task ``i`` of ``n``: the rule of record.
 
-        ``eps_new`` is Stage 1's result, ``costs_new`` its exact recomputed
-        ``(objective, tspace, cspace, time)`` (only read when ``improved``).  An
-        accepted step whose exact cost is not strictly lower is reverted: Stage 1 saw a
-        gain below the rounding of the tour sum, and the cost of record never rises.
-        The new state's last history row tells whether ``eps_new`` was kept
-        (``improved``).  Shared by :meth:`step` and :func:`jaxseq._batch.run_batch`
-        (which passes ``eps=None`` and keeps the entry points stacked itself).
+        ``improved``: Stage 1 accepted a probe; ``costs_new``: the exact recomputed
+        ``(objective, tspace, cspace, time)`` of the tour with it (only read when
+        ``improved``).  An
+        accepted step whose exact cost does not :func:`~jaxseq._objective.improves` on
+        the cost of record is reverted: Stage 1 saw a gain within the rounding of the
+        tour sum, and the cost of record never rises.  The new state's last history row
+        tells whether the step was kept (``improved``); the caller keeps the entry points
+        (:func:`jaxseq._batch.run_batch` holds them stacked; ``state.eps`` is untouched).
         ``evaluations`` / ``removed``: Stage-3 probes and colliding joint vectors of it.
         """
         it = state.iteration + 1
@@ -111,13 +96,11 @@ class RubberBand:
             # a lower surrogate cost must not buy a higher exact one
             improved = (self.objective.exact_value(*(float(x) for x in costs_new[1:4]))
                         <= self.objective.exact_value(*state.history[-1][3:6]))
-        if improved and float(costs_new[0]) < state.cost:
+        if improved and improves(float(costs_new[0]), state.cost):
             c = [float(x) for x in costs_new]
             row = HistoryRow(it, i, c[0], c[1], c[2], c[3], wall, True)
-            eps = eps_new
         else:  # the old tour: its exact costs are the last row's
             row = state.history[-1]._replace(iteration=it, task=i, wall_s=wall, improved=False)
-            eps = state.eps
         cost = row.objective
         sweep_start = state.sweep_start_cost
         status = state.status
@@ -125,18 +108,9 @@ class RubberBand:
             if self.rel_tol > 0 and sweep_start - cost <= self.rel_tol * abs(sweep_start):
                 status = Status.CONVERGED
             sweep_start = cost
-        return state._replace(eps=eps, cost=cost, iteration=it, sweep_start_cost=sweep_start,
+        return state._replace(cost=cost, iteration=it, sweep_start_cost=sweep_start,
                               history=state.history + (row,), evaluations=state.evaluations + evaluations,
                               status=status, removed=state.removed + removed)
-
-    def step(self, robot, prob: ProblemArrays, state: RBAState, step_fn: Optional[Callable] = None) -> RBAState:
-        """One iteration: Stage 1 on tour position ``iteration mod n``."""
-        n = int(prob.n_tasks)
-        i = state.iteration % n
-        out = optimize_position(step_fn or self.step_fn(robot), prob, state.eps, i, state.cost, self.position)
-        wall = time.perf_counter() - state.t_start
-        costs = _costs(self.objective, prob, out.eps) if out.improved else None
-        return self.advance(state, n, i, out.eps, costs, out.improved, out.evaluations, wall, out.removed)
 
     def terminate(self, state: RBAState, now: Optional[float] = None) -> Status:
         if state.status is not Status.RUNNING:
@@ -147,24 +121,17 @@ class RubberBand:
             return Status.TIME_LIMIT
         return Status.RUNNING
 
-    def run(self, robot, prob: ProblemArrays, eps: EntryPoints, callback: Optional[Callable] = None,
-            step_fn: Optional[Callable] = None) -> RBAState:
+    def run(self, robot, prob: ProblemArrays, eps: EntryPoints, callback: Optional[Callable] = None) -> RBAState:
         """Iterate until a stopping rule holds.  Ctrl-C returns the best state so far.
 
-        ``callback(state)`` runs once on the initial state and after every iteration.
-
-        ``step_fn``: the Stage-1 step, e.g. from
-        :func:`jaxseq._position.compiled_position_probes`; default :meth:`step_fn`.
+        A batch of one (:func:`jaxseq._batch.run_batch`): the decisions, the kernels and
+        their shapes per problem are the batch's.  ``callback(state)`` runs once on the
+        initial state and after every iteration (``state.eps`` is None there).
         """
-        state = self.init(prob, eps)
-        step_fn = step_fn or self.step_fn(robot)
-        if callback is not None:
-            callback(state)  # iteration 0: the initial solution
-        try:
-            while (status := self.terminate(state)) is Status.RUNNING:
-                state = self.step(robot, prob, state, step_fn)
-                if callback is not None:
-                    callback(state)
-        except KeyboardInterrupt:
-            status = Status.INTERRUPTED
-        return state._replace(status=status)
+        import jax
+
+        from ._batch import run_batch  # _batch builds on this module
+
+        cb = None if callback is None else (lambda states: callback(states[0]))
+        # one problem on one device: the batch axis is padded to the device count
+        return run_batch(robot, self, [prob], [eps], callback=cb, devices=jax.devices()[:1])[0]

@@ -414,7 +414,7 @@ def _outputs(sweep: SweepConfig, robot, problems: dict, ck: dict):
     import jax
     import jax.numpy as jnp
 
-    from ._optimize import Result, _metrics_dict, problem_arrays
+    from ._optimize import Result, problem_arrays
     from ._report import result_summary, summary_json
 
     final = {}
@@ -427,16 +427,12 @@ def _outputs(sweep: SweepConfig, robot, problems: dict, ck: dict):
         eps, state = final[c.index]
         problem = problems[c.index]
         rba = sweep.rubber_band(c.metric)
-        hist = state.history
-        res = Result(problem=problem, objective=rba.objective, order=st["order"],
-                     prob=problem_arrays(problem, robot, st["order"], sweep.collision),
-                     initial_eps=jax.tree.map(jnp.asarray, st["eps0"]), final_eps=jax.tree.map(jnp.asarray, eps),
-                     initial=_metrics_dict(hist[0]), final=_metrics_dict(hist[-1]), history=hist,
-                     status=state.status, iterations=state.iteration, wall_time_s=hist[-1].wall_s,
-                     compile_time_s=0.0, init_time_s=st["init_s"], evaluations=state.evaluations,
-                     pipeline=sweep.settings().pipeline, paper_initial=st.get("paper_initial"),
-                     removed_initial=st.get("removed", 0),
-                     collision=sweep.base.collision, removed_stage3=state.removed)
+        res = Result.of_run(problem, rba.objective, st["order"],
+                            problem_arrays(problem, robot, st["order"], sweep.collision),
+                            jax.tree.map(jnp.asarray, st["eps0"]), state._replace(eps=jax.tree.map(jnp.asarray, eps)),
+                            init_time_s=st["init_s"], pipeline=sweep.settings().pipeline,
+                            paper_initial=st.get("paper_initial"), removed_initial=st.get("removed", 0),
+                            collision=sweep.base.collision)
         axes = c.axes()
         summary, _ = result_summary(res, robot, extra=dict(sweep=sweep.name, cell=axes))
         summaries.append(summary)

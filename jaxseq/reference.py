@@ -6,22 +6,29 @@ other, with a closed-form IK of the spherical-wrist arm.  It is the baseline of
 ``scripts/bench_reference.py`` and a cross-check that jaxseq's batched optimiser
 reaches the same quality from the same initial solution.
 
-It follows jaxseq's algorithmic choices (jaxseq/_position.py, _orientation.py,
-_configuration.py, _rubber_band.py), so the two differ only in float precision, in
-how the IK set is found (closed form here, damped least squares there) and in the order
-of equal-cost IK solutions (a tie goes to the first):
+It follows jaxseq's algorithmic choices, written again on purpose (nothing of jaxseq's
+driver, :class:`jaxseq._batch.Driver`, is used), so the two differ only in float
+precision, in how the IK set is found (closed form here, damped least squares there)
+and in the order of equal-cost IK solutions (a tie goes to the first).  The rules it
+must mirror (jaxseq/_batch.py ``Driver``, _position.py ``decide``, _orientation.py
+``orientation_step``, _rubber_band.py ``RubberBand.advance``), where "c improves on c0"
+always means ``c < c0 * (1 - IMPROVE_RTOL)``, ``IMPROVE_RTOL = 1e-5`` (a gain within
+float32 rounding of the tour sum is no gain; jaxseq/_objective.py says why):
 
-* Alg. 1: ``for i in 1..n`` sweeps, one *iteration* = one task; a Stage-1 gain that
-  does not survive the exact recomputation of the tour cost is dropped, so the cost
-  of record never increases.
+* Alg. 1: ``for i in 1..n`` sweeps, one *iteration* = one task; an accepted Stage-1
+  step is kept only if the exact recomputed tour cost improves on the cost of record,
+  else the old tour stays, so the cost of record never increases.
 * Stage 1 (Alg. 2): ``dk0 = 0.25``; probes ``k - dk``, ``k + dk`` (wrapped), each with
-  a whole Stage 2; accept the better one if it beats the current cost, else halve
-  ``dk``; roll back when both probe costs repeat (``stall_rtol``) or ``dk < dk_min``.
+  a whole Stage 2; the better is ``k + dk`` only if it improves on ``k - dk``; accept
+  it if it improves on the current cost, else halve ``dk``; roll back when both probe
+  costs repeat to within ``stall_rtol`` (default ``IMPROVE_RTOL``) of the current cost
+  (at least 1) or ``dk < dk_min``.
 * Stage 2 (Alg. 3): from the window middle, six probes ``+-Delta`` around the same
-  centre per iteration, move to the best if it improves; closed window; a probe
-  outside the window halves its axis' step; no improvement halves all; steps below
-  ``tol_deg`` are not probed; stop when every step is below ``tol_deg`` or after
-  ``max_iters`` iterations.
+  centre per iteration, scanned in the order a-, a+, b-, b+, c-, c+: a probe replaces
+  the best so far only if it improves on it; move to the best if it improves on the
+  centre; closed window; a probe outside the window halves its axis' step; no
+  improvement halves all; steps below ``tol_deg`` are not probed; stop when every
+  step is below ``tol_deg`` or after ``max_iters`` iterations.
 * Stage 3 (Alg. 4): goal pose, every in-limit IK solution (2pi variants of the joints
   spanning more than a turn included when enabled), the one with least cost to both
   neighbours' configurations; unreachable costs ``inf``.
@@ -55,6 +62,11 @@ _EYE3 = np.eye(3)
 _GEOM_TOL = 1e-9  # model axes this close to perpendicular / parallel / intersecting count as exactly so
 _REACH_EPS = 1e-12  # |cos| this far past 1 is rounding of a stretched (or folded) arm, not unreachability
 _DUP_TOL = 1e-9  # rad: closed-form copies of one configuration (double roots) agree to rounding
+IMPROVE_RTOL = 1e-5  # a gain must exceed this fraction of the cost (jaxseq/_objective.py: float32 rounding)
+
+
+def _improves(new: float, old: float) -> bool:
+    return new < old * (1.0 - IMPROVE_RTOL)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -346,7 +358,7 @@ class ReferenceSettings(NamedTuple):
     include_2pi: bool = True
     dk0: float = 0.25
     dk_min: float = 1e-4
-    stall_rtol: float = 1e-9
+    stall_rtol: float = IMPROVE_RTOL
     tol_deg: float = 0.5
     max_iters: int = 32
     start: str = "middle"  # Stage 2 from the window "middle" or the "current" angles
@@ -479,9 +491,9 @@ def _stage2(ctx: _Ctx, nb: _Neighbours, i: int, k: float, abc0, counter: list):
                 continue
             probe = _stage3(ctx, nb, i, k, cand)
             counter[0] += 1
-            if cand_best is None or probe.cost < cand_best.cost:
+            if cand_best is None or _improves(probe.cost, cand_best.cost):
                 cand_best, abc_best = probe, cand
-        improved = cand_best is not None and cand_best.cost < best.cost
+        improved = cand_best is not None and _improves(cand_best.cost, best.cost)
         if improved:
             best, abc = cand_best, abc_best
         steps = steps * np.exp2(-n_out)
@@ -506,8 +518,8 @@ def _stage1(ctx: _Ctx, eps: RefEntryPoints, i: int, cost_cur: float):
             abc0 = 0.5 * (window[:, 0] + window[:, 1]) if s.start == "middle" else eps.abc[i]
             results.append((k, *_stage2(ctx, nb, i, k, abc0, counter)))
         costs = [r[1].cost for r in results]
-        j = 0 if costs[0] < costs[1] else 1
-        if costs[j] < cost_cur:
+        j = 1 if _improves(costs[1], costs[0]) else 0
+        if _improves(costs[j], cost_cur):
             k, probe, abc = results[j]
             new = RefEntryPoints(eps.k.copy(), eps.abc.copy(), eps.q.copy(), eps.p.copy())
             new.k[i], new.abc[i], new.q[i], new.p[i] = k, abc, probe.q, probe.p
@@ -588,7 +600,7 @@ def reference_optimize(robot, problem, order, eps0, metric: str = "time", max_it
         eps = new
         it += 1
         r = row(it, i, time.perf_counter() - t0, improved, evals)
-        if improved and not r.objective < cost:
+        if improved and not _improves(r.objective, cost):
             # a gain below the rounding of the tour sum: keep the old tour (cost never increases)
             eps = old
             r = row(it, i, r.wall_s, False, evals)

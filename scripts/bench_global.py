@@ -40,7 +40,7 @@ def main() -> None:
     from jaxseq._global import GridSettings, global_initial_solution
     from jaxseq._objective import tour_metrics
     from jaxseq._optimize import OptimizerSettings, initial_solution
-    from jaxseq._position import compiled_position_probes
+    from jaxseq._batch import compile_batch
 
     cfg = jaxseq.load_config(args.config)
     robot = cfg.load_robot()
@@ -89,8 +89,8 @@ def main() -> None:
         for start in ("middle", "current"):
             rba_g = dataclasses.replace(
                 rba_paper, objective=obj, orientation=rba_paper.orientation._replace(start=start))
-            step, comp = compiled_position_probes(robot, rba_g.ik, rba_g.objective, rba_g.orientation, prob, eps_g2)
-            st = rba_g.run(robot, prob, eps_g2, step_fn=step)
+            comp = compile_batch(robot, rba_g, [prob], [eps_g2], devices=jax.devices()[:1])
+            st = rba_g.run(robot, prob, eps_g2)
             rows.append((f"grid DP + RBA ({args.iters} it, tie-break, start={start})", metrics(st.eps)))
             print(f"RBA from the grid tour (orientation start {start}): loop {st.history[-1].wall_s:.1f} s, "
                   f"compile {comp:.1f} s")

@@ -26,7 +26,7 @@ from jaxseq._optimize import OptimizerSettings
 from random_instances import random_instance, write_instance
 
 N_ITER = 5  # the 3-task instance wraps around its tour, the 4-task one does not
-SAME_RTOL = 1e-6  # the issue's bound: batched and alone differ only by the rounding of batched sums
+SAME_RTOL = 1e-6  # batched and alone: one driver, per-row arithmetic independent of the batch (float32: test_batch_float32.py)
 DEVICES_RTOL = 1e-9  # sharding splits the problem axis only: per-problem arithmetic is the same
 PAD_ATOL = 1e-12  # padded tasks add exact zeros; only the summation order of the tour sum may change
 
@@ -169,8 +169,8 @@ def test_gathered_calls_same_finals(robot, done, sweep_dir, tmp_path, monkeypatc
 
     With 8 cells a batch uses one bucket; calls of 4 rows are forced here, and used: by
     the Stage-1 starts (a few problems need one at a time) and by Stage 2 once half the
-    cells have finished.  Tolerance: a call's row count may change the rounding of its
-    batched reductions, as between a batch and a run alone (SAME_RTOL)."""
+    cells have finished.  A row's arithmetic does not depend on the call's row count
+    (:mod:`jaxseq._batch`), so the finals agree (SAME_RTOL)."""
     from jaxseq import _batch
 
     out = tmp_path / "gathered"
