@@ -42,7 +42,7 @@ from ._kinematics import fk
 from ._objective import Objective, tour_metrics
 from ._orientation import OrientationSettings
 from ._phases import Phases
-from ._position import PositionSettings, compiled_position_probes
+from ._position import PositionSettings
 from ._problem import Problem, ProblemError, kernel_geoms
 from ._rubber_band import RBAState, RubberBand, Status
 
@@ -200,6 +200,20 @@ class Result:
     engine: str = "jax"  # the rubber band's: "jax", or "reference" (jaxseq run --reference)
     rba_iterations: int = 0  # iterations of the rubber band itself; ``iterations`` adds the polish sweeps'
     phases: tuple = ()  # ((name, s), ...): jaxseq._phases wall-clock phases of this run, one clock
+
+    @classmethod
+    def of_run(cls, problem: Problem, objective: Objective, order, prob: ProblemArrays, initial_eps: EntryPoints,
+               state: RBAState, **info) -> "Result":
+        """The result of a rubber-band run whose final :class:`RBAState` is ``state`` (its
+        ``eps`` the final entry points, its history from the initial solution on): the one
+        place where a run becomes a :class:`Result`, for ``jaxseq run`` and a sweep's cells.
+        ``info``: the remaining fields (pipeline, times, polish, collision, counts)."""
+        hist = state.history
+        return cls(problem=problem, objective=objective, order=np.asarray(order), prob=prob,
+                   initial_eps=initial_eps, final_eps=state.eps, initial=_metrics_dict(hist[0]),
+                   final=_metrics_dict(hist[-1]), history=hist, status=state.status, iterations=state.iteration,
+                   wall_time_s=hist[-1].wall_s, evaluations=state.evaluations, removed_stage3=state.removed,
+                   **{"compile_time_s": 0.0, "init_time_s": 0.0, **info})
 
     @property
     def task_names(self) -> list:
@@ -426,20 +440,21 @@ def optimize(problem: Problem, config: Optional[Config] = None, *, robot=None, r
     padded = lambda e: pad_rows(e, bucket(n))
     real = lambda e: jax.tree.map(lambda x: x[:n], e)
 
-    compiled, compile_time = None, 0.0
+    compile_time = 0.0
     iterate = rba.max_iterations > 0
     timed = phases if iterate else lambda *a: contextlib.nullcontext()  # `jaxseq init`: no such phases
     with timed("compile", "(the rubber band's Stage-1 step and metrics; XLA)"):
+        from ._batch import compile_batch
+
         # the rubber band runs on the task count rounded up to a bucket, so its kernels are
         # shared by instances of other sizes (jaxseq._buckets); padded tasks weigh zero
         prob_b, eps0_b = pad_problem(prob, eps0, bucket(n), int(prob.tasks.coeffs.shape[1]))
+        # a single run is a batch of one (RubberBand.run): its kernels compiled outside the timed loop
         if iterate:
-            compiled, compile_time = compiled_position_probes(robot, rba.ik, rba.objective, rba.orientation, prob_b,
-                                                              eps0_b)
-        rba.init(prob_b, eps0_b)  # compiles the metric evaluation outside the timed loop
+            compile_time = compile_batch(robot, rba, [prob_b], [eps0_b], devices=jax.devices()[:1])
 
     with timed("rubber band", _iterations_detail(rba.max_iterations)):
-        run_state = rba.run(robot, prob_b, eps0_b, callback=callback, step_fn=compiled)
+        run_state = rba.run(robot, prob_b, eps0_b, callback=callback)
     hist, status, iterations = run_state.history, run_state.status, run_state.iteration
     evaluations, eps, removed_stage3 = run_state.evaluations, real(run_state.eps), run_state.removed
     polish_infos, polish_s = [], 0.0
@@ -471,7 +486,7 @@ def optimize(problem: Problem, config: Optional[Config] = None, *, robot=None, r
             sweep = dataclasses.replace(rba, max_iterations=n, max_time_s=max(rba.max_time_s - offset, 0.0),
                                         rel_tol=0.0)
             with phases("sweep after polish", f"({n} iterations: Stage 3 may switch IK branches)"):
-                sw = sweep.run(robot, prob_b, padded(eps_p), step_fn=compiled)
+                sw = sweep.run(robot, prob_b, padded(eps_p))
             phases.say(f"after polish round {len(polish_infos)} and its sweep: cost {sw.cost:.4f}")
             rows = [r._replace(iteration=r.iteration + iterations, wall_s=r.wall_s + offset) for r in sw.history]
             hist = hist + (rows[0]._replace(task=-2, improved=True),) + tuple(rows[1:])
@@ -485,19 +500,14 @@ def optimize(problem: Problem, config: Optional[Config] = None, *, robot=None, r
                 break
             if not gained:
                 break
-    return Result(
-        problem=problem, objective=rba.objective, order=order, prob=prob,
-        initial_eps=eps0, final_eps=eps,
-        initial=_metrics_dict(hist[0]), final=_metrics_dict(hist[-1]), history=hist,
-        status=status, iterations=iterations,
-        wall_time_s=hist[-1].wall_s, compile_time_s=compile_time, init_time_s=init_time,
-        evaluations=evaluations, pipeline=settings.pipeline, polish=tuple(polish_infos), polish_time_s=polish_s,
-        paper_initial=st.paper_initial, collision=collision, removed_initial=st.removed,
-        removed_stage3=removed_stage3, start_deviations=st.deviations, rba_iterations=run_state.iteration,
-        phases=tuple(phases.parts[first_phase:]),
-    )
+    final = run_state._replace(eps=eps, history=hist, status=status, iteration=iterations,
+                               evaluations=evaluations, removed=removed_stage3)
+    return Result.of_run(problem, rba.objective, order, prob, eps0, final, pipeline=settings.pipeline,
+                         compile_time_s=compile_time, init_time_s=init_time, paper_initial=st.paper_initial,
+                         removed_initial=st.removed, collision=collision, polish=tuple(polish_infos),
+                         polish_time_s=polish_s, start_deviations=st.deviations,
+                         rba_iterations=run_state.iteration, phases=tuple(phases.parts[first_phase:]))
 
 
 def _iterations_detail(max_iterations: int) -> str:
     return f"({max_iterations} iterations at most)" if max_iterations < 10**9 else ""
-
