@@ -161,7 +161,9 @@ class Spec:
 IK_SPECS = {
     "n_seeds": Spec("integer", lo=8, multiple_of=8),
     "max_iters": Spec("integer", lo=1),
-    "refine_iters": Spec("integer", lo=1),  # the warm start's only DLS steps
+    "refine_iters": Spec("integer", lo=1),  # full 6-DOF DLS steps polishing discovery
+    "warm_iters": Spec("integer", lo=1),  # the warm start's only DLS steps
+    "warm_outside": Spec("boolean"),
     "tol_pos": Spec("number", lo=0.0, lo_open=True),
     "tol_rot": Spec("number", lo=0.0, lo_open=True),
     "max_branches": Spec("integer", lo=1),

@@ -419,7 +419,7 @@ def test_cli_progress_cache_and_ctrl_c_in_real_processes(tmp_path, request):
     p1 = subprocess.run([sys.executable, "-c", CHILD, str(tmp_path / "c1.json"), "run", str(short), "--out",
                          str(tmp_path / "one")], capture_output=True, text=True, env=env, timeout=1800)
     assert p1.returncode == 0, p1.stderr[-3000:]
-    assert "RBA" in p1.stderr and "2/2" in p1.stderr, p1.stderr[-2000:]  # the progress bar, at its end
+    assert "rubber band" in p1.stderr and "2/2" in p1.stderr, p1.stderr[-2000:]  # the progress bar, at its end
     first = json.loads((tmp_path / "c1.json").read_text())
     entries = [p for p in cache.rglob("*") if p.is_file()]
     assert first["requests"] > 0 and entries, first
@@ -431,7 +431,7 @@ def test_cli_progress_cache_and_ctrl_c_in_real_processes(tmp_path, request):
                            str(out)], stderr=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
     seen = b""
     deadline = time.monotonic() + 1800
-    while b"RBA" not in seen or not any(f"| {n}/100000".encode() in seen for n in range(1, 10)):
+    while b"rubber band" not in seen or not any(f"| {n}/100000".encode() in seen for n in range(1, 10)):
         chunk = os.read(p2.stderr.fileno(), 4096)  # tqdm redraws with \r: read bytes, not lines
         assert chunk and time.monotonic() < deadline, seen.decode(errors="replace")[-2000:]
         seen += chunk

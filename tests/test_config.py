@@ -200,6 +200,8 @@ SCHEMA_BAD = {
     "ik.n_seeds": (2.5, [0, 5, 12, -8]),
     "ik.max_iters": (1.5, [0]),
     "ik.refine_iters": ("3", [0]),
+    "ik.warm_iters": ("10", [0]),
+    "ik.warm_outside": (1, []),
     "ik.tol_pos": ("1e-5", [0.0, -1e-5]),
     "ik.tol_rot": (True, [0.0]),
     "ik.max_branches": (8.0, [0]),

@@ -75,8 +75,9 @@ def frames_fn():
 
 def test_padding_layout(tasks, contours):
     pts = contours[0]
-    assert tasks.coeffs.shape == (3, 33, 4, 3) and tasks.normals.shape == (3, 33, 4, 3)
-    assert tasks.knots.shape == (3, 34) and tasks.window.shape == (3, 3, 2)
+    # pieces padded to the bucket that holds the longest contour (33 points -> 63, jaxseq._buckets)
+    assert tasks.coeffs.shape == (3, 63, 4, 3) and tasks.normals.shape == (3, 63, 4, 3)
+    assert tasks.knots.shape == (3, 64) and tasks.window.shape == (3, 3, 2)
     np.testing.assert_array_equal(tasks.n_points, [len(p) for p in pts])
     for t, p in enumerate(pts):
         assert tasks.knots[t, 0] == 0.0 and tasks.knots[t, len(p)] == 1.0

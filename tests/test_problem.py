@@ -151,7 +151,7 @@ def test_base_instance_loads(tmp_path):
     for i in (0, 2):  # null or absent window_deg: the instance's
         np.testing.assert_array_equal(prob.windows_deg[i], [[30, 150], [-15, 15], [0, 10]])
     np.testing.assert_allclose(np.linalg.norm(prob.normals[1], axis=1), 1.0, atol=TOL)
-    assert prob.tasks.coeffs.shape[:2] == (3, 8)
+    assert prob.tasks.coeffs.shape[:2] == (3, 31)  # 8 points, padded to the smallest piece bucket
 
 
 def test_optional_keys_and_sequence_by_name(tmp_path):
