@@ -22,13 +22,14 @@ one): each problem whose two probes are done decides with
 n_p`` with its own ``dk`` and stall memory (a :class:`Lane`).  A problem that has
 decided books its iteration with :meth:`jaxseq.RubberBand.advance` (exact recheck,
 convergence) and, unless :meth:`jaxseq.RubberBand.terminate` stops it, begins its next
-iteration in the next call, without waiting for the others.  The kernels' arithmetic
-per row does not depend on the other rows or on how many there are (tour sums in a
-fixed order, :func:`jaxseq._entry_points.ordered_sum`; nothing reduces across rows),
-and every "improves" carries the rounding tolerance
-:data:`jaxseq._objective.IMPROVE_RTOL`: so each problem's sequence of tasks, decisions
-and results is the one it gets alone; problems only drift apart in how many
-iterations they have done at a given moment.
+iteration in the next call, without waiting for the others.  Nothing reduces across
+rows and the tour sums run in a fixed order (:func:`jaxseq._entry_points.ordered_sum`,
+so padding adds exact zeros); what is left (short norms, fusions that differ between
+compiled row counts) may round a last ulp differently, and every "improves" carries
+the tolerance :data:`jaxseq._objective.IMPROVE_RTOL` that such rounding cannot cross:
+so each problem's sequence of tasks, decisions and results is the one it gets alone
+(measured: test A's time cell alone and beside another window end 1.6e-7 apart);
+problems only drift apart in how many iterations they have done at a given moment.
 
 Padding: problems with fewer tasks (or spline pieces) are padded by repeating their
 last real task; ``ProblemArrays.n_tasks`` keeps the real count, so padded tasks add
@@ -195,9 +196,8 @@ def _buckets(P_pad: int, n_devices: int) -> list:
     all problems, and a quarter and a sixteenth of them where that is at least 4, so a
     few compilations serve every call and a sweep's tail (few problems still running)
     runs on few lanes.  Sharded over several devices: all problems only (a gather
-    across devices would move the batch).  A row's arithmetic does not depend on the
-    call's row count (module docstring), so the bucket a problem runs in does not
-    change its results."""
+    across devices would move the batch).  The bucket a problem runs in may change a
+    last ulp of its arithmetic, never its decisions (module docstring)."""
     if n_devices > 1:
         return [P_pad]
     return sorted({P_pad} | {P_pad // d for d in (4, 16) if P_pad // d >= 4})
@@ -449,8 +449,12 @@ class Driver:
         return out
 
 
+# the jitted functions of a run, bound at import (a test may wrap the module's names to record calls)
+_JITTED = (batched_start, batched_advance, _accept_masked, _select, batched_costs)
+
+
 def _jit_cache_sizes() -> int:
-    return sum(f._cache_size() for f in (batched_start, batched_advance, _accept_masked, _select, batched_costs))
+    return sum(f._cache_size() for f in _JITTED)
 
 
 def compile_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: Sequence[EntryPoints],

@@ -1,10 +1,10 @@
 """A problem ends where it ends alone, in float32 as shipped, whatever batch it is in.
 
 ``jaxseq run`` (:func:`jaxseq.optimize`: a single run is a batch of one) and a sweep
-(:func:`jaxseq._batch.run_batch`) drive the rubber band with one host driver, and the
-kernels' per-row arithmetic does not depend on the batch (ordered tour sums, no
-reduction across rows).  So a cell's path of accepts, halvings and roll-backs is the
-one it takes alone: checked on every metric, collision check off and on, with the
+(:func:`jaxseq._batch.run_batch`) drive the rubber band with one host driver, the
+kernels' per-row arithmetic depends on the batch by a last ulp at most (ordered tour
+sums, no reduction across rows), and a gain must exceed IMPROVE_RTOL.  So a cell's path
+of accepts, halvings and roll-backs is the one it takes alone: checked on every metric, collision check off and on, with the
 cell first beside a smaller instance (its tasks padded) and second beside another
 window of its own instance.
 

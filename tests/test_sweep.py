@@ -169,8 +169,8 @@ def test_gathered_calls_same_finals(robot, done, sweep_dir, tmp_path, monkeypatc
 
     With 8 cells a batch uses one bucket; calls of 4 rows are forced here, and used: by
     the Stage-1 starts (a few problems need one at a time) and by Stage 2 once half the
-    cells have finished.  A row's arithmetic does not depend on the call's row count
-    (:mod:`jaxseq._batch`), so the finals agree (SAME_RTOL)."""
+    cells have finished.  A call's row count may change a row's last ulp, never its
+    decisions (:mod:`jaxseq._batch`), so the finals agree (SAME_RTOL)."""
     from jaxseq import _batch
 
     out = tmp_path / "gathered"
