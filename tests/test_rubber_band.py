@@ -142,11 +142,12 @@ def test_max_time_s_stops_the_run(robot, rba, tmp_path, first_result, monkeypatc
     import time as real_time
     import types
 
-    from jaxseq import _rubber_band
+    from jaxseq import _batch, _rubber_band
 
     offset = [0.0]
-    monkeypatch.setattr(_rubber_band, "time", types.SimpleNamespace(perf_counter=lambda: real_time.perf_counter()
-                                                                    + offset[0]))
+    clock = types.SimpleNamespace(perf_counter=lambda: real_time.perf_counter() + offset[0])
+    for module in (_rubber_band, _batch):  # the stop rule, and the driver that reads the clock for it
+        monkeypatch.setattr(module, "time", clock)
 
     def cb(state):
         if state.iteration == 2:
