@@ -34,6 +34,8 @@ from jaxseq._batch import run_batch
 from jaxseq._optimize import OptimizerSettings, start
 
 assert not jax.config.jax_enable_x64
+from jaxseq._cache import setup_compile_cache
+setup_compile_cache()  # the suite's persistent cache (conftest.py): a second run loads, not compiles
 d, n_iter = sys.argv[1], int(sys.argv[2])
 robot = jaxseq.load_robot()
 cell = jaxseq.load_problem(f"{d}/i4.json", {"a": [30, 150], "b": [-15, 15], "c": [0, 10]})
