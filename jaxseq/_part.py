@@ -481,7 +481,8 @@ def part_instance(source, out, pose=None, *, name: str | None = None, scale: flo
     default the paper's) as in the instance format; ``task_windows``: ``{task name:
     window}`` for the tasks with their own.  ``outer``, ``flip_normals``: see
     :func:`read_mesh`; ``normal_hint``: see :func:`read_csv`.  ``robot``: when given, every
-    task must have a node point it reaches (:func:`jaxseq._problem.check_reachable`).
+    task must have a configuration in its window that the bare robot reaches in range
+    (:func:`jaxseq._feasibility.task_feasibility`, without the cell: the part has none yet).
 
     The file is written (atomically) only after it has loaded; every problem is a
     :class:`ContourError` naming ``source``.
@@ -529,10 +530,10 @@ def part_instance(source, out, pose=None, *, name: str | None = None, scale: flo
         try:  # messages name the source, not the temporary file
             problem = load_problem(tmp)
             if robot is not None:
-                from ._problem import check_reachable
+                from ._feasibility import task_feasibility
 
                 what = "placed by this pose, the robot cannot reach a task"
-                check_reachable(problem, robot)
+                task_feasibility(robot, problem)
         except ProblemError as e:
             fail(f"{what}: {str(e).removeprefix(f'{tmp}: ')}")
         os.replace(tmp, out)

@@ -20,8 +20,7 @@ import jax.numpy as jnp
 from ._configuration import optimize_configuration
 from ._entry_points import EntryPoints, ProblemArrays, neighbours, replace_entry
 from ._objective import IMPROVE_RTOL, improves
-from ._orientation import (OrientationResult, OrientationSettings, OrientationState, orientation_init,
-                           orientation_result, orientation_run)
+from ._orientation import OrientationResult, OrientationSettings, OrientationState, orientation_init, orientation_run
 
 
 class PositionSettings(NamedTuple):

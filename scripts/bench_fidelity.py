@@ -31,7 +31,6 @@ import statistics
 import tempfile
 import time
 
-import numpy as np
 
 import jaxseq
 from jaxseq import reference
