@@ -27,3 +27,18 @@ def test_api_example_runs_and_writes_the_run_folder(tmp_path, monkeypatch):
     # the result's phases, one clock: the ones optimize ran, each once, none negative
     assert [n for n, _ in res.phases] == ["initial solution", "compile", "rubber band"]
     assert all(t >= 0 for _, t in res.phases)
+
+
+def test_readme_python_example_runs(tmp_path, monkeypatch):
+    """The README's "Python in five lines" runs as written (output folder replaced by a temporary
+    one): test A with its config's 30 iterations, the same compiled shapes as the example above."""
+    text = (ROOT / "README.md").read_text()
+    code = re.search(r"## Python in five lines\n\n```python\n(.*?)```", text, re.S).group(1)
+    assert '"runs/mine"' in code
+    out = tmp_path / "mine"
+    monkeypatch.chdir(ROOT)
+    ns = {}
+    exec(compile(code.replace('"runs/mine"', repr(str(out))), "README.md", "exec"), ns)
+    res = ns["result"]
+    assert res.iterations == 30 and res.final["time"] < res.initial["time"]
+    assert json.loads((out / "summary.json").read_text())["final"] == res.final
