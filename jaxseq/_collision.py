@@ -263,14 +263,6 @@ def _point_segment(x, p, dvec):
     return _sqrt(_dot(w, w))
 
 
-def _sdf_box(x, half):
-    q = [jnp.abs(xi) - h for xi, h in zip(x, half)]
-    outside = _sqrt(sum(jnp.maximum(qi, 0.0) ** 2 for qi in q))
-    inside = jnp.minimum(jnp.maximum(jnp.maximum(q[0], q[1]), q[2]), 0.0)
-    # exact 0 outside-distance when inside: the _TINY floor adds < 1e-150 m
-    return outside + inside
-
-
 def _segment_box(p, dvec, half):
     """Exact distance from the segment ``p + t dvec``, ``t`` in [0, 1], to a box of
     ``half``-sizes at the origin (lists of three broadcastable arrays; no loop); 0 when
@@ -310,10 +302,6 @@ def _segment_box(p, dvec, half):
         terms.append((w, pi - c, di))
     t = jnp.clip(-num / jnp.where(den > 0.0, den, 1.0), lo, hi)
     return _sqrt(sum(w * (o + t * di) ** 2 for w, o, di in terms))
-
-
-def _box_outside(x, half):
-    return _sqrt(sum(jnp.maximum(jnp.abs(xi) - h, 0.0) ** 2 for xi, h in zip(x, half)))
 
 
 def _sdf_cylinder(x, radius, half):
