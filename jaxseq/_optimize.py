@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _ik
-from ._batch import pad_problem
+from ._batch import compile_batch, pad_problem
 from ._buckets import bucket, on_task_rows, pad_rows
 from ._cih import cih_tour
 from ._collision import CollisionArrays, env_arrays
@@ -444,8 +444,6 @@ def optimize(problem: Problem, config: Optional[Config] = None, *, robot=None, r
     iterate = rba.max_iterations > 0
     timed = phases if iterate else lambda *a: contextlib.nullcontext()  # `jaxseq init`: no such phases
     with timed("compile", "(the rubber band's Stage-1 step and metrics; XLA)"):
-        from ._batch import compile_batch
-
         # the rubber band runs on the task count rounded up to a bucket, so its kernels are
         # shared by instances of other sizes (jaxseq._buckets); padded tasks weigh zero
         prob_b, eps0_b = pad_problem(prob, eps0, bucket(n), int(prob.tasks.coeffs.shape[1]))
@@ -461,7 +459,6 @@ def optimize(problem: Problem, config: Optional[Config] = None, *, robot=None, r
     if settings.polish and rba.max_iterations > 0 and status not in (Status.INTERRUPTED, Status.TIME_LIMIT):
         from ._polish import polish
 
-        n = int(eps.k.shape[0])
         for _ in range(settings.polish_rounds):
             if hist[-1].wall_s >= rba.max_time_s:  # the stop rule's clock covers the polish rounds too
                 status = Status.TIME_LIMIT
