@@ -6,6 +6,12 @@ import pytest
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 
+# The files that take longest, longest first: pytest-xdist (pyproject.toml's addopts: 2
+# workers, one file at a time each) hands out files in collection order, so these start
+# at once and the many short files fill the other worker instead of trailing behind them.
+LONGEST_FIRST = ("test_batch_float32.py", "test_fidelity.py", "test_sweep.py", "test_cli.py",
+                 "test_pipelines.py", "test_api.py")
+
 
 @pytest.fixture(scope="session")
 def robot():
@@ -17,7 +23,14 @@ def robot():
 def pytest_configure(config):
     """Every compiled kernel goes to the persistent cache (``JAXSEQ_CACHE_DIR``, default
     ``~/.cache/jaxseq/xla``), as in the ``jaxseq`` command: a second run of the suite loads
-    its executables instead of compiling them.  ``JAXSEQ_CACHE_DIR=""`` turns it off."""
+    its executables instead of compiling them, and within a run a process (an xdist worker,
+    a float32 subprocess) loads what another one compiled.  ``JAXSEQ_CACHE_DIR=""`` turns
+    it off."""
     from jaxseq._cache import setup_compile_cache
 
     setup_compile_cache()
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the rest keep their order
