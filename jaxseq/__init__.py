@@ -18,22 +18,36 @@ _os.environ.setdefault("MUJOCO_GL", "egl")
 # or matplotlib, so the `jaxseq` command can configure XLA before jax starts and its
 # subcommands load only what they use.
 _EXPORTS = {  # public name -> the private module that defines it
-    **dict.fromkeys(("run_batch",), "._batch"),
-    **dict.fromkeys(("CollisionSettings", "Config", "ConfigError", "load_config"), "._config"),
-    **dict.fromkeys(("EntryPoints", "ProblemArrays"), "._entry_points"),
-    **dict.fromkeys(("get_goal",), "._goal"),
-    **dict.fromkeys(("IKConfig", "IKSolutions", "add_2pi_variants", "ik_refine", "ik_solve"), "._ik"),
-    **dict.fromkeys(("fk", "fk_jacobian"), "._kinematics"),
-    **dict.fromkeys(("Objective",), "._objective"),
-    **dict.fromkeys(("OptimizerSettings", "Result", "optimize"), "._optimize"),
-    **dict.fromkeys(("OrientationSettings",), "._orientation"),
-    **dict.fromkeys(("Contour", "ContourError", "part_instance", "pose_matrix", "read_contours"), "._part"),
-    **dict.fromkeys(("PolishSettings", "polish"), "._polish"),
-    **dict.fromkeys(("PositionSettings",), "._position"),
+    # load: an experiment file (the application's TOML layer), an instance, the robot
+    **dict.fromkeys(("Config", "ConfigError", "load_config", "optimizer_settings"), "._config"),
     **dict.fromkeys(("Problem", "ProblemError", "load_problem"), "._problem"),
-    **dict.fromkeys(("ResultError", "write_run"), "._report"),
     **dict.fromkeys(("ModelError", "Robot", "load_robot"), "._robot"),
+    **dict.fromkeys(("Contour", "ContourError", "part_instance", "pose_matrix", "read_contours"), "._part"),
+    # configure: the settings types (the one way: OptimizerSettings; the stage objects derive from it)
+    **dict.fromkeys(("CollisionSettings", "OptimizerSettings", "StopRule"), "._settings"),
+    **dict.fromkeys(("IKConfig", "IKSolutions", "add_2pi_variants", "ik_refine", "ik_solve"), "._ik"),
+    **dict.fromkeys(("Objective",), "._objective"),
+    **dict.fromkeys(("OrientationSettings",), "._orientation"),
+    **dict.fromkeys(("PositionSettings",), "._position"),
+    **dict.fromkeys(("PolishSettings", "polish"), "._polish"),
+    **dict.fromkeys(("GridSettings", "global_initial_solution"), "._global"),
+    # optimise: the pipeline and its parts
+    **dict.fromkeys(("optimize",), "._optimize"),
+    **dict.fromkeys(("Result",), "._result"),
+    **dict.fromkeys(("start",), "._pipeline"),
+    **dict.fromkeys(("InitialSolution", "StartDeviation", "initial_solution"), "._initial"),
+    **dict.fromkeys(("collision_arrays", "problem_arrays"), "._arrays"),
+    **dict.fromkeys(("EntryPoints", "ProblemArrays"), "._entry_points"),
     **dict.fromkeys(("RubberBand", "Status"), "._rubber_band"),
+    **dict.fromkeys(("run_batch",), "._batch"),
+    **dict.fromkeys(("get_goal",), "._goal"),
+    **dict.fromkeys(("fk", "fk_jacobian"), "._kinematics"),
+    # sweep, report, export
+    **dict.fromkeys(("SweepConfig", "load_sweep", "run_sweep"), "._sweep"),
+    **dict.fromkeys(("ResultError", "write_run"), "._report"),
+    **dict.fromkeys(("OutputError",), "._outdir"),
+    **dict.fromkeys(("ExportError", "load_tour"), "._export"),
+    **dict.fromkeys(("RenderError",), "._render"),
 }
 
 
@@ -52,12 +66,5 @@ def __dir__():
     return sorted(set(globals()) | set(_EXPORTS))
 
 
-__all__ = [
-    "CollisionSettings", "Config", "ConfigError", "Contour", "ContourError", "EntryPoints", "IKConfig", "IKSolutions",
-    "ModelError", "Objective",
-    "OptimizerSettings", "OrientationSettings", "PolishSettings", "PositionSettings", "Problem", "ProblemArrays",
-    "ProblemError", "Result", "ResultError", "Robot", "RubberBand", "Status", "add_2pi_variants",
-    "fk", "fk_jacobian", "get_goal", "ik_refine", "ik_solve", "load_config", "load_problem",
-    "load_robot", "optimize", "part_instance", "polish", "pose_matrix", "read_contours", "run_batch", "write_run",
-]
+__all__ = sorted(_EXPORTS)
 __version__ = "0.1.0"

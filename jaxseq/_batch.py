@@ -54,8 +54,8 @@ import numpy as np
 
 from ._buckets import repeat_last as _repeat_last
 from ._collision import pad_env
-from ._entry_points import EntryPoints, ProblemArrays, tour_cost
-from ._objective import tour_metrics
+from ._entry_points import EntryPoints, ProblemArrays
+from ._objective import exact_costs
 from ._orientation import OrientationState, orientation_done, orientation_result
 from ._position import ACCEPT, CONTINUE, Probes, accept_probe, advance_probes, decide, probe_evaluations, start_probes
 from ._rubber_band import HistoryRow, RBAState, RubberBand, Status
@@ -232,15 +232,9 @@ def _select(mask, new, old):
     return jax.tree.map(pick, new, old)
 
 
-def exact_costs(objective, prob: ProblemArrays, eps: EntryPoints):
-    """Exact ``(objective, tspace, cspace, time)`` of one problem's tour, each ``()``:
-    the costs of record.  Traceable."""
-    return (tour_cost(prob, eps, objective.pair_cost(prob)), *tour_metrics(prob, eps))
-
-
 @functools.partial(jax.jit, static_argnames=("objective",))
 def batched_costs(objective, prob, eps):
-    """:func:`exact_costs` of every problem: four ``(P,)`` arrays."""
+    """:func:`jaxseq._objective.exact_costs` of every problem: four ``(P,)`` arrays."""
     return jax.vmap(functools.partial(exact_costs, objective))(prob, eps)
 
 

@@ -27,12 +27,12 @@ TOML file, except ``output.dir``, which is relative to the working directory)::
     [output]
     dir = "runs/test_b"          # default: runs/<name>
 
-    [collision]                  # collision-aware validity (issue 7)
+    [collision]                  # collision-aware validity
     enabled = true               # false: no collision check at all
     margin_m = 0.01              # clearance every checked pair must keep, m, >= 0
     self = true                  # count self-collision between non-adjacent links
 
-    [optimizer]                  # jaxseq.OptimizerSettings, checked by its from_table (OPTIMIZER_SPECS)
+    [optimizer]                  # jaxseq.OptimizerSettings, checked by optimizer_settings (OPTIMIZER_SPECS)
 
 Every problem is a :class:`ConfigError` whose one-line message names the file and
 the key.
@@ -41,7 +41,6 @@ the key.
 from __future__ import annotations
 
 import dataclasses
-import math
 import pathlib
 import tomllib
 from types import MappingProxyType
@@ -51,17 +50,12 @@ import numpy as np
 
 from ._metrics import METRICS
 from ._problem import parse_window
+from ._settings import OPTIMIZER_SPECS, PIPELINE_DEFAULTS, CollisionSettings, OptimizerSettings, StopRule
+from ._validate import Checker, Spec, is_number, type_name
 
 
 class ConfigError(ValueError):
     """A configuration file is missing, malformed, or holds an out-of-range value."""
-
-
-@dataclasses.dataclass(frozen=True)
-class StopRule:
-    max_iterations: int | None = 100
-    max_time_s: float | None = None
-    rel_tol: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,17 +66,6 @@ class RobotSettings:
     v_max_deg_s: tuple[float, ...] | None = None
     a_max_deg_s2: tuple[float, ...] | None = None
     accel_time_s: float | None = None
-
-
-@dataclasses.dataclass(frozen=True)
-class CollisionSettings:
-    """``[collision]``: a configuration is valid when the robot's capsules keep ``margin_m``
-    (m) from the instance's environment and the base, and, with ``self_check``, from each
-    other (the model's self pairs, :mod:`jaxseq._collision`)."""
-
-    enabled: bool = True
-    margin_m: float = 0.01
-    self_check: bool = True
 
 
 @dataclasses.dataclass(frozen=True)
@@ -106,7 +89,16 @@ class Config:
         """The :class:`jaxseq._ik.IKConfig` with this file's overrides."""
         from ._ik import IKConfig
 
-        return _make_ik_config(IKConfig, dict(self.ik))
+        return IKConfig()._replace(**self.ik)
+
+    def settings(self) -> OptimizerSettings:
+        """The checked :class:`OptimizerSettings` of this file's ``[optimizer]`` table."""
+        return optimizer_settings(self.optimizer, self.path)
+
+    def rubber_band(self, settings: OptimizerSettings | None = None):
+        """The :class:`~jaxseq.RubberBand` of this file: ``settings`` (default: the file's)
+        with this file's metric, ``[ik]`` and ``[stop]``."""
+        return (settings or self.settings()).rubber_band(self.metric, self.ik_config(), self.stop)
 
     def load_problem(self, dtype=None):
         """The instance, with this file's window override applied."""
@@ -135,27 +127,6 @@ ROBOT_KEYS = {"model", "v_max_deg_s", "a_max_deg_s2", "accel_time_s"}
 OUTPUT_KEYS = {"dir"}
 
 
-def _type_name(x) -> str:
-    if x == "":
-        return "an empty string"
-    return {bool: "a boolean", int: "an integer", float: "a number", str: "a string",
-            list: "an array", dict: "a table"}.get(type(x), type(x).__name__)
-
-
-@dataclasses.dataclass(frozen=True)
-class Spec:
-    """What one scalar key accepts: the schema entry :meth:`_Reader.value` checks, so that
-    every key of every section fails in the same one-line form (``KEY: expected ..., got
-    ...`` for a wrong type, ``KEY: must be ..., got ...`` out of range)."""
-
-    kind: str  # "integer" | "number" | "boolean" | "string"
-    lo: float | None = None
-    lo_open: bool = False
-    hi: float | None = None  # closed
-    multiple_of: int | None = None
-    choices: tuple | None = None  # strings only
-
-
 # [ik]: fields of jaxseq._ik.IKConfig.  The ranges are what the solver can use: DLS needs at
 # least one iteration (0 makes every pose "unreachable"), seeds come in whole arm patterns of 8
 IK_SPECS = {
@@ -173,11 +144,15 @@ IK_SPECS = {
 }
 
 
-class _Reader:
+class _Reader(Checker):
+    """The checks of :mod:`jaxseq._validate`, failing as :class:`ConfigError` naming
+    ``path``, plus what a TOML file needs (tables, files)."""
+
     def __init__(self, path: pathlib.Path):
         self.path = path
+        super().__init__(self._fail)
 
-    def fail(self, msg: str):
+    def _fail(self, msg: str):
         raise ConfigError(f"{self.path}: {msg}")
 
     def toml(self, what: str, allowed: set[str]) -> dict:
@@ -193,65 +168,15 @@ class _Reader:
                 self.fail(f"{key}: unknown key (expected {', '.join(sorted(allowed))})")
         return data
 
-    def table(self, data, key: str, allowed: set[str]) -> dict:
+    def table(self, data, key: str, allowed: set[str] | None = None) -> dict:
+        """``data[key]`` (default empty), a table whose keys are in ``allowed`` (None: any)."""
         t = data.get(key, {})
         if not isinstance(t, dict):
-            self.fail(f"{key}: expected a table, got {_type_name(t)}")
-        unknown = sorted(set(t) - allowed)
+            self.fail(f"{key}: expected a table, got {type_name(t)}")
+        unknown = sorted(set(t) - allowed) if allowed is not None else []
         if unknown:
             self.fail(f"{key}.{unknown[0]}: unknown key (expected {', '.join(sorted(allowed))})")
         return t
-
-    def string(self, x, key: str) -> str:
-        if not isinstance(x, str) or not x:
-            self.fail(f"{key}: expected a non-empty string, got {_type_name(x)}")
-        return x
-
-    def value(self, x, key: str, spec: Spec):
-        """``x`` checked against ``spec`` (see :class:`Spec`)."""
-        if spec.kind == "boolean":
-            if not isinstance(x, bool):
-                self.fail(f"{key}: expected a boolean, got {_type_name(x)}")
-            return x
-        if spec.kind == "string":
-            if spec.choices is not None and not isinstance(x, str):
-                self.fail(f"{key}: expected one of {', '.join(spec.choices)}, got {_type_name(x)}")
-            x = self.string(x, key)
-            if spec.choices is not None and x not in spec.choices:
-                self.fail(f"{key}: expected one of {', '.join(spec.choices)}, got {x!r}")
-            return x
-        if spec.kind == "integer":
-            x = self.integer(x, key, lo=-math.inf if spec.lo is None else spec.lo)
-        else:
-            x = self.number(x, key, lo=spec.lo, lo_open=spec.lo_open)
-        if spec.hi is not None and x > spec.hi:
-            low = "" if spec.lo is None else f"{'(' if spec.lo_open else '['}{spec.lo:g}, "
-            self.fail(f"{key}: must be {'in ' + low if low else '<= '}{spec.hi:g}{']' if low else ''}, got {x:g}")
-        if spec.multiple_of and x % spec.multiple_of:
-            self.fail(f"{key}: must be a multiple of {spec.multiple_of}, got {x}")
-        return x
-
-    def number(self, x, key: str, lo=None, lo_open=False) -> float:
-        if not isinstance(x, (int, float)) or isinstance(x, bool):
-            self.fail(f"{key}: expected a number, got {_type_name(x)}")
-        if not math.isfinite(x):
-            self.fail(f"{key}: expected a finite number, got {x}")
-        if lo is not None and (x <= lo if lo_open else x < lo):
-            self.fail(f"{key}: must be {'>' if lo_open else '>='} {lo:g}, got {x:g}")
-        return float(x)
-
-    def integer(self, x, key: str, lo: int) -> int:
-        if not isinstance(x, int) or isinstance(x, bool):
-            self.fail(f"{key}: expected an integer, got {_type_name(x)}")
-        if x < lo:
-            self.fail(f"{key}: must be >= {lo:g}, got {x}")
-        return x
-
-    def positive_vector(self, x, key: str, n: int) -> tuple[float, ...]:
-        if not isinstance(x, list) or len(x) != n:
-            got = f"an array of {len(x)}" if isinstance(x, list) else _type_name(x)
-            self.fail(f"{key}: expected an array of {n} numbers, got {got}")
-        return tuple(self.number(v, f"{key}[{i}]", lo=0.0, lo_open=True) for i, v in enumerate(x))
 
     def file(self, x, key: str) -> pathlib.Path:
         p = pathlib.Path(self.string(x, key))
@@ -264,18 +189,13 @@ class _Reader:
         return p.resolve()
 
 
-def _make_ik_config(cls, overrides: dict):
-    return cls()._replace(**overrides) if hasattr(cls, "_replace") else dataclasses.replace(cls(), **overrides)
-
-
 def _ik_overrides(r: _Reader, table: dict) -> dict:
     """Validate ``[ik]`` against :data:`IK_SPECS` (a field without one: its default's type)."""
     if not table:
         return {}
-    from ._ik import IKConfig
+    from ._ik import IKConfig, _check_config
 
-    default = IKConfig()
-    fields = default._asdict() if hasattr(default, "_asdict") else dataclasses.asdict(default)
+    fields = IKConfig()._asdict()
     out = {}
     for key, value in table.items():
         if key not in fields:
@@ -293,18 +213,34 @@ def _ik_overrides(r: _Reader, table: dict) -> dict:
         elif isinstance(ref, str):
             value = r.string(value, where)
         elif ref is None:
-            if isinstance(value, (int, float)) and not isinstance(value, bool):
+            if is_number(value):
                 value = r.number(value, where)
         elif type(value) is not type(ref):
-            r.fail(f"{where}: expected {_type_name(ref)}, got {_type_name(value)}")
+            r.fail(f"{where}: expected {type_name(ref)}, got {type_name(value)}")
         out[key] = value
-    from ._ik import _check_config
-
     try:
-        _check_config(_make_ik_config(IKConfig, out))
+        _check_config(IKConfig()._replace(**out))
     except (TypeError, ValueError) as e:
         r.fail(f"ik: {str(e).splitlines()[0]}")
     return out
+
+
+def optimizer_settings(table: Mapping[str, Any], path) -> OptimizerSettings:
+    """The :class:`OptimizerSettings` of a file's ``[optimizer]`` table: every key checked
+    against :data:`jaxseq._settings.OPTIMIZER_SPECS` (a :class:`ConfigError` naming
+    ``path`` and the key); keys it does not set take the pipeline's defaults."""
+    r = _Reader(pathlib.Path(path))
+    fields = {f.name: f for f in dataclasses.fields(OptimizerSettings)}
+    kw = {}
+    for key, val in table.items():
+        if key not in fields:
+            r.fail(f"optimizer.{key}: unknown key (expected {', '.join(fields)})")
+        val = r.value(val, f"optimizer.{key}", OPTIMIZER_SPECS[key])
+        kw[key] = type(fields[key].default)(val)
+    pipeline = kw.get("pipeline", OptimizerSettings.pipeline)
+    for key, val in PIPELINE_DEFAULTS.get(pipeline, {}).items():
+        kw.setdefault(key, val)
+    return OptimizerSettings(**kw).check(r.fail)
 
 
 def _freeze(x):
@@ -315,29 +251,22 @@ def _freeze(x):
     return x
 
 
-def load_config(path) -> Config:
-    """Load and validate an experiment TOML file (schema in this module's docstring)."""
-    path = pathlib.Path(path)
-    r = _Reader(path)
-    data = r.toml("config", SECTIONS | TOP_SCALARS)
-    name = r.string(data.get("name", path.stem), "name")
-    metric = r.value(data.get("metric", "time"), "metric", Spec("string", choices=tuple(METRICS)))
-    seed = r.integer(data.get("seed", 0), "seed", lo=0)
-
+def _instance(r: _Reader, data: dict):
+    """``[instance]``: the instance file and the window override (or None)."""
     inst = r.table(data, "instance", INSTANCE_KEYS)
     if "path" not in inst:
         r.fail("instance.path: missing")
     instance = r.file(inst["path"], "instance.path")
     window = None
     if "window_deg" in inst:
-        try:
-            w = parse_window(inst["window_deg"], "instance.window_deg", _raise_plain)
-        except _PlainError as e:
-            r.fail(str(e))
+        w = parse_window(inst["window_deg"], "instance.window_deg", r.fail)
         window = tuple((float(lo), float(hi)) for lo, hi in w)
+    return instance, window
 
+
+def _stop(r: _Reader, data: dict) -> StopRule:
     st = r.table(data, "stop", STOP_KEYS)
-    stop = StopRule(
+    return StopRule(
         max_iterations=r.integer(st["max_iterations"], "stop.max_iterations", lo=1)
         if "max_iterations" in st else StopRule.max_iterations,
         max_time_s=r.number(st["max_time_s"], "stop.max_time_s", lo=0.0, lo_open=True)
@@ -345,15 +274,12 @@ def load_config(path) -> Config:
         rel_tol=r.number(st["rel_tol"], "stop.rel_tol", lo=0.0) if "rel_tol" in st else StopRule.rel_tol,
     )
 
-    ik_table = data.get("ik", {})
-    if not isinstance(ik_table, dict):
-        r.fail(f"ik: expected a table, got {_type_name(ik_table)}")
-    ik = _ik_overrides(r, ik_table)
 
+def _robot(r: _Reader, data: dict) -> RobotSettings:
     rb = r.table(data, "robot", ROBOT_KEYS)
     if "a_max_deg_s2" in rb and "accel_time_s" in rb:
         r.fail("robot.accel_time_s: give robot.a_max_deg_s2 or robot.accel_time_s, not both")
-    robot = RobotSettings(
+    return RobotSettings(
         model=r.file(rb["model"], "robot.model") if "model" in rb else None,
         v_max_deg_s=r.positive_vector(rb["v_max_deg_s"], "robot.v_max_deg_s", 6) if "v_max_deg_s" in rb else None,
         a_max_deg_s2=r.positive_vector(rb["a_max_deg_s2"], "robot.a_max_deg_s2", 6)
@@ -362,46 +288,39 @@ def load_config(path) -> Config:
         if "accel_time_s" in rb else None,
     )
 
-    out = r.table(data, "output", OUTPUT_KEYS)
-    output_dir = pathlib.Path(r.string(out.get("dir", f"runs/{name}"), "output.dir"))
 
+def _collision(r: _Reader, data: dict) -> CollisionSettings:
     co = r.table(data, "collision", COLLISION_KEYS)
     for key in ("enabled", "self"):
         if key in co:
             r.value(co[key], f"collision.{key}", Spec("boolean"))
-    collision = CollisionSettings(
+    return CollisionSettings(
         enabled=co.get("enabled", CollisionSettings.enabled),
         margin_m=r.number(co["margin_m"], "collision.margin_m", lo=0.0) if "margin_m" in co
         else CollisionSettings.margin_m,
         self_check=co.get("self", CollisionSettings.self_check),
     )
 
-    opt = data.get("optimizer", {})
-    if not isinstance(opt, dict):
-        r.fail(f"optimizer: expected a table, got {_type_name(opt)}")
 
-    return Config(
-        path=path,
-        name=name,
-        metric=metric,
-        seed=seed,
-        instance=instance,
-        window_deg=window,
-        stop=stop,
-        ik=_freeze(ik),
-        robot=robot,
-        output_dir=output_dir,
-        optimizer=_freeze(opt),
-        collision=collision,
-    )
-
-
-class _PlainError(Exception):
-    pass
+def load_config(path) -> Config:
+    """Load and validate an experiment TOML file (schema in this module's docstring)."""
+    path = pathlib.Path(path)
+    r = _Reader(path)
+    data = r.toml("config", SECTIONS | TOP_SCALARS)
+    name = r.string(data.get("name", path.stem), "name")
+    metric = r.value(data.get("metric", "time"), "metric", Spec("string", choices=tuple(METRICS)))
+    seed = r.integer(data.get("seed", 0), "seed", lo=0)
+    instance, window = _instance(r, data)
+    stop = _stop(r, data)
+    ik = _ik_overrides(r, r.table(data, "ik"))
+    robot = _robot(r, data)
+    out = r.table(data, "output", OUTPUT_KEYS)
+    output_dir = pathlib.Path(r.string(out.get("dir", f"runs/{name}"), "output.dir"))
+    collision = _collision(r, data)
+    opt = r.table(data, "optimizer")
+    return Config(path=path, name=name, metric=metric, seed=seed, instance=instance, window_deg=window, stop=stop,
+                  ik=_freeze(ik), robot=robot, output_dir=output_dir, optimizer=_freeze(opt), collision=collision)
 
 
-def _raise_plain(msg: str):
-    raise _PlainError(msg)
-
-
-__all__ = ["CollisionSettings", "Config", "ConfigError", "RobotSettings", "Spec", "StopRule", "load_config"]
+__all__ = ["CollisionSettings", "Config", "ConfigError", "RobotSettings", "Spec", "StopRule", "load_config",
+           "optimizer_settings"]

@@ -71,7 +71,8 @@ class Feasibility(NamedTuple):
 
 
 @functools.partial(jax.jit, static_argnames=("robot",))
-def _free(robot, q, coll):
+def free_of_collision(robot, q, coll):
+    """``(*b)`` bool: ``q (*b, 6)`` rad keeps the margin of ``coll`` (the Stage-3 rule), jitted."""
     return robot_collision_free(robot, q, coll)
 
 
@@ -98,7 +99,7 @@ def why_infeasible(robot, problem: Problem, collision, p, R, q, valid) -> str:
     """Why no joint vector is feasible at goals ``p (m, 3)`` m, ``R (m, 3, 3)`` whose IK
     solutions are ``q (m, K, 6)`` rad with ``valid (m, K)`` (reached, in range): one phrase.
 
-    ``collision``: the run's :class:`~jaxseq._config.CollisionSettings` (None: no check).
+    ``collision``: the run's :class:`~jaxseq.CollisionSettings` (None: no check).
     """
     q, valid = np.asarray(q, np.float64), np.asarray(valid, bool)
     if valid.any():
@@ -132,9 +133,9 @@ def task_feasibility(robot, problem: Problem, ik_config: Optional[_ik.IKConfig] 
     """Feasibility of every task at ``n_k`` evenly spaced k (module docstring); raises a
     one-line :class:`ProblemError` for a task feasible nowhere.
 
-    ``collision``: the run's :class:`~jaxseq._config.CollisionSettings` (None or disabled:
+    ``collision``: the run's :class:`~jaxseq.CollisionSettings` (None or disabled:
     no collision check), ``coll_arrays`` its traced arrays when the caller has built them
-    (:func:`jaxseq._optimize.collision_arrays`).  ``ik_config``: the run's IK settings (the
+    (:func:`jaxseq.collision_arrays`).  ``ik_config``: the run's IK settings (the
     window grid shares the grid start's compiled IK, chunks of ``ik_chunk`` poses).
     """
     if ik_config is None:
@@ -143,7 +144,7 @@ def task_feasibility(robot, problem: Problem, ik_config: Optional[_ik.IKConfig] 
         collision = None
     dtype = problem.tasks.coeffs.dtype
     if collision is not None and coll_arrays is None:
-        from ._optimize import collision_arrays
+        from ._arrays import collision_arrays
 
         coll_arrays = collision_arrays(problem, collision, dtype)
     k = np.arange(n_k) / n_k
@@ -154,7 +155,7 @@ def task_feasibility(robot, problem: Problem, ik_config: Optional[_ik.IKConfig] 
     sols = on_task_rows(lambda p, R: _ik.ik_solve(robot, p, R, base_config(ik_config)), n, p, R)
     valid = np.asarray(sols.valid)
     free = valid if collision is None else valid & np.asarray(on_task_rows(
-        lambda q: _free(robot, q, coll_arrays), n, sols.q))
+        lambda q: free_of_collision(robot, q, coll_arrays), n, sols.q))
     middle = free.any(-1)
     mid = np.asarray(window_middle(problem.tasks), np.float64)
     abc = np.where(middle[..., None], mid[:, None, :], np.nan)
@@ -213,10 +214,10 @@ def check_home(robot, problem: Problem, collision=None, coll_arrays: Optional[Co
     if collision is None or not collision.enabled:
         return
     if coll_arrays is None:
-        from ._optimize import collision_arrays
+        from ._arrays import collision_arrays
 
         coll_arrays = collision_arrays(problem, collision, problem.tasks.coeffs.dtype)
-    if not bool(_free(robot, jnp.asarray(home[None], problem.tasks.coeffs.dtype), coll_arrays)[0]):
+    if not bool(free_of_collision(robot, jnp.asarray(home[None], problem.tasks.coeffs.dtype), coll_arrays)[0]):
         from ._scene import closest_pair
 
         dist, g1, g2 = closest_pair(robot, problem.environment, home, collision.self_check)

@@ -66,11 +66,11 @@ import numpy as np
 
 from . import _ik
 from ._configuration import base_config, candidate_set
-from ._entry_points import EntryPoints, ProblemArrays, tour_cost
+from ._entry_points import EntryPoints, ProblemArrays
 from ._goal import entry_goal
 from ._initial import FeatureCost
 from ._layered_dp import cyclic_layered_dp
-from ._objective import Objective
+from ._objective import Objective, tour_objective
 
 # Node count bucket of a packed layer: repeated problems of similar size reuse the DP's
 # compilations (its jit cache is keyed on shapes).
@@ -281,11 +281,6 @@ def _one_round(robot, prob, ik_config, objective, grid, k_centre, abc_centre, r:
     return _Round(float(res.cost), eps, counts, G, ik_s, dp_s)
 
 
-@functools.partial(jax.jit, static_argnames=("objective",))
-def _tour_objective(objective: Objective, prob: ProblemArrays, eps: EntryPoints):
-    return tour_cost(prob, eps, objective.pair_cost(prob))
-
-
 def global_initial_solution(robot, prob: ProblemArrays, eps_paper: EntryPoints, objective: Objective,
                             ik_config: _ik.IKConfig, grid: GridSettings = GridSettings(),
                             return_info: bool = False):
@@ -293,7 +288,7 @@ def global_initial_solution(robot, prob: ProblemArrays, eps_paper: EntryPoints, 
 
     Args:
       robot: :class:`jaxseq.Robot` (static).
-      prob: the problem in tour order (:func:`jaxseq._optimize.problem_arrays`).
+      prob: the problem in tour order (:func:`jaxseq.problem_arrays`).
       eps_paper: the paper's initial entry points ``(n, ...)`` (anchor of the k grid, and
         the fallback: the result is never worse than it under ``objective``).
       objective: minimised cost (its pair cost drives the DP).
@@ -320,8 +315,8 @@ def global_initial_solution(robot, prob: ProblemArrays, eps_paper: EntryPoints, 
             best = rd
         k_centre = np.asarray(best.eps.k, np.float64)
         abc_centre = np.asarray(best.eps.abc, np.float64)
-    cost = float(_tour_objective(objective, prob, best.eps))
-    paper_cost = float(_tour_objective(objective, prob, eps_paper))
+    cost = float(tour_objective(objective, prob, best.eps))
+    paper_cost = float(tour_objective(objective, prob, eps_paper))
     if cost <= paper_cost:
         eps, source, out_cost = best.eps, "grid", cost
     else:

@@ -1,21 +1,30 @@
-"""The paper's initial solution (section IV, "Initialization").
+"""The paper's initial solution (section IV, "Initialization"): :func:`initial_solution`.
 
 Order and Cartesian entry points come from :func:`jaxseq._cih.cih_tour` (CIH + 2-opt on
-T-space distances); orientations sit at the window middles (the caller builds the goal
-poses); configurations are the exact cheapest closed tour through the layered graph of
-every entry point's IK solutions, :func:`initial_configurations` below (the paper uses
-Dijkstra; the layered DP of :mod:`jaxseq._layered_dp` is exact for the closed tour).
+T-space distances); orientations sit at the window middles; configurations are the exact
+cheapest closed tour through the layered graph of every entry point's IK solutions,
+:func:`initial_configurations` below (the paper uses Dijkstra; the layered DP of
+:mod:`jaxseq._layered_dp` is exact for the closed tour).
 """
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from typing import Callable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from . import _ik
+from ._arrays import collision_arrays, problem_arrays
+from ._buckets import on_task_rows
 from ._cih import CIHResult, cih_tour
+from ._configuration import base_config, probe_goal
+from ._contour import positions, window_middle
+from ._entry_points import EntryPoints, ProblemArrays
 from ._layered_dp import DPResult, cyclic_layered_dp
+from ._problem import Problem, ProblemError
+from ._settings import CollisionSettings
 
 # (q_from (..., 6), q_to (..., 6), p_from (..., 3), p_to (..., 3)) -> (...), element-wise,
 # e.g. ``lambda qf, qt, pf, pt: _metrics.pair_cost("time", qf, qt, pf, pt, v_max, a_max)``.
@@ -79,4 +88,110 @@ def initial_configurations(
     return res.choice, res.cost
 
 
-__all__ = ["CIHResult", "cih_tour", "initial_configurations"]
+_positions = jax.jit(positions)  # contour points (n, S, 3) m of tasks (n, 1) at k (1, S)
+
+
+class StartDeviation(NamedTuple):
+    """A task whose paper start leaves the window middle (README): at its CIH entry point
+    ``k`` the middle ``middle_deg`` is infeasible (``why``), so the start takes the
+    feasible orientation nearest to it, ``abc_deg`` (a, b, c in degrees)."""
+
+    task: str
+    k: float
+    abc_deg: tuple
+    middle_deg: tuple
+    why: str
+
+    def describe(self) -> str:
+        fmt = lambda v: "(" + ", ".join(f"{x:.1f}" for x in v) + ")"
+        return f"task {self.task!r} at k {self.k:.4f}: abc {fmt(self.abc_deg)} deg, not the middle {fmt(self.middle_deg)} ({self.why})"
+
+
+class InitialSolution(NamedTuple):
+    """The paper's initial solution (:func:`initial_solution`), tour order."""
+
+    order: np.ndarray  # (n,) task indices
+    prob: ProblemArrays
+    eps: EntryPoints
+    removed: int  # colliding joint vectors the initial DP's check removed (variants included)
+    deviations: tuple  # of StartDeviation, tour order
+
+
+def initial_solution(robot, problem: Problem, rba, samples: int = 64,
+                     collision: Optional[CollisionSettings] = None, ik_chunk: int = 2048) -> InitialSolution:
+    """The paper's baseline on the feasible part of every window.
+
+    Order and entry k by CIH + 2-opt over the contour points at ``samples`` evenly spaced k
+    where the window middle is feasible (:func:`jaxseq._feasibility.task_feasibility`: in
+    range, collision-free under ``collision``); a task whose middle is feasible at no k
+    offers CIH the k where some orientation of its window is, and starts at the feasible
+    orientation nearest to the middle there (a :class:`StartDeviation`).  Configurations by
+    the closed layered DP.  ``rba``: the :class:`~jaxseq.RubberBand` whose IK settings and
+    objective the start uses; ``collision``: the validity check (None: none); ``ik_chunk``:
+    poses per IK call of the window search.  Raises :class:`~jaxseq.ProblemError` (one
+    line) for a task feasible nowhere in its window.
+    """
+    from ._feasibility import middle_reason, task_feasibility  # _feasibility imports the grid DP, which imports this
+
+    dtype = problem.tasks.coeffs.dtype
+    coll = None if collision is None else collision_arrays(problem, collision, dtype)
+    feas = task_feasibility(robot, problem, rba.ik, collision, coll, samples, ik_chunk)
+    pts = np.asarray(_positions(problem.tasks, jnp.arange(problem.n_tasks)[:, None],
+                                jnp.asarray(feas.k, dtype)[None, :]))
+    # CIH sees the k with a feasible middle; only a task without one sees its other feasible k
+    cand_ok = np.where(feas.middle.any(1, keepdims=True), feas.middle, feas.feasible)
+    idx = [np.flatnonzero(cand_ok[t]) for t in range(problem.n_tasks)]
+    cih = cih_tour([pts[t][idx[t]] for t in range(problem.n_tasks)], problem.sequence)
+    order = np.asarray(cih.order)
+    s = np.array([idx[t][cih.entry_idx[t]] for t in order])
+    abc = feas.abc[order, s]
+    prob = problem_arrays(problem, robot, order)._replace(collision=coll)  # coll: built once, above
+    eps, removed = initial_entry_points(robot, rba.ik, rba.objective, prob, jnp.asarray(feas.k[s], dtype),
+                                        jnp.asarray(abc, dtype))
+    mid = np.degrees(np.asarray(window_middle(problem.tasks), np.float64))
+    deviations = tuple(
+        StartDeviation(problem.task_names[t], float(feas.k[si]), tuple(np.degrees(abc[i]).tolist()),
+                       tuple(mid[t].tolist()), middle_reason(robot, problem, collision, feas, t, si))
+        for i, (t, si) in enumerate(zip(order, s)) if not feas.middle[t, si])
+    return InitialSolution(order, prob, eps, removed, deviations)
+
+
+@jax.jit
+def entry_goals(prob: ProblemArrays, k, abc):
+    """Flange goals ``(p (n, 3) m, R (n, 3, 3))`` of entry points ``k (n,)``, ``abc (n, 3)`` rad
+    of the tour's tasks, from the fused kernel the stages evaluate."""
+    return probe_goal(prob, jnp.arange(k.shape[0], dtype=jnp.int32), k, abc)
+
+
+def initial_entry_points(robot, ik_config, objective, prob: ProblemArrays, k, abc):
+    """Entry points at ``k (n,)`` / ``abc (n, 3)`` rad with the DP's configurations, and the
+    number of colliding joint vectors (variants included) the DP was not offered.
+    Raises :class:`~jaxseq.ProblemError` for an entry point without a collision-free
+    IK solution."""
+    from ._feasibility import free_of_collision
+
+    n = int(k.shape[0])
+    p, R = entry_goals(prob, k, abc)
+    base = on_task_rows(lambda p, R: _ik.ik_solve(robot, p, R, base_config(ik_config)), n, p, R)
+    variants = lambda b: (on_task_rows(lambda b: _ik.add_2pi_variants(robot, b, ik_config.max_solutions), n, b)
+                          if ik_config.include_2pi else b)
+    checked = base
+    if prob.collision is not None:
+        # the 2pi variants share their base branch's geometry: check the base branches only
+        free = on_task_rows(lambda q: free_of_collision(robot, q, prob.collision), n, base.q)
+        checked = base._replace(valid=base.valid & free)
+    sols = variants(checked)
+    removed = 0 if prob.collision is None else int(jnp.sum(variants(base).valid)) - int(jnp.sum(sols.valid))
+    if not bool(jnp.all(jnp.any(sols.valid, axis=-1))):
+        raise ProblemError(f"initial solution: entry point {int(jnp.argmin(jnp.any(sols.valid, -1)))} "
+                           "has no collision-free IK solution")
+    pair = objective.static_pair_cost(prob.v_max, prob.a_max)
+    home = prob.home_q if bool(prob.has_home) else None
+    p_home = prob.home_p if home is not None else None
+    choice, _ = initial_configurations(sols.q, sols.valid, p, pair, home, p_home)
+    q = jnp.take_along_axis(sols.q, jnp.asarray(choice)[:, None, None], axis=1)[:, 0]
+    return EntryPoints(k, abc, q, p, base.q, base.valid), removed
+
+
+__all__ = ["CIHResult", "InitialSolution", "StartDeviation", "cih_tour", "entry_goals", "initial_configurations",
+           "initial_entry_points", "initial_solution"]

@@ -21,6 +21,7 @@ surrogate's, and a step is kept only if it also leaves the exact objective
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -147,6 +148,30 @@ def tour_metrics(prob, eps):
     from ._entry_points import tour_cost  # local: _entry_points is a leaf module
 
     return tuple(tour_cost(prob, eps, Objective(m).pair_cost(prob)) for m in _metrics.METRICS)
+
+
+def exact_costs(objective: Objective, prob, eps):
+    """Exact ``(objective, tspace, cspace, time)`` of one tour, each ``()``: the costs of
+    record.  Traceable."""
+    from ._entry_points import tour_cost
+
+    return (tour_cost(prob, eps, objective.pair_cost(prob)), *tour_metrics(prob, eps))
+
+
+# The jitted tour costs every host loop calls (the one home: the global DP's fallback, the
+# polish's accept, the start's metrics of record).
+@functools.partial(jax.jit, static_argnames=("objective",))
+def tour_objective(objective: Objective, prob, eps) -> jax.Array:
+    """``()``: the tour's cost under ``objective`` (its pair cost, surrogate included)."""
+    from ._entry_points import tour_cost
+
+    return tour_cost(prob, eps, objective.pair_cost(prob))
+
+
+@jax.jit
+def exact_metrics(prob, eps):
+    """:func:`tour_metrics`, jitted."""
+    return tour_metrics(prob, eps)
 
 
 class _Limits(NamedTuple):

@@ -51,7 +51,7 @@ from ._contour import frame_terms, gather_pieces
 from ._entry_points import EntryPoints, ProblemArrays, tour_cost
 from ._goal import goal_terms
 from ._kinematics import fk, fk_jacobian
-from ._objective import Objective
+from ._objective import Objective, tour_objective
 
 
 class PolishSettings(NamedTuple):
@@ -270,11 +270,6 @@ def _starts(settings: PolishSettings, window, z0, q0):
     return z, jnp.broadcast_to(q0, (R,) + q0.shape)
 
 
-@functools.partial(jax.jit, static_argnames=("objective",))
-def _exact_cost(objective, prob, eps):
-    return tour_cost(prob, eps, objective.pair_cost(prob))
-
-
 @functools.partial(jax.jit, static_argnames=("robot", "ik_config"))
 def _finish(robot, ik_config, prob, eps, k, abc, q):
     """The polished tour as :class:`EntryPoints`: goals from the fused kernel (what the
@@ -313,7 +308,7 @@ def polish(robot, prob: ProblemArrays, eps: EntryPoints, objective: Objective, i
     exact = objective.exact()
     smooth = objective.smooth(settings.temperature)
     window = prob.tasks.window
-    cost_in = float(_exact_cost(exact, prob, eps))
+    cost_in = float(tour_objective(exact, prob, eps))
     z, q = _starts(settings, window, to_z(window, eps.k, eps.abc), eps.q)
     opt = _optimizer(settings)
     Rn = settings.restarts
@@ -342,7 +337,7 @@ def polish(robot, prob: ProblemArrays, eps: EntryPoints, objective: Objective, i
             break
         k, abc = from_z(window, carry.best_z[r])
         cand, ok = _finish(robot, ik_config, prob, eps, k, abc, carry.best_q[r])
-        cost = float(_exact_cost(exact, prob, cand))
+        cost = float(tour_objective(exact, prob, cand))
         if bool(ok) and cost < cost_in:  # the fused kernel's goal agrees: accept
             out, info = cand, PolishInfo(True, cost_in, cost, int(r), steps, 0.0)
             break

@@ -1,12 +1,12 @@
 """``jaxseq run CONFIG --reference``: the paper pipeline's initial solution, then
 :mod:`jaxseq.reference` (sequential NumPy, closed-form IK) as the rubber band.
 
-The start is the JAX run's (:func:`jaxseq._optimize.start`: CIH + 2-opt, window middles,
+The start is the JAX run's (:func:`jaxseq._pipeline.start`: CIH + 2-opt, window middles,
 the layered DP, with the config's collision check), so the two engines can be compared
 from the same entry points; the loop is the reference's with the same settings
 (:meth:`jaxseq.reference.ReferenceSettings.from_rubber_band`), the same validity rule
 (:class:`jaxseq.reference.ClearanceRule`: the collision model's pairs, MuJoCo's C
-distances) and the same stopping rules.  The result is a :class:`jaxseq._optimize.Result`
+distances) and the same stopping rules.  The result is a :class:`jaxseq.Result`
 with ``engine = "reference"``, written by the same report code.
 """
 
@@ -17,9 +17,11 @@ from typing import Callable, NamedTuple, Optional
 import numpy as np
 
 from . import reference
-from ._config import CollisionSettings, ConfigError
+from ._config import ConfigError  # --reference refuses in the CLI's one-line form
 from ._ik import IKConfig
-from ._optimize import OptimizerSettings, Result, start
+from ._pipeline import start
+from ._result import Result
+from ._settings import CollisionSettings, OptimizerSettings
 from ._phases import Phases
 from ._rubber_band import RubberBand, Status
 

@@ -196,7 +196,7 @@ def table_compare(title: str, initial: dict, paper, jaxseq, timing: str) -> str:
     """Table I for two runs of the same experiment: rows T-space / Time / C-space; columns
     initial (the paper's initial solution, the reference of every %), paper final and %,
     jaxseq grid-DP start and %, jaxseq final and %.  ``paper``, ``jaxseq``: :class:`Result`
-    (their :attr:`~jaxseq._optimize.Result.phases` give each run's time); ``timing``: the
+    (their :attr:`~jaxseq.Result.phases` give each run's time); ``timing``: the
     command's breakdown (:meth:`jaxseq._phases.Phases.line`)."""
     start = jaxseq.initial
     head = (f"{'Metric':<18}{'initial':>10}{'paper final':>14}{'%':>8}{'jaxseq grid DP':>16}{'%':>8}"
@@ -462,7 +462,7 @@ def reported_entry_points(robot, problem, order, task_names, eps) -> list:
 
 
 def result_summary(result, robot, extra: dict | None = None):
-    """Validated ``(summary dict, entry-point records)`` of a :class:`jaxseq._optimize.Result`."""
+    """Validated ``(summary dict, entry-point records)`` of a :class:`jaxseq.Result`."""
     names = result.task_names
     records = reported_entry_points(robot, result.problem, result.order, names, result.final_eps)
     check_clearance(robot, result.problem, result.collision, names, np.asarray(result.final_eps.q), records)
@@ -526,13 +526,17 @@ def result_files(result, robot, title: str, extra: dict | None = None) -> dict:
     return {name: data for name, data in files.items() if data is not None}
 
 
-def write_run(result, out_dir, robot=None, title: str | None = None) -> list:
-    """Write a :class:`~jaxseq._optimize.Result` as ``jaxseq run`` does: ``summary.json``,
+def write_run(result, out_dir, robot=None, title: str | None = None, *, summary_extra: dict | None = None,
+              extra_files: dict | None = None, on_removed=None) -> list:
+    """Write a :class:`~jaxseq.Result` as ``jaxseq run`` does: ``summary.json``,
     ``history.csv``, ``tour.png`` and ``convergence.png`` (when something iterated) into
     ``out_dir``, validated first (:func:`result_summary`; :class:`ResultError`, nothing
     written, when a check fails) and swapped in whole (:func:`jaxseq._outdir.write_outputs`;
     files of an earlier run there are replaced).  ``robot``: the model the result was
-    optimised with (default: :func:`jaxseq.load_robot`'s).  Returns the paths written;
+    optimised with (default: :func:`jaxseq.load_robot`'s).  ``summary_extra``: keys added
+    to ``summary.json``; ``extra_files``: ``{name: str | bytes | callable}`` written beside
+    (a callable is called after the run's files are rendered); ``on_removed(names)``:
+    told the files of an earlier run the swap removed.  Returns the paths written;
     ``jaxseq export`` / ``jaxseq render`` take ``out_dir`` as their RUN_DIR."""
     import pathlib
 
@@ -542,6 +546,10 @@ def write_run(result, out_dir, robot=None, title: str | None = None) -> list:
     out_dir = pathlib.Path(out_dir)
     if title is None:
         title = f"{result.problem.name}: min {result.objective.describe()} ({result.pipeline} pipeline)"
-    files = result_files(result, robot, title)
-    write_outputs(out_dir, files, keep=())
+    files = result_files(result, robot, title, extra=summary_extra)
+    for name, data in (extra_files or {}).items():
+        files[name] = data() if callable(data) else data
+    removed = write_outputs(out_dir, files, keep=())
+    if on_removed is not None:
+        on_removed(removed)
     return [out_dir / name for name in files]

@@ -24,7 +24,7 @@ A missing window axis takes the angle's range from the base's ``instance.window_
 robot and optimizer come from the base) form one batch; windows, tool length,
 instance and seed are traced and share it.
 
-Seeds: seed 0 starts a cell from the paper's initial solution (:func:`jaxseq._optimize
+Seeds: seed 0 starts a cell from the paper's initial solution (:func:`jaxseq._pipeline
 .start`), exactly what ``jaxseq run`` starts from.  Seed ``s > 0`` perturbs it with a
 draw of ``numpy.random.default_rng(s)``: every entry point's ``k`` moves by a uniform
 offset in ``[-0.1, 0.1)`` (wrapped) and its ``(a, b, c)`` is drawn uniformly inside the
@@ -59,7 +59,8 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from ._config import Config, ConfigError, _Reader, _type_name, load_config
+from ._config import Config, ConfigError, _Reader, load_config
+from ._validate import type_name
 from ._metrics import METRICS
 from ._outdir import claim_output, write_file_atomic, write_outputs
 
@@ -117,9 +118,7 @@ class SweepConfig:
         return h.hexdigest()
 
     def settings(self):
-        from ._optimize import OptimizerSettings
-
-        return OptimizerSettings.from_table(self.base.optimizer, str(self.base.path))
+        return self.base.settings()
 
     @property
     def collision(self):
@@ -136,7 +135,7 @@ def _axis(r: _Reader, grid: dict, key: str, item: Callable) -> list | None:
         return None
     vals = grid[key]
     if not isinstance(vals, list) or not vals:
-        r.fail(f"grid.{key}: expected a non-empty array, got {_type_name(vals)}")
+        r.fail(f"grid.{key}: expected a non-empty array, got {type_name(vals)}")
     return [item(v, f"grid.{key}[{j}]") for j, v in enumerate(vals)]
 
 
@@ -149,9 +148,7 @@ def load_sweep(path) -> SweepConfig:
     if "base" not in data:
         r.fail("base: missing (the experiment config the cells start from)")
     base = load_config(r.file(data["base"], "base"))
-    from ._optimize import OptimizerSettings
-
-    if OptimizerSettings.from_table(base.optimizer, str(base.path)).polish:
+    if base.settings().polish:
         # the batch runs the rubber band only; a silently skipped polish would make cells
         # disagree with `jaxseq run` of the same config
         r.fail(f"base: {base.path.name} turns optimizer.polish on, which sweeps do not run; "
@@ -168,7 +165,7 @@ def load_sweep(path) -> SweepConfig:
 
     def c_range(v, where):
         if not isinstance(v, list) or len(v) != 2:
-            r.fail(f"{where}: expected [lower, upper] in degrees, got {_type_name(v)}")
+            r.fail(f"{where}: expected [lower, upper] in degrees, got {type_name(v)}")
         lo, hi = r.number(v[0], f"{where}[0]"), r.number(v[1], f"{where}[1]")
         if lo > hi:
             r.fail(f"{where}: lower {lo:g} > upper {hi:g}")
@@ -212,7 +209,8 @@ def seeded_start(robot, rba, prob, eps0, seed: int):
         return eps0
     import jax.numpy as jnp
 
-    from ._optimize import _free, _goals, _initial_entry_points
+    from ._feasibility import free_of_collision
+    from ._initial import entry_goals, initial_entry_points
     from . import _ik
     from ._configuration import base_config
 
@@ -222,14 +220,14 @@ def seeded_start(robot, rba, prob, eps0, seed: int):
     win = np.asarray(prob.tasks.window, np.float64)  # (n, 3, 2) rad
     k = np.mod(np.asarray(eps0.k, np.float64) + rng.uniform(-SEED_DK, SEED_DK, n), 1.0)
     abc = win[:, :, 0] + rng.uniform(0.0, 1.0, (n, 3)) * (win[:, :, 1] - win[:, :, 0])
-    p, R = _goals(prob, jnp.asarray(k, dtype), jnp.asarray(abc, dtype))
+    p, R = entry_goals(prob, jnp.asarray(k, dtype), jnp.asarray(abc, dtype))
     base = _ik.ik_solve(robot, p, R, base_config(rba.ik))
-    valid = base.valid if prob.collision is None else base.valid & _free(robot, base.q, prob.collision)
+    valid = base.valid if prob.collision is None else base.valid & free_of_collision(robot, base.q, prob.collision)
     reach = np.asarray(valid.any(-1))  # reachable AND collision-free
     k = np.where(reach, k, np.asarray(eps0.k, np.float64))
     abc = np.where(reach[:, None], abc, np.asarray(eps0.abc, np.float64))
-    return _initial_entry_points(robot, rba.ik, rba.objective, prob, jnp.asarray(k, dtype),
-                                 jnp.asarray(abc, dtype))[0]
+    return initial_entry_points(robot, rba.ik, rba.objective, prob, jnp.asarray(k, dtype),
+                                jnp.asarray(abc, dtype))[0]
 
 
 def _start_key(cell: Cell, rba, settings) -> tuple:
@@ -245,12 +243,13 @@ def _start_key(cell: Cell, rba, settings) -> tuple:
 def cell_starts(sweep: SweepConfig, robot, cells, problems: Optional[dict] = None):
     """Yield ``(order, prob, eps0, seconds, info)`` of each cell in ``cells``
     (``info``: the start's ``removed`` count and ``paper_initial`` metrics): the pipeline's
-    start (:func:`jaxseq._optimize.start`, computed once per :func:`_start_key`), then
+    start (:func:`jaxseq._pipeline.start`, computed once per :func:`_start_key`), then
     the cell's seed (:func:`seeded_start`).  ``problems``: ``{index: Problem}`` already
     loaded."""
     import jax
 
-    from ._optimize import problem_arrays, start
+    from ._arrays import problem_arrays
+    from ._pipeline import start
 
     settings = sweep.settings()
     cache = {}
@@ -306,7 +305,7 @@ def run_sweep(sweep: SweepConfig, out_dir=None, *, robot=None, fresh: bool = Fal
 
 def _run_sweep(sweep, out_dir, robot, fresh, progress, callback, devices) -> SweepOutcome:
     from ._batch import compile_batch, run_batch
-    from ._optimize import problem_arrays
+    from ._arrays import problem_arrays
     from ._rubber_band import Status
 
     robot = robot if robot is not None else sweep.base.load_robot()
@@ -410,7 +409,8 @@ def _outputs(sweep: SweepConfig, robot, problems: dict, ck: dict):
     import jax
     import jax.numpy as jnp
 
-    from ._optimize import Result, problem_arrays
+    from ._arrays import problem_arrays
+    from ._result import Result
     from ._report import result_summary, summary_json
 
     final = {}

@@ -86,10 +86,10 @@ def _claimed(*folders):
 
 
 def _run_one(cfg, robot, problem, settings, out, phases, engine="jax"):
-    from jaxseq._optimize import optimize
+    from jaxseq import optimize
     from jaxseq._reference_engine import optimize_reference
 
-    rba = settings.rubber_band(cfg.metric, cfg.ik_config(), cfg.stop)
+    rba = cfg.rubber_band(settings)
     total = rba.max_iterations if rba.max_iterations < 10**9 else None
     phases.say(f"{problem.name} ({len(problem.task_names)} tasks), objective {rba.objective.describe()}, "
                f"pipeline {settings.pipeline}" + (", engine jaxseq.reference" if engine == "reference" else ""))
@@ -107,19 +107,19 @@ def _run_one(cfg, robot, problem, settings, out, phases, engine="jax"):
 
 
 def _print_deviations(res) -> None:
-    """The paper start's tasks off the window middle (issue 14, README), one line each."""
+    """The paper start's tasks off the window middle (README), one line each."""
     for d in res.start_deviations:
         print(f"{res.pipeline} pipeline, paper start off the window middle: {d.describe()}")
 
 
 def _write(res, robot, out, title, phases, extra=None):
-    from jaxseq._report import result_files, write_outputs
+    import jaxseq
 
+    removed = []
     with phases("validation and outputs", f"(FK, limits, clearance by MuJoCo; summary, plots -> {out})"):
-        files = result_files(res, robot, title, extra=extra)
-        if phases.profile is not None:  # --profile: the breakdown up to here, beside the results
-            files["profile.json"] = phases.profile.json()
-        removed = write_outputs(out, files, keep=())
+        # --profile: the breakdown up to here, beside the results
+        profile = {} if phases.profile is None else {"profile.json": phases.profile.json}
+        jaxseq.write_run(res, out, robot, title, summary_extra=extra, extra_files=profile, on_removed=removed.extend)
     _note_removed(out, removed)
 
 
@@ -139,11 +139,10 @@ def _load(args, config):
 
 
 def cmd_run(args) -> int:
-    from jaxseq._config import ConfigError
-    from jaxseq._optimize import OptimizerSettings
+    from jaxseq import ConfigError
 
     cfg, robot, problem = _load(args, args.config or _default_config())
-    settings = OptimizerSettings.from_table(cfg.optimizer, str(cfg.path))
+    settings = cfg.settings()
     out = pathlib.Path(args.out) if args.out else cfg.output_dir
     if args.reference and args.compare:
         raise ConfigError("--reference with --compare: jaxseq.reference does not implement the jaxseq pipeline")
@@ -152,9 +151,8 @@ def cmd_run(args) -> int:
 
 
 def _run_claimed(args, cfg, robot, problem, settings, out) -> int:
-    from jaxseq._optimize import OptimizerSettings
+    from jaxseq import Status, optimizer_settings
     from jaxseq._report import iterations_line, table_compare, table_one
-    from jaxseq._rubber_band import Status
 
     if args.compare:
         paper_table = {k: v for k, v in cfg.optimizer.items() if k in _PAPER_KEYS}
@@ -162,7 +160,7 @@ def _run_claimed(args, cfg, robot, problem, settings, out) -> int:
         jaxseq_table = {**cfg.optimizer, "pipeline": "jaxseq"}
         runs = {}
         for name, table in (("paper", paper_table), ("jaxseq", jaxseq_table)):
-            s = OptimizerSettings.from_table(table, str(cfg.path))
+            s = optimizer_settings(table, cfg.path)
             runs[name] = _run_one(cfg, robot, problem, s, out / name, args.phases)
             if runs[name].status is Status.INTERRUPTED:
                 return 130
@@ -201,11 +199,11 @@ def _collision_line(res) -> str:
 
 
 def cmd_init(args) -> int:
-    from jaxseq._optimize import OptimizerSettings, optimize
+    from jaxseq import optimize
 
     cfg, robot, problem = _load(args, args.config)
-    settings = OptimizerSettings.from_table(cfg.optimizer, str(cfg.path))
-    rba = settings.rubber_band(cfg.metric, cfg.ik_config(), cfg.stop)
+    settings = cfg.settings()
+    rba = cfg.rubber_band(settings)
     import dataclasses
 
     out = pathlib.Path(args.out) if args.out else cfg.output_dir.with_name(cfg.output_dir.name + "_init")
@@ -224,7 +222,8 @@ def cmd_init(args) -> int:
 
 
 def cmd_sweep(args) -> int:
-    from jaxseq._sweep import CHECKPOINT, load_sweep, run_sweep, table
+    from jaxseq import load_sweep, run_sweep
+    from jaxseq._sweep import CHECKPOINT, table
 
     sweep = load_sweep(args.config)
     out = pathlib.Path(args.out) if args.out else sweep.output_dir
@@ -319,12 +318,7 @@ def main(argv=None) -> int:
     args.phases.profile = profile  # --profile: the same phases, split into trace / compile / cache load
     if not timed:  # run and init set jax up inside their phase "startup"
         _setup_jax()
-    from jaxseq._config import ConfigError
-    from jaxseq._outdir import OutputError
-    from jaxseq._problem import ProblemError
-    from jaxseq._render import RenderError
-    from jaxseq._report import ResultError
-    from jaxseq._robot import ModelError
+    from jaxseq import ConfigError, ModelError, OutputError, ProblemError, RenderError, ResultError
 
     try:
         rc = args.fn(args)

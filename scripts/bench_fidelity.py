@@ -34,8 +34,7 @@ import time
 
 import jaxseq
 from jaxseq import reference
-from jaxseq._config import CollisionSettings
-from jaxseq._optimize import OptimizerSettings
+from jaxseq import CollisionSettings, OptimizerSettings
 from jaxseq._orientation import warm_check_tally
 from jaxseq._random_instances import fidelity_instance, write_instance
 

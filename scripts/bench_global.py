@@ -37,10 +37,9 @@ def main() -> None:
     import numpy as np
 
     import jaxseq
-    from jaxseq._global import GridSettings, global_initial_solution
-    from jaxseq._objective import tour_metrics
-    from jaxseq._optimize import OptimizerSettings, initial_solution
+    from jaxseq import GridSettings, global_initial_solution, initial_solution
     from jaxseq._batch import compile_batch
+    from jaxseq._objective import exact_metrics
 
     cfg = jaxseq.load_config(args.config)
     robot = cfg.load_robot()
@@ -53,16 +52,16 @@ def main() -> None:
           f"{jax.devices()[0].platform}, jax {jax.__version__}, x64={jax.config.jax_enable_x64}")
     print(f"instance {problem.name} ({problem.n_tasks} tasks), grid {grid}, objective {obj}, include_2pi={ik.include_2pi}")
 
-    settings = OptimizerSettings.from_table(cfg.optimizer, str(cfg.path))
+    settings = cfg.settings()
     rba_paper = dataclasses.replace(settings.rubber_band("time", ik, cfg.stop), objective=jaxseq.Objective("time"),
                                     max_iterations=args.iters, max_time_s=float("inf"), rel_tol=0.0)
     t0 = time.perf_counter()
-    order, prob, eps_paper = initial_solution(robot, problem, rba_paper, settings.samples_per_contour)
+    order, prob, eps_paper = initial_solution(robot, problem, rba_paper, settings.samples_per_contour)[:3]
     jax.block_until_ready(eps_paper)
     print(f"paper initial solution (CIH + 2-opt + DP): {time.perf_counter() - t0:.2f} s (compile included)")
 
     def metrics(eps):
-        ts, cs, tm = (float(x) for x in tour_metrics(prob, eps))
+        ts, cs, tm = (float(x) for x in exact_metrics(prob, eps))
         return dict(tspace=ts, cspace=cs, time=tm)
 
     cold_t = time.perf_counter()

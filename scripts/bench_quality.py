@@ -46,7 +46,7 @@ THOROUGH_ITERATIONS = 5
 
 def _run(problem, cfg, robot, pipeline: str, iterations: int):
     import jaxseq
-    from jaxseq._optimize import OptimizerSettings
+    from jaxseq import OptimizerSettings
 
     if pipeline == "thorough":
         settings = OptimizerSettings.for_pipeline("jaxseq", **THOROUGH)
@@ -82,7 +82,7 @@ def main() -> None:
     import jax
 
     import jaxseq
-    from jaxseq._optimize import OptimizerSettings
+    from jaxseq import OptimizerSettings
     from jaxseq._random_instances import benchmark_instance, write_instance
 
     print(f"jaxseq quality benchmark: {platform.machine()}, {jax.device_count()} x {jax.devices()[0].platform}, "

@@ -31,13 +31,12 @@ def run_case(test: str, metric: str, collision: bool = True) -> dict:
     Returns ``{cfg, robot, problem, settings, rba, iterations, cold, warm}``.
     """
     import jaxseq
-    from jaxseq._optimize import OptimizerSettings
 
     fname, iters = CASES[test]
     cfg = jaxseq.load_config(ROOT / "configs" / fname)
     robot = cfg.load_robot()
     problem = cfg.load_problem()
-    settings = OptimizerSettings.from_table(cfg.optimizer, str(cfg.path))
+    settings = cfg.settings()
     rba = settings.rubber_band(metric, cfg.ik_config(), cfg.stop)
     rba = dataclasses.replace(rba, max_iterations=iters, max_time_s=float("inf"), rel_tol=0.0)
     coll = dataclasses.replace(cfg.collision, enabled=collision and cfg.collision.enabled)

@@ -261,7 +261,7 @@ def measure(path, n_k: int = 16) -> None:
 
     import jaxseq
     from jaxseq._collision import CollisionArrays, env_arrays, robot_collision_free
-    from jaxseq._config import CollisionSettings
+    from jaxseq import CollisionSettings
     from jaxseq._problem import kernel_geoms, load_problem, middle_goals
 
     robot, prob, cs = jaxseq.load_robot(), load_problem(path), CollisionSettings()

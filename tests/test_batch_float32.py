@@ -31,7 +31,7 @@ import json, sys, dataclasses
 import jax, jax.numpy as jnp
 import jaxseq
 from jaxseq._batch import run_batch
-from jaxseq._optimize import OptimizerSettings, start
+from jaxseq import OptimizerSettings, start
 
 assert not jax.config.jax_enable_x64
 from jaxseq._cache import setup_compile_cache

@@ -164,12 +164,12 @@ def test_task_where_everything_collides_is_a_one_line_error(tmp_path, capsys):
 def test_out_of_range_home_refused_before_any_optimisation(tmp_path, capsys, monkeypatch):
     """issue 14: a home outside the datasheet ranges is one line, before the initial solution
     (nothing is compiled: the optimiser's start is replaced by a failure here)."""
-    from jaxseq import _optimize
+    from jaxseq import _pipeline
 
     def no_optimisation(*args, **kwargs):
         raise AssertionError("the optimiser started")
 
-    monkeypatch.setattr(_optimize, "paper_initial", no_optimisation)
+    monkeypatch.setattr(_pipeline, "initial_solution", no_optimisation)
     data = random_instance(11)
     data["home"] = [0.0, -1.5, 1.5, 0.0, 10.0, 0.0]  # A5 = 10 rad, range +-130 deg
     cfg = _config(tmp_path, instance=data)
@@ -187,15 +187,14 @@ def test_run_refuses_a_colliding_result(tmp_path):
     import mujoco
 
     import jaxseq
-    from jaxseq._optimize import OptimizerSettings, optimize
+    from jaxseq import OptimizerSettings, optimize
     from jaxseq._report import ResultError, result_files, write_outputs
 
     cfg = jaxseq.load_config(_config(tmp_path))
     robot = cfg.load_robot()
     problem = cfg.load_problem()
-    settings = OptimizerSettings.from_table(cfg.optimizer, str(cfg.path))
-    res = optimize(problem, cfg, robot=robot, rba=settings.rubber_band(cfg.metric, cfg.ik_config(), cfg.stop),
-                   settings=settings)
+    settings = cfg.settings()
+    res = optimize(problem, cfg, robot=robot, rba=cfg.rubber_band(settings), settings=settings)
     d = mujoco.MjData(robot.mj_model)
     d.qpos[:] = np.asarray(res.final_eps.q[1], np.float64)
     mujoco.mj_kinematics(robot.mj_model, d)

@@ -240,7 +240,7 @@ def _schema_keys() -> set:
     from jaxseq._config import (COLLISION_KEYS, INSTANCE_KEYS, OUTPUT_KEYS, ROBOT_KEYS, STOP_KEYS,
                                 TOP_SCALARS)
     from jaxseq._ik import IKConfig
-    from jaxseq._optimize import OptimizerSettings
+    from jaxseq import OptimizerSettings
 
     sections = dict(instance=INSTANCE_KEYS, stop=STOP_KEYS, robot=ROBOT_KEYS, output=OUTPUT_KEYS,
                     collision=COLLISION_KEYS, ik=IKConfig._fields,
@@ -278,14 +278,14 @@ def test_schema_walk_covers_every_key():
 def test_schema_walk_every_key_wrong_type_and_out_of_range(tmp_path, key):
     """Each bad value of each key is a ConfigError of one line that starts with the file and
     the key (the way `jaxseq run` reads a config: load_config, then the [optimizer] table)."""
-    from jaxseq._optimize import OptimizerSettings
+    from jaxseq import OptimizerSettings
 
     wrong, out_of_range = SCHEMA_BAD[key]
     for kind, value in [("type", wrong)] + [("range", v) for v in out_of_range]:
         path = _write(tmp_path, _config_with(key, value))
         with pytest.raises(ConfigError) as err:
             cfg = load_config(path)
-            OptimizerSettings.from_table(cfg.optimizer, str(cfg.path))
+            cfg.settings()
         msg = str(err.value)
         assert "\n" not in msg and msg.startswith(f"{path}: {key}"), (kind, value, msg)
         rest = msg[len(f"{path}: {key}"):]
@@ -299,7 +299,7 @@ def test_no_cspace_tie_breaker_on_the_cspace_metric():
     on cspace itself it would only scale the objective: the printed objective is "cspace"."""
     from jaxseq._config import StopRule
     from jaxseq._ik import IKConfig
-    from jaxseq._optimize import OptimizerSettings
+    from jaxseq import OptimizerSettings
 
     s = OptimizerSettings.for_pipeline("jaxseq")
     assert s.rubber_band("cspace", IKConfig(), StopRule()).objective.describe() == "cspace"

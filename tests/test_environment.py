@@ -13,10 +13,10 @@ import pytest
 
 import jaxseq
 from jaxseq._collision import CollisionArrays, env_arrays, robot_clearance, robot_collision_model
-from jaxseq._config import CollisionSettings
+from jaxseq import CollisionSettings
 from jaxseq._configuration import optimize_configuration
 from jaxseq._entry_points import Neighbours
-from jaxseq._optimize import problem_arrays
+from jaxseq import problem_arrays
 from jaxseq._problem import kernel_geoms, load_problem, mesh_stand_in
 from jaxseq._scene import min_clearances, scene_xml
 

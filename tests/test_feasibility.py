@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import closed_form_ik
-from jaxseq._config import CollisionSettings
+from jaxseq import CollisionSettings
 from jaxseq._feasibility import WINDOW_GRID, check_home, task_feasibility
 from jaxseq._goal import entry_goal
 from jaxseq._ik import IKConfig

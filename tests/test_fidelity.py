@@ -23,8 +23,8 @@ import pytest
 
 import jaxseq
 from jaxseq import reference
-from jaxseq._config import CollisionSettings
-from jaxseq._optimize import OptimizerSettings
+from jaxseq import CollisionSettings
+from jaxseq import OptimizerSettings
 from jaxseq._random_instances import fidelity_instance, write_instance
 
 N_TASKS = 6
@@ -71,8 +71,8 @@ _F32_SCRIPT = r"""
 import json, statistics, sys
 import numpy as np, jax, jaxseq
 from jaxseq import reference
-from jaxseq._config import CollisionSettings
-from jaxseq._optimize import OptimizerSettings
+from jaxseq import CollisionSettings
+from jaxseq import OptimizerSettings
 from jaxseq._random_instances import fidelity_instance, write_instance
 import pathlib
 assert not jax.config.jax_enable_x64

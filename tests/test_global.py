@@ -14,7 +14,7 @@ import jaxseq
 from jaxseq._contour import node_frames
 from jaxseq._global import GridSettings, _solve_chunk, global_initial_solution
 from jaxseq._objective import Objective
-from jaxseq._optimize import initial_solution
+from jaxseq import initial_solution
 from random_instances import random_instance, write_instance
 
 CHUNK = 256  # IK poses per call in every test: one compilation for the module
@@ -46,7 +46,7 @@ def case(robot, tmp_path_factory):
     path = write_instance(tmp_path_factory.mktemp("glob") / "g.json", random_instance(11))
     problem = jaxseq.load_problem(path)
     rba = jaxseq.RubberBand(objective=OBJ, ik=IK)
-    _, prob, eps_paper = initial_solution(robot, problem, rba)
+    _, prob, eps_paper = initial_solution(robot, problem, rba)[:3]
     return prob, eps_paper
 
 
@@ -185,7 +185,7 @@ def test_grid_dp_drops_colliding_joint_vectors(robot, case, small, tmp_path):
     and the grid DP from it without the check still picks a colliding tour (MuJoCo's C
     distances); with the check the grid DP's tour is clear of the box, the base and the
     robot itself by the margin (MuJoCo C)."""
-    from jaxseq._config import CollisionSettings
+    from jaxseq import CollisionSettings
     from jaxseq._scene import min_clearances
 
     prob, _ = case
@@ -200,7 +200,7 @@ def test_grid_dp_drops_colliding_joint_vectors(robot, case, small, tmp_path):
             inst["environment"] = {"boxes": [box]}
             problem = jaxseq.load_problem(write_instance(tmp_path / "boxed.json", inst))
             try:
-                _, prob_c, eps_paper_c = initial_solution(robot, problem, rba, collision=settings)
+                _, prob_c, eps_paper_c = initial_solution(robot, problem, rba, collision=settings)[:3]
             except jaxseq.ProblemError:  # the box leaves a task no collision-free solution
                 continue
             unchecked = global_initial_solution(robot, prob_c._replace(collision=None), eps_paper_c, OBJ, IK, SMALL)

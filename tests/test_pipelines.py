@@ -5,8 +5,8 @@ import json
 import pytest
 
 from jaxseq import cli
-from jaxseq._config import ConfigError
-from jaxseq._optimize import OptimizerSettings
+from jaxseq import ConfigError, optimizer_settings
+from jaxseq import OptimizerSettings
 from random_instances import low_near_instance, random_instance, write_instance
 
 
@@ -17,9 +17,11 @@ def test_pipeline_defaults_and_overrides():
     assert ours.cspace_weight == 0.01 and ours.polish and ours.orientation_start == "current"
     assert OptimizerSettings.for_pipeline("jaxseq", cspace_weight=0.05, polish=False).cspace_weight == 0.05
     with pytest.raises(ConfigError, match="optimizer.polish: expected a boolean"):
-        OptimizerSettings.from_table({"polish": 1}, "x.toml")
+        optimizer_settings({"polish": 1}, "x.toml")
     with pytest.raises(ConfigError, match="optimizer.polish_restarts: must be >= 1"):
-        OptimizerSettings.from_table({"polish_restarts": 0}, "x.toml")
+        optimizer_settings({"polish_restarts": 0}, "x.toml")
+    with pytest.raises(ValueError, match="optimizer.polish_restarts: must be >= 1"):
+        OptimizerSettings.for_pipeline("jaxseq", polish_restarts=0)
 
 
 def _compare_config(tmp_path, instance):

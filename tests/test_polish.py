@@ -15,7 +15,7 @@ import jaxseq
 from jaxseq._configuration import probe_goal
 from jaxseq._objective import Objective, smooth_move_time
 from jaxseq._metrics import move_time
-from jaxseq._optimize import initial_solution
+from jaxseq import initial_solution
 from jaxseq._polish import PolishSettings, follow_ik, from_z, goals, polish, project, reached, to_z
 from random_instances import random_instance, write_instance
 
@@ -36,7 +36,7 @@ def cases(robot, tmp_path_factory):
     for seed in (21, 22, 23):
         inst = random_instance(seed, n_tasks=4)
         problem = jaxseq.load_problem(write_instance(d / f"p{seed}.json", inst))
-        _, prob, eps = initial_solution(robot, problem, rba)
+        _, prob, eps = initial_solution(robot, problem, rba)[:3]
         out.append((prob, eps))
     return out
 
@@ -183,8 +183,8 @@ def test_polish_never_moves_into_a_collision(robot, cases, tmp_path):
     is put beside a robot capsule where the polish without the check moved it: its start
     is clear of the box (and of itself and the base), its unchecked result is not (MuJoCo C
     distances); with the check, its result is clear by the margin (MuJoCo C)."""
-    from jaxseq._config import CollisionSettings
-    from jaxseq._optimize import collision_arrays
+    from jaxseq import CollisionSettings
+    from jaxseq import collision_arrays
     from jaxseq._scene import min_clearances
 
     margin = CollisionSettings().margin_m

@@ -14,7 +14,7 @@ import pytest
 import closed_form_ik as cf
 import jaxseq
 from jaxseq import reference as ref
-from jaxseq._optimize import _goals
+from jaxseq._initial import entry_goals as _goals
 from random_instances import random_instance, write_instance
 
 N_POSES = 100
@@ -229,8 +229,8 @@ N_CONFIGS = 400
 def test_clearance_rule_agrees_with_the_jax_rule(robot):
     """The reference's validity rule (MuJoCo C, float64) and the JAX kernel's
     (jaxseq._configuration / _collision) on random joint vectors in the test-A cell."""
-    from jaxseq._config import CollisionSettings
-    from jaxseq._optimize import collision_arrays
+    from jaxseq import CollisionSettings
+    from jaxseq import collision_arrays
     from jaxseq._collision import robot_collision_free, robot_collision_model
 
     cfg = jaxseq.load_config(pathlib.Path(__file__).resolve().parents[1] / "configs" / "test_a.toml")

@@ -23,7 +23,7 @@ import jaxseq
 from jaxseq import _sweep
 from jaxseq._batch import pad_problem
 from jaxseq._entry_points import neighbours, tour_cost
-from jaxseq._optimize import OptimizerSettings
+from jaxseq import OptimizerSettings
 from random_instances import random_instance, write_instance
 
 N_ITER = 5  # the 3-task instance wraps around its tour, the 4-task one does not
@@ -115,10 +115,10 @@ def test_padding_adds_exact_zero(done, robot):
     """A problem padded with copies of its last task has the same tour cost and the same
     neighbours of every real entry point."""
     cell = done.sweep.cells[[r["n_tasks"] for r in done.rows].index(3)]
-    from jaxseq._optimize import initial_solution
+    from jaxseq import initial_solution
 
     rba = done.sweep.rubber_band("time")
-    _, prob, eps = initial_solution(robot, cell.problem(), rba)
+    _, prob, eps = initial_solution(robot, cell.problem(), rba)[:3]
     big_prob, big_eps = pad_problem(prob, eps, 6, int(prob.tasks.coeffs.shape[1]) + 3)
     for m in ("tspace", "cspace", "time"):
         pair = jaxseq.Objective(m).pair_cost(prob)
@@ -145,12 +145,12 @@ def test_interrupt_and_resume(robot, done, tmp_path, monkeypatch):
     booked = [s.iteration for s in ck["groups"]["time"]["snapshot"].states]
     assert sum(booked) == seen[-1] and 0 < max(booked) < N_ITER
 
-    import jaxseq._optimize
+    import jaxseq._pipeline
 
     def no_restart(*a, **k):
         raise AssertionError("initial solutions must come from the checkpoint")
 
-    monkeypatch.setattr(jaxseq._optimize, "start", no_restart)
+    monkeypatch.setattr(jaxseq._pipeline, "start", no_restart)
     seen.clear()
     second = _sweep.run_sweep(sweep, out, robot=robot, callback=lambda s: seen.append([x.iteration for x in s]))
     assert not second.interrupted
@@ -405,7 +405,7 @@ def test_cli_sweep_fresh_ignores_the_checkpoint(done, sweep_dir, tmp_path, monke
     same command without --fresh reads every result from the checkpoint."""
     import shutil
 
-    import jaxseq._optimize
+    import jaxseq._pipeline
     from jaxseq import cli
 
     class Started(Exception):
@@ -417,7 +417,7 @@ def test_cli_sweep_fresh_ignores_the_checkpoint(done, sweep_dir, tmp_path, monke
     out = tmp_path / "out"
     out.mkdir()
     shutil.copy(sweep_dir / "out" / _sweep.CHECKPOINT, out / _sweep.CHECKPOINT)
-    monkeypatch.setattr(jaxseq._optimize, "start", first_start)
+    monkeypatch.setattr(jaxseq._pipeline, "start", first_start)
     path = str(sweep_dir / "sweep.toml")
     assert cli.main(["sweep", path, "--out", str(out), "--quiet"]) == 0  # no start computed
     with pytest.raises(Started):
