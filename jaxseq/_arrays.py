@@ -4,11 +4,11 @@ from __future__ import annotations
 
 from typing import Optional
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ._collision import CollisionArrays, env_arrays
+from ._contour import take_tasks
 from ._entry_points import ProblemArrays
 from ._kinematics import fk
 from ._problem import Problem, kernel_geoms
@@ -26,7 +26,7 @@ def collision_arrays(problem: Problem, settings: CollisionSettings, dtype) -> Op
 def problem_arrays(problem: Problem, robot, order, collision: Optional[CollisionSettings] = None) -> ProblemArrays:
     """The problem's tasks permuted into tour ``order`` ``(n,)``, as traced arrays.
     ``collision``: the validity check's settings (None: no check)."""
-    tasks = jax.tree.map(lambda x: x[np.asarray(order)], problem.tasks)
+    tasks = take_tasks(problem.tasks, np.asarray(order))
     dtype = tasks.coeffs.dtype
     if problem.home is None:
         home_q, home_p = jnp.zeros(6, dtype), jnp.zeros(3, dtype)

@@ -27,8 +27,7 @@ rows and the tour sums run in a fixed order (:func:`jaxseq._entry_points.ordered
 so padding adds exact zeros); what is left (short norms, fusions that differ between
 compiled row counts) may round a last ulp differently, and every "improves" carries
 the tolerance :data:`jaxseq._objective.IMPROVE_RTOL` that such rounding cannot cross:
-so each problem's sequence of tasks, decisions and results is the one it gets alone
-(measured: test A's time cell alone and beside another window end 1.6e-7 apart);
+so each problem's sequence of tasks, decisions and results is the one it gets alone;
 problems only drift apart in how many iterations they have done at a given moment.
 
 Padding: problems with fewer tasks (or spline pieces) are padded by repeating their
@@ -56,6 +55,7 @@ from ._buckets import repeat_last as _repeat_last
 from ._collision import pad_env
 from ._entry_points import EntryPoints, ProblemArrays
 from ._objective import exact_costs
+from ._phases import compilations, compile_excess
 from ._orientation import OrientationState, orientation_done, orientation_result
 from ._position import ACCEPT, CONTINUE, Probes, accept_probe, advance_probes, decide, probe_evaluations, start_probes
 from ._rubber_band import HistoryRow, RBAState, RubberBand, Status
@@ -240,7 +240,7 @@ def batched_costs(objective, prob, eps):
 
 # ----------------------------------------------------------------------------- Alg. 1: the driver
 
-STAGE2_CHUNK = 4  # Stage-2 iterations per batched call: 4 measured best of 2, 4, 8 on bench_sweep (README)
+STAGE2_CHUNK = 4  # Stage-2 iterations per batched call: the best of 2, 4, 8 on bench_sweep (docs/benchmarks.md)
 
 
 def _kernels(robot, rba: RubberBand, stage2_chunk: int):
@@ -435,14 +435,6 @@ class Driver:
         return out
 
 
-# the jitted functions of a run, bound at import (a test may wrap the module's names to record calls)
-_JITTED = (batched_start, batched_advance, _accept_masked, _select, batched_costs)
-
-
-def _jit_cache_sizes() -> int:
-    return sum(f._cache_size() for f in _JITTED)
-
-
 def compile_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: Sequence[EntryPoints],
                   devices=None, stage2_chunk: int = STAGE2_CHUNK) -> float:
     """Compile :func:`run_batch`'s kernels for these problems' stacked shapes, apart from
@@ -466,15 +458,14 @@ def compile_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: 
         eps = _accept_masked(eps_b, i, Probes(ks, orientation_result(state)), drv.put(jnp.zeros(P, jnp.int32)), mask)
         return jax.block_until_ready((out, batched_costs(rba.objective, drv.prob, _select(mask, eps, eps_b))))
 
-    n_before = _jit_cache_sizes()
+    n_before = compilations()
     t0 = time.perf_counter()
     once()
     t1 = time.perf_counter()
-    if _jit_cache_sizes() == n_before:
+    if compilations() == n_before:
         return 0.0
     once()
-    t2 = time.perf_counter()
-    return max(0.0, (t1 - t0) - (t2 - t1))
+    return compile_excess(t1 - t0, time.perf_counter() - t1, compiled=True)
 
 
 class BatchSnapshot(NamedTuple):

@@ -42,10 +42,9 @@ problems with different cells stack along a leading axis and share one compilati
 :func:`robot_clearance` combines both (robot capsules stay static from the model).
 
 Everything is scalar arithmetic on lists of ``(B,)`` arrays on top of
-:func:`jaxseq._kinematics._chain_frames`, so :func:`min_clearance` is ONE fused
-element-wise loop; :func:`pair_clearances` returns every pair through
-:func:`jaxseq._kinematics.fused_outputs`.  Both are traceable under ``jit`` and
-``vmap``; the model is static data closed over by the caller.
+:func:`jaxseq._kinematics._chain_frames`, so the static pairs of :func:`robot_clearance`
+are ONE fused element-wise loop (:func:`jaxseq._kinematics.fused_outputs`); it is
+traceable under ``jit`` and ``vmap``; the model is static data closed over by the caller.
 """
 
 from __future__ import annotations
@@ -440,58 +439,12 @@ def _analytic_index(model: CollisionModel):
     return [i for i in range(len(model.pairs)) if i not in sdf]
 
 
-def pair_clearances(model: CollisionModel, chain: Chain, q: jax.Array) -> jax.Array:
-    """Surface distance of every checked pair, ``(*batch, n_pairs)`` m, for ``q (*batch, 6)`` rad.
-
-    Pair order is ``model.pairs`` (MuJoCo geom ids from ``model.pair_geoms()``).
-    """
-    batch, cols = _flat(q)
-    n_analytic = len(_analytic_index(model))
-    ends = _capsule_ends(model, chain, cols)
-    out = fused_outputs(lambda e: (lambda a, s: a + s)(*_pair_terms(model, _split(e))), _join(ends))
-    rows = [None] * len(model.pairs)
-    for i, d in zip(_analytic_index(model), out[:n_analytic]):
-        rows[i] = d
-    for i, d in _sdf_distances(model, out[n_analytic:]):
-        rows[i] = d
-    return jnp.stack(rows, axis=-1).reshape(*batch, len(model.pairs))
-
-
 def _join(ends):
     return [row for e in ends for row in e]
 
 
 def _split(cols):
     return [cols[6 * i : 6 * i + 6] for i in range(len(cols) // 6)]
-
-
-def _min_terms(model, ends):
-    analytic, sdf = _pair_terms(model, ends)
-    m = float("inf")  # no capsule/sphere pair: only the sdf pairs count
-    for t in analytic:
-        m = jnp.minimum(m, t)
-    return [m, *sdf]
-
-
-def min_clearance(model: CollisionModel, chain: Chain, q: jax.Array) -> jax.Array:
-    """Minimum surface distance over the checked pairs, ``(*batch,)`` m (negative: penetration).
-
-    Two fused loops (capsule end points, then capsule/sphere pair distances); box pairs
-    add their loop-free distance, cylinder pairs a 34-step golden-section loop over
-    segments the second emits.
-    """
-    batch, cols = _flat(q)
-    ends = _capsule_ends(model, chain, cols)
-    out = fused_outputs(lambda e: _min_terms(model, _split(e)), _join(ends))
-    m = out[0]
-    for _, d in _sdf_distances(model, out[1:]):
-        m = jnp.minimum(m, d)
-    return m.reshape(batch)
-
-
-def collision_free(model: CollisionModel, chain: Chain, q: jax.Array, margin: float) -> jax.Array:
-    """``(*batch,)`` bool: every checked pair is at least ``margin`` m apart."""
-    return min_clearance(model, chain, q) >= margin
 
 
 # ---------------------------------------------------------------- traced environment

@@ -48,7 +48,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from ._metrics import METRICS
+from ._metrics import check_metric
 from ._problem import parse_window
 from ._settings import OPTIMIZER_SPECS, PIPELINE_DEFAULTS, CollisionSettings, OptimizerSettings, StopRule
 from ._validate import Checker, Spec, is_number, type_name
@@ -308,7 +308,7 @@ def load_config(path) -> Config:
     r = _Reader(path)
     data = r.toml("config", SECTIONS | TOP_SCALARS)
     name = r.string(data.get("name", path.stem), "name")
-    metric = r.value(data.get("metric", "time"), "metric", Spec("string", choices=tuple(METRICS)))
+    metric = check_metric(data.get("metric", "time"), "metric", r.fail)
     seed = r.integer(data.get("seed", 0), "seed", lo=0)
     instance, window = _instance(r, data)
     stop = _stop(r, data)

@@ -5,8 +5,8 @@ it (warm-started from known branches, or full discovery), and the solution with 
 least cost to the two neighbouring configurations.  With ``IKConfig.warm_outside`` (the
 default) the known branches include those outside the joint limits, tracked through a
 wider box (``_ik._tracking_static``): a branch out of limits at the best probe so far comes
-back at a probe where it is in them, as the closed form's would (issue 13: without it, and
-with 3 warm iterations, 21 % of Stage-2 probes missed a closed-form branch).  Exhaustive over the whole set,
+back at a probe where it is in them, as the closed form's would (without it, and with 3 warm iterations, Stage-2 probes
+missed closed-form branches: ``scripts/bench_ik.py --probes-only``, docs/benchmarks.md).  Exhaustive over the whole set,
 2pi variants included when enabled.  Unreachable probes cost ``inf``.
 
 With ``prob.collision`` set, a joint vector that collides (:mod:`jaxseq._collision`) is

@@ -1,4 +1,4 @@
-"""Is every task feasible anywhere in its window, and where (issue 14)?  The one reachability check.
+"""Is every task feasible anywhere in its window, and where?  The one reachability check.
 
 A joint vector is *feasible* for a goal when it reaches it (IK within the tolerances of
 :class:`jaxseq._ik.IKConfig`), lies inside the joint ranges, and, with the run's collision

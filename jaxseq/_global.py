@@ -1,4 +1,4 @@
-"""Global initialiser: the exact best closed tour over a grid of entry points (issue 8, item 1).
+"""Global initialiser: the exact best closed tour over a grid of entry points (the ``jaxseq`` pipeline).
 
 For a FIXED task order (the tour order of ``prob``), every task gets a grid of candidate
 entry points ``(k, a, b, c)`` inside its window, every grid goal is solved for ALL its IK
@@ -14,8 +14,8 @@ Grid of one task (round 0), :class:`GridSettings`:
   angle over its window range, end points included (1 value, the middle, for a
   zero-width range), plus the window middle itself when the product misses it (an even
   count): with the defaults 3 x 3 x 2 that is 18 + 1 = 19 orientations; plus the paper
-  initial's orientation of that task where it is not the middle (issue 14: a task whose
-  middle is infeasible), so the paper's initial goal (paper k and orientation) is a grid
+  initial's orientation of that task where it is not the middle (a task whose middle is
+  infeasible), so the paper's initial goal (paper k and orientation) is a grid
   goal;
 * nodes: every valid IK solution of every grid goal, features ``(q (6), p_flange (3))``.
   Unreachable goals and out-of-limit variants are dropped before the DP (each layer's
@@ -33,25 +33,7 @@ All grid goals of a round go through ONE jitted IK function, called on fixed-siz
 of ``GridSettings.ik_chunk`` poses (the last chunk padded), so one compilation serves
 every problem and round.
 
-Cost, test B (15 tasks), time + 0.01 C-space, include_2pi, 24 x 3 x 3 x 2 grid, measured
-with ``scripts/bench_global.py`` on the 2-core CPU while other jobs loaded it (load average
-2-6, so the wall times below are upper bounds with a wide spread):
-
-* goals: 24 k x 19 orientations = 456 per task, 6,840 in all; valid joint vectors (nodes)
-  per task 3,311-4,067 (median 3,562, ~7.8 per goal), packed into 4,096 slots;
-* IK of every goal (base DLS + 2pi variants, 4 chunks of 2,048 poses): 1.1 s warm, 5-7 s
-  with its compilation;
-* DP ("auto" picks "prune"): two relaxed passes of 15 x 4,096^2 = 2.5e8 pair costs each
-  (fewer: each pass stops at a layer's last valid node), then the exact stage on the
-  survivors (36-392 nodes a layer, ~0.05 s).  With the one-row min-plus of
-  :func:`jaxseq._layered_dp._minplus_row` (a loop of element-wise vector folds; the
-  fused minor-axis reduce it replaced made XLA:CPU emit scalar loops), measured as CPU
-  time pinned to one core while other jobs loaded the machine: the DP takes 1.30 s
-  (0.63 s a pass), against 4.2 s of CPU for grid IK + DP before; wall time on the loaded
-  2-core machine was 2.0-3.0 s.  It runs on one thread, so an unloaded core gives about
-  the CPU figure: within the issue's 2 s target;
-* one ``coarse_to_fine`` round re-solves ~430 goals per task and re-runs the DP: it about
-  doubles the cost and lowered the test-B objective from 2.136 to 2.082.
+Its cost on test B (goals, nodes per task, IK and DP times): docs/benchmarks.md, "Grid DP".
 """
 
 from __future__ import annotations
@@ -146,7 +128,7 @@ def _task_grid(window: np.ndarray, n_k: int, n_abc, k_centre: float, abc_centre,
         vals = [_angle_values(window[d, 0], window[d, 1], n_abc[d], None, 1.0) for d in range(3)]
         orient = np.stack(np.meshgrid(*vals, indexing="ij"), -1).reshape(-1, 3)
         mid = 0.5 * (window[:, 0] + window[:, 1])
-        # the middle, and the paper start's orientation where it left the middle (issue 14: it is
+        # the middle, and the paper start's orientation where it left the middle (it is
         # feasible, so every task keeps at least one feasible grid goal; the same as a grid value or the
         # middle, within float32 rounding of the paper start's angles)
         for extra, tol in ((mid, 1e-12), (np.asarray(abc_centre, np.float64), _SAME_ANGLE)):

@@ -64,7 +64,7 @@ STATUS_OK = 0
 STATUS_EMPTY_LAYER = 1  # some layer has no valid node
 STATUS_NO_FINITE_TOUR = 2  # every tour has an infinite (or NaN) cost
 
-# "auto" runs all_starts directly below this many (start, pair) evaluations (~0.1 s here)
+# "auto" runs all_starts directly below this many (start, pair) evaluations (docs/benchmarks.md)
 # or when the smallest layer is this small: a batch of starts costs one matrix build per
 # layer (~10 ns a pair) plus ~1 ns a pair per start, two relaxed passes ~20 ns a pair.
 _AUTO_DIRECT_PAIRS = 3.0e7
@@ -109,10 +109,9 @@ def _minplus_row(pair_cost: PairCost, V, x_src, x_dst, forward: bool):
     A loop over source nodes, each one's costs to every destination an element-wise
     vector kernel folded into a running minimum over ``(K_dst,)``.  The obvious form, a
     fused broadcast min-reduced over the source axis, makes XLA:CPU emit a scalar
-    reduction loop per output: measured 7.3 ns a pair against 1.8 ns this way (one
-    core, float32, 15 x 2048^2 pairs, CPU time).  8 sources per unrolled iteration
-    measured best (CPU time of the test-B grid DP: 1.30 s at 8, 1.50 s at 16, 1.64 s at
-    32).  The loop stops after the last source with a finite value.
+    reduction loop per output, several times slower; 8 sources per unrolled iteration
+    were best of 8, 16, 32 (docs/benchmarks.md, "Grid DP").  The loop stops after the
+    last source with a finite value.
     """
     K = x_src.shape[0]
     pad = (-K) % _ROWS
@@ -148,7 +147,7 @@ def _step(pair_cost: PairCost, V: jax.Array, x_from: jax.Array, x_to: jax.Array,
     form would recompute every cost once per row, so the matrix is built once (an
     optimisation barrier keeps XLA from fusing it back) and reduced in blocks of
     ``_BLOCK`` from-nodes with element-wise minima over (S, K_to), which XLA:CPU
-    vectorises; measured ~9x faster than the fused reduce for S = 40, K = 544.
+    vectorises, much faster than the fused reduce (docs/benchmarks.md, "Grid DP").
     """
     S = V.shape[0]
     if S == 1:
@@ -379,12 +378,6 @@ def _jit_forward_bound(pair_cost, feats, valid):
 @functools.partial(jax.jit, static_argnums=0)
 def _jit_lower_bounds(pair_cost, feats, valid, F, F_close):
     return _relaxed_lower_bounds(pair_cost, feats, valid, F, F_close)
-
-
-def _jit_bounds(pair_cost, feats, valid):
-    """(LB (n, K), UB tour (n,), UB) of the prune method (both relaxed passes)."""
-    F, F_close, _, choice, ub = _jit_forward_bound(pair_cost, feats, valid)
-    return _jit_lower_bounds(pair_cost, feats, valid, F, F_close), choice, ub
 
 
 @functools.partial(jax.jit, static_argnums=0)

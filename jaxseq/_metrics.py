@@ -1,4 +1,4 @@
-"""Costs of supporting moves and of whole tours (DESIGN.md §1).
+"""Costs of supporting moves (DESIGN.md §1); a whole tour sums them (:func:`jaxseq._entry_points.tour_cost`).
 
 * ``tspace``: Euclidean distance between consecutive flange positions (m);
 * ``cspace``: Euclidean distance between consecutive joint vectors (rad, unweighted);
@@ -13,26 +13,18 @@ All functions are element-wise over leading batch axes and jit-able.
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import jax
 import jax.numpy as jnp
 
+from ._validate import Checker, Spec, raise_value_error
+
 METRICS = ("tspace", "cspace", "time")
+METRIC_SPEC = Spec("string", choices=METRICS)  # the one check of a metric's name (config, sweep, Objective)
 
 
-class TourCosts(NamedTuple):
-    """The three metrics of a tour, each ``(*b)``."""
-
-    tspace: jax.Array  # m
-    cspace: jax.Array  # rad
-    time: jax.Array  # s
-
-
-def check_metric(metric: str) -> str:
-    if metric not in METRICS:
-        raise ValueError(f"metric: expected one of {', '.join(METRICS)}, got {metric!r}")
-    return metric
+def check_metric(metric: str, key: str = "metric", fail=raise_value_error) -> str:
+    """``metric`` when it names one of :data:`METRICS`, else ``fail(msg)`` naming ``key``."""
+    return Checker(fail).value(metric, key, METRIC_SPEC)
 
 
 def joint_move_time(d, v_max, a_max):
@@ -73,31 +65,3 @@ def pair_cost(metric: str, q_from, q_to, p_from, p_to, v_max, a_max):
     if metric == "cspace":
         return _norm(q_to - q_from)
     return move_time(q_from, q_to, v_max, a_max)
-
-
-def _legs(x, home):
-    """(from, to) stacks of a closed tour ``(*b, n, d)``, optionally through ``home (d,)``."""
-    if home is None:
-        return x, jnp.roll(x, -1, axis=-2)
-    h = jnp.broadcast_to(jnp.asarray(home, x.dtype), x.shape[:-2] + (1, x.shape[-1]))
-    path = jnp.concatenate([h, x, h], axis=-2)
-    return path[..., :-1, :], path[..., 1:, :]
-
-
-def tour_costs(q, p, v_max, a_max, home_q=None, home_p=None) -> TourCosts:
-    """All three metrics of a tour.
-
-    ``q (*b, n, 6)`` rad and ``p (*b, n, 3)`` m (flange positions) in tour order.
-    Without a home the tour is closed: ``1 -> 2 -> ... -> n -> 1``.  With
-    ``home_q (6,)`` (and its flange position ``home_p (3,)``, required with it) it
-    is ``home -> 1 -> ... -> n -> home``.
-    """
-    if (home_q is None) != (home_p is None):
-        raise ValueError("tour_costs: give both home_q and home_p, or neither")
-    q0, q1 = _legs(q, home_q)
-    p0, p1 = _legs(p, home_p)
-    return TourCosts(
-        tspace=jnp.sum(_norm(p1 - p0), axis=-1),
-        cspace=jnp.sum(_norm(q1 - q0), axis=-1),
-        time=jnp.sum(move_time(q0, q1, v_max, a_max), axis=-1),
-    )

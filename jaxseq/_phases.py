@@ -92,3 +92,34 @@ def merged(parts) -> list:
 def stderr_phases(quiet: bool) -> Phases:
     """The CLI's phases: progress lines on stderr unless ``quiet``."""
     return Phases(None if quiet else sys.stderr)
+
+
+# ----------------------------------------------------------------------------- compile time
+
+_COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"  # an XLA compile or persistent-cache load
+_compiles = [0, False]  # compilations this process counted so far, listener registered
+
+
+def _on_duration(event: str, duration: float, **_) -> None:
+    if event == _COMPILE_EVENT:
+        _compiles[0] += 1
+
+
+def compilations() -> int:
+    """Executables this process has compiled (or loaded from the persistent cache) so far,
+    counted from :mod:`jax.monitoring`'s events since the first call of this function:
+    a difference of two readings says whether the code between them compiled anything."""
+    if not _compiles[1]:
+        import jax.monitoring
+
+        jax.monitoring.register_event_duration_secs_listener(_on_duration)
+        _compiles[1] = True
+    return _compiles[0]
+
+
+def compile_excess(first_s: float, again_s: float, compiled: bool) -> float:
+    """The compile seconds (s) inside a first call that took ``first_s`` where the same
+    call, compiled, took ``again_s`` (0 when there was none): their difference when the
+    first call ``compiled`` (two readings of :func:`compilations` differ), else 0.  The one
+    way the library separates compile time from run time."""
+    return max(0.0, first_s - again_s) if compiled else 0.0

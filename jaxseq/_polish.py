@@ -1,4 +1,4 @@
-"""Joint gradient polish of every entry point at once (issue 8, item 3), with optax.
+"""Joint gradient polish of every entry point at once (the ``jaxseq`` pipeline), with optax.
 
 The rubber band moves one entry point at a time along a pattern; this moves all tasks'
 ``(k, a, b, c)`` together along the gradient of a smooth tour cost.
@@ -52,6 +52,7 @@ from ._entry_points import EntryPoints, ProblemArrays, tour_cost
 from ._goal import goal_terms
 from ._kinematics import fk, fk_jacobian
 from ._objective import Objective, tour_objective
+from ._phases import compilations, compile_excess
 
 
 class PolishSettings(NamedTuple):
@@ -320,11 +321,13 @@ def polish(robot, prob: ProblemArrays, eps: EntryPoints, objective: Objective, i
     # only these fields shape the compiled chunk: one compilation serves every other setting
     chunk_key = PolishSettings(settings.temperature, settings.learning_rate, settings.steps_per_check)
     chunk_s = []  # wall of every chunk: the first one's excess over the second is compilation
-    n_compiled = _polish_chunk._cache_size()
+    n_compiled = compilations()
     while steps < settings.max_steps:
         tc = time.perf_counter()
         carry = jax.block_until_ready(_polish_chunk(robot, ik_config, smooth, exact, chunk_key, prob, eps, carry))
         chunk_s.append(time.perf_counter() - tc)
+        if len(chunk_s) == 1:
+            compiled = compilations() > n_compiled  # the first chunk compiled (or loaded) its kernel
         steps += settings.steps_per_check
         best = float(jnp.min(carry.best_cost))
         if np.isfinite(best_prev) and best_prev - best <= settings.stall_rtol * abs(best_prev):
@@ -341,8 +344,6 @@ def polish(robot, prob: ProblemArrays, eps: EntryPoints, objective: Objective, i
         if bool(ok) and cost < cost_in:  # the fused kernel's goal agrees: accept
             out, info = cand, PolishInfo(True, cost_in, cost, int(r), steps, 0.0)
             break
-    compile_s = 0.0
-    if _polish_chunk._cache_size() > n_compiled:
-        compile_s = max(0.0, chunk_s[0] - (chunk_s[1] if len(chunk_s) > 1 else 0.0))
+    compile_s = compile_excess(chunk_s[0], chunk_s[1] if len(chunk_s) > 1 else 0.0, compiled)
     info = info._replace(wall_s=time.perf_counter() - t0 - compile_s, compile_s=compile_s)
     return (out, info) if return_info else out

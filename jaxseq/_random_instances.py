@@ -2,7 +2,7 @@
 
 They write instance JSON (:mod:`jaxseq._problem`): circles and ellipses on tilted planes in
 front of the KR 30 L16, inside its reach.  The same seed gives the same instance.
-:func:`low_near_instance` puts them low and close to the robot (issue 14), where the
+:func:`low_near_instance` puts them low and close to the robot, where the
 window-middle orientation is often infeasible (joint ranges, self-collision) while other
 orientations of the window are not.
 """
@@ -65,7 +65,7 @@ def low_near_instance(seed: int, n_tasks: int = 4, n_points: int = 24, window=No
 
     Contour centres 1.0-1.3 m from the base axis (A1), at azimuths within +-35 deg of the
     x axis, 0.2-0.7 m high; planes tilted up to 25 deg; the paper's window unless
-    ``window`` is given; ``tool_length`` m (issue 14's cell: 0.25 m).
+    ``window`` is given; ``tool_length`` m (the README's low-near cell: 0.25 m).
     """
 
     def centre(g):
@@ -122,7 +122,7 @@ def _reachable_fraction(ik, points, normal, window: dict, tool_length: float, n_
 
 
 def fidelity_instance(seed: int, n_tasks: int, n_points: int = 24, robot=None) -> dict:
-    """An instance spread over the KR30's workspace for ``scripts/bench_fidelity.py`` (issue 13).
+    """An instance spread over the KR30's workspace for ``scripts/bench_fidelity.py``.
 
     Contour centres at an azimuth of +-75 deg around the base axis, in three kinds drawn in
     turn: low and close (1.0-1.3 m from the base axis, 0.2-0.7 m high: the arm folded down

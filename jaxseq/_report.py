@@ -25,7 +25,7 @@ import numpy as np
 from ._outdir import write_outputs  # noqa: F401  (the home of output writing)
 from ._phases import merged
 
-GOAL_TOL_POS = 1e-5  # m: the acceptance of IK (issue 3), re-checked in float64
+GOAL_TOL_POS = 1e-5  # m: the acceptance of IK, re-checked in float64
 GOAL_TOL_ROT = 1e-4  # rad
 # rad: an angle this far past its window's bound is the float32 rounding of an accepted
 # probe (ulp 2.4e-7 rad at 150 deg, the bound itself rounded by half of one, the probe's
@@ -502,7 +502,7 @@ def result_summary(result, robot, extra: dict | None = None):
                        removed_initial=result.removed_initial, removed_stage3=result.removed_stage3),
         environment=environment_record(result.problem),
         # tasks whose paper start (CIH + window middles) took another orientation: the middle is
-        # infeasible there (issue 14, a deviation from the paper; README)
+        # infeasible there (a deviation from the paper; README)
         start_deviations=[d._asdict() for d in result.start_deviations],
         history=[r._asdict() for r in result.history],
         entry_points=records,

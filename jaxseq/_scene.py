@@ -1,6 +1,6 @@
 """The robot in its cell as a MuJoCo model, and clearances by MuJoCo's C distance code.
 
-:func:`scene_model` adds an instance's environment (:class:`jaxseq._problem.EnvGeom`:
+:func:`scene_xml` adds an instance's environment (:class:`jaxseq._problem.EnvGeom`:
 boxes, cylinders, meshes by file) to the robot's MJCF as world geoms.  It serves the
 report (:func:`min_clearances`, float64, independent of the JAX kernel: MuJoCo's own
 geometry routines, real meshes instead of their stand-in boxes) and ``jaxseq render``.

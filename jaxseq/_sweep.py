@@ -61,7 +61,7 @@ import numpy as np
 
 from ._config import Config, ConfigError, _Reader, load_config
 from ._validate import type_name
-from ._metrics import METRICS
+from ._metrics import METRICS, check_metric
 from ._outdir import claim_output, write_file_atomic, write_outputs
 
 SWEEP_KEYS = {"name", "base", "grid", "output"}
@@ -173,16 +173,11 @@ def load_sweep(path) -> SweepConfig:
             r.fail(f"{where}: [{lo:g}, {hi:g}] is wider than 360 degrees")
         return (lo, hi)
 
-    def metric(v, where):
-        if v not in METRICS:
-            r.fail(f"{where}: expected one of {', '.join(METRICS)}, got {v!r}")
-        return v
-
     a_half = _axis(r, grid, "a_half_width_deg", half(90.0))
     b_half = _axis(r, grid, "b_half_width_deg", half(180.0))
     c_rng = _axis(r, grid, "c_range_deg", c_range)
     tools = _axis(r, grid, "tool_length", lambda v, w: r.number(v, w, lo=0.0, lo_open=True)) or [None]
-    metrics = _axis(r, grid, "metric", metric) or [base.metric]
+    metrics = _axis(r, grid, "metric", lambda v, where: check_metric(v, where, r.fail)) or [base.metric]
     instances = _axis(r, grid, "instance", r.file) or [base.instance]
     seeds = _axis(r, grid, "seed", lambda v, w: r.integer(v, w, lo=0)) or [0]
 

@@ -2,7 +2,7 @@
 
 Prints compile and warm times for n = 15 layers with
   * K = 48    (the initial-configuration DP: all IK solutions of one entry point), and
-  * K = 3,300 (issue 8's grid: 24 k x 3 x 3 x 2 orientations x IK solutions),
+  * K = 3,300 (the grid DP's default grid: 24 k x 3 x 3 x 2 orientations x IK solutions),
 closed tours (no home) and home-anchored paths, with the synchronous-PTP time cost.
 Nodes are built like IK solution sets: per task a smooth joint-space path over the grid,
 shifted by 8 branch offsets (2 pi on A1/A4/A6, wrist flips); ~10 % invalid.
@@ -78,6 +78,12 @@ def ik_like_layers(rng, n, K):
     return feats.astype(DT), valid
 
 
+def _bounds(pair_cost, feats, valid):
+    """(LB (n, K), UB tour (n,), UB) of the prune method (both relaxed passes)."""
+    F, F_close, _, choice, ub = dp._jit_forward_bound(pair_cost, feats, valid)
+    return dp._jit_lower_bounds(pair_cost, feats, valid, F, F_close), choice, ub
+
+
 def timed(fn, reps=3):
     t0 = time.perf_counter()
     out = jax.block_until_ready(fn())
@@ -107,7 +113,7 @@ def prune_details(n, K, cost):
     feats, valid = ik_like_layers(rng, n, K)
     perm = dp._rotation(valid.sum(1))
     f, v = jnp.asarray(feats[perm]), jnp.asarray(valid[perm])
-    (LB, ch, ub), first, warm = timed(lambda: dp._jit_bounds(cost, f, v), 2)
+    (LB, ch, ub), first, warm = timed(lambda: _bounds(cost, f, v), 2)
     LB = np.asarray(LB)
     kept = (LB <= float(ub) * (1 + 1e-12)).sum(1)
     print(f"  bounds pass (relaxed fwd + bwd + UB): first {first:.3f} s, warm {warm:.3f} s; "

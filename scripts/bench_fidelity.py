@@ -1,4 +1,4 @@
-"""Fidelity of the JAX rubber band to the algorithm it implements (issue 13, item 3).
+"""Fidelity of the JAX rubber band to the algorithm it implements.
 
 On generated instances spread over the KR30's workspace (``jaxseq._random_instances.
 fidelity_instance``: low contours close to the robot, far ones, tilted ones, each task its own
@@ -38,7 +38,7 @@ from jaxseq import CollisionSettings, OptimizerSettings
 from jaxseq._orientation import warm_check_tally
 from jaxseq._random_instances import fidelity_instance, write_instance
 
-RATIO_MAX, RATIO_MEDIAN = 1.05, 1.0  # the issue's targets: every instance, and the median
+RATIO_MAX, RATIO_MEDIAN = 1.05, 1.0  # the targets: every instance, and the median
 
 
 def run_instance(robot, problem, n_iter: int, collision: bool, check: bool, ik=None) -> dict:
@@ -97,7 +97,7 @@ def main() -> None:
     ap.add_argument("--collision", choices=("off", "on"), default="off")
     ap.add_argument("--no-check", action="store_true", help="skip the branch-loss run (halves the time)")
     ap.add_argument("--warm-iters", type=int, default=jaxseq.IKConfig().warm_iters,
-                    help="IKConfig.warm_iters (3 with --warm-outside off: the warm start before issue 13)")
+                    help="IKConfig.warm_iters (3 with --warm-outside off: the old warm start)")
     ap.add_argument("--warm-outside", choices=("on", "off"), default="on" if jaxseq.IKConfig().warm_outside else "off")
     ap.add_argument("--x64", action="store_true", help="run jaxseq in float64 (default float32, as shipped)")
     ap.add_argument("--json")

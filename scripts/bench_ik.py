@@ -6,7 +6,7 @@ warm-start refinement poses/s, time per pose against a NumPy loop over the close
 compile times.  Then the warm start on Stage-2-like probes of generated instances
 (``fidelity_instance``: entry points at the window middle, probes at +-1, 1/2, 1/4, 1/8 of each
 half window width, warm-started from the middle's branches): the fraction of probes whose
-in-limit solution set misses a closed-form solution, for the warm start before issue 13 (3
+in-limit solution set misses a closed-form solution, for the old warm start (3
 iterations inside the limits) and now (``IKConfig.warm_iters`` outside the limits).
 Usage: ``python scripts/bench_ik.py [--reps 3] [--float32] [--probes-only]``.
 """

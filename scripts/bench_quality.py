@@ -1,4 +1,4 @@
-"""Quality benchmark: the ``paper`` pipeline against the ``jaxseq`` pipeline (issue 8, item 6).
+"""Quality benchmark: the ``paper`` pipeline against the ``jaxseq`` pipeline.
 
 Instances: the shipped test A and test B (their configs, 30 and 100 iterations), then
 ``--random`` generated instances of 6-20 contours with per-task windows
@@ -123,8 +123,8 @@ def main() -> None:
                     r = dict(_run(problem, cfg, robot, pipeline, iters), cold_wall_s=r["wall_s"])
                 row[pipeline] = r
         except jaxseq.ProblemError as e:
-            # a generated instance with a task feasible nowhere in its window (issue 14: a window
-            # middle infeasible everywhere no longer refuses): reported, replaced by a fresh draw
+            # a generated instance with a task feasible nowhere in its window (a window middle
+            # infeasible everywhere does not refuse): reported, replaced by a fresh draw
             if not label.startswith("random"):
                 raise
             print(f"{label:<11}{row['n']:>3} skipped: {e}", flush=True)

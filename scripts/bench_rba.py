@@ -7,7 +7,7 @@ same process; the second, warm run is the one whose wall time counts.
 
     python scripts/bench_rba.py [--json out.json] [--cases A:time,B:cspace,...] [--collision on|off|both]
 
-``--collision`` (default ``on``, the config default): the collision check of issue 7
+``--collision`` (default ``on``, the config default): the collision check
 (``[collision]`` defaults: margin 0.01 m, self-collision on, the instance's environment);
 ``both`` runs every case without and with it, for the slowdown.
 """

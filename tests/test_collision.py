@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 
 import jaxseq
-from jaxseq._collision import CollisionError, collision_free, collision_model, min_clearance, pair_clearances
+from jaxseq._collision import (CollisionArrays, CollisionError, _analytic_index, _capsule_ends, _flat, _join,
+                               _pair_terms, _sdf_distances, _split, collision_model, env_arrays, fused_outputs,
+                               robot_clearance, robot_collision_free)
 
 N_CONFIGS = 1000
 DISTMAX = 1.0  # m; mj_geomDistance returns distmax for pairs farther than this
@@ -14,7 +16,7 @@ DISTMAX = 1.0  # m; mj_geomDistance returns distmax for pairs farther than this
 # cylinder/box distances come from its convex solver (ccd_tolerance 1e-6 by default, ~1e-10 m
 # seen), our golden-section lower bound for cylinders is within 2 |segment| 0.618^34 ~ 2e-7 m.
 DIST_TOL = 1e-6
-BAND = 1e-4  # m; collision_free may disagree only this close to the margin (the DIST_TOL scale x100)
+BAND = 1e-4  # m; robot_collision_free may disagree only this close to the margin (the DIST_TOL scale x100)
 MARGIN = 0.02  # m, a typical safety margin
 
 SCENE = """
@@ -24,6 +26,22 @@ SCENE = """
     <geom name="ball" type="sphere" pos="0.2 -1.3 1.2" size="0.25"/>
     <geom name="pillar" type="cylinder" pos="-1.1 -0.9 0.8" size="0.15 0.8"/>
 """
+
+
+def pair_clearances(model, chain, q):
+    """Surface distance of every checked pair of ``model``, ``(*batch, n_pairs)`` m, for
+    ``q (*batch, 6)`` rad, in ``model.pairs`` order: the kernel's terms one by one (the
+    library only ever takes their minimum, :func:`jaxseq._collision.robot_clearance`)."""
+    batch, cols = _flat(q)
+    n_analytic = len(_analytic_index(model))
+    ends = _capsule_ends(model, chain, cols)
+    out = fused_outputs(lambda e: (lambda a, s: a + s)(*_pair_terms(model, _split(e))), _join(ends))
+    rows = [None] * len(model.pairs)
+    for i, d in zip(_analytic_index(model), out[:n_analytic]):
+        rows[i] = d
+    for i, d in _sdf_distances(model, out[n_analytic:]):
+        rows[i] = d
+    return jax.numpy.stack(rows, axis=-1).reshape(*batch, len(model.pairs))
 
 
 def _random_q(robot, n, seed):
@@ -121,9 +139,11 @@ def test_pairs_match_mujoco(bare):
     np.testing.assert_allclose(ours[:, capsule_pairs][sel], ref[:, capsule_pairs][sel], rtol=0, atol=DIST_TOL)
 
 
-def test_min_clearance_and_collision_free(robot, bare):
+def test_robot_clearance_and_collision_free(robot, bare):
+    """The library's check (no environment, self pairs on) is the minimum over the pairs."""
     cm, q, ours, ref = bare
-    f = jax.jit(lambda x: (min_clearance(cm, robot.chain, x), collision_free(cm, robot.chain, x, MARGIN)))
+    coll = CollisionArrays(env_arrays([]), jax.numpy.asarray(MARGIN), jax.numpy.asarray(True))
+    f = jax.jit(lambda x: (robot_clearance(cm, robot.chain, x, coll), robot_collision_free(robot, x, coll)))
     dmin, free = (np.asarray(a) for a in f(q))
     np.testing.assert_allclose(dmin, ours.min(axis=1), rtol=0, atol=1e-12)  # same arithmetic
     ref_min = ref.min(axis=1)

@@ -1,17 +1,45 @@
 """Move and tour costs against hand-computed cases."""
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxseq._metrics import METRICS, joint_move_time, move_time, pair_cost, tour_costs
+from jaxseq import EntryPoints, ProblemArrays
+from jaxseq._metrics import METRICS, joint_move_time, move_time, pair_cost
+from jaxseq._objective import tour_metrics
 
 TOL = 1e-12  # float64 arithmetic on O(1) values: rounding only
 TOL_SUM = 1e-10  # float64 sums of 7 random legs in different orders
 TOL_F32 = 1e-6  # float32 rounding of an O(1) s move time
 V = np.radians([100.0, 80.0, 80.0, 230.0, 165.0, 249.0])  # KR 30 L16 axis speeds
 A = V / 0.1  # DESIGN.md default acceleration
+
+
+class TourCosts(NamedTuple):
+    tspace: jax.Array
+    cspace: jax.Array
+    time: jax.Array
+
+
+def tour_costs(q, p, v_max, a_max, home_q=None, home_p=None) -> TourCosts:
+    """The library's one tour cost (:func:`jaxseq._objective.tour_metrics`) of joint vectors
+    ``q (*b, n, 6)`` rad and flange positions ``p (*b, n, 3)`` m in tour order: closed
+    ``1 -> ... -> n -> 1`` without a home, ``home -> 1 -> ... -> n -> home`` with one."""
+    q, p = jnp.asarray(q), jnp.asarray(p)
+    if q.ndim > 2:
+        return jax.vmap(lambda q, p: tour_costs(q, p, v_max, a_max, home_q, home_p))(q, p)
+    n, dt = q.shape[0], q.dtype
+    prob = ProblemArrays(
+        tasks=None, tool_length=jnp.zeros((), dt),
+        home_q=jnp.zeros(6, dt) if home_q is None else jnp.asarray(home_q, dt),
+        home_p=jnp.zeros(3, dt) if home_p is None else jnp.asarray(home_p, dt),
+        has_home=jnp.asarray(home_q is not None), v_max=jnp.asarray(v_max, dt), a_max=jnp.asarray(a_max, dt),
+        n_tasks=jnp.asarray(n, jnp.int32))
+    eps = EntryPoints(jnp.zeros(n, dt), jnp.zeros((n, 3), dt), q, p, q[:, None], jnp.ones((n, 1), bool))
+    return TourCosts(*tour_metrics(prob, eps))
 
 
 def test_metric_names():
@@ -100,15 +128,13 @@ def test_tour_with_home_by_hand():
     t_a1 = float(joint_move_time(jnp.asarray(0.6), V[0], A[0]))
     t_a2 = float(joint_move_time(jnp.asarray(0.8), V[1], A[1]))
     assert float(c.time) == pytest.approx(2 * (t_a1 + t_a2), abs=TOL)
-    with pytest.raises(ValueError, match="home_q and home_p"):
-        tour_costs(jnp.asarray(q), jnp.asarray(p), V, A, home_q=home_q)
 
 
 def test_batched_and_jitted_tours():
     rng = np.random.default_rng(0)
     q = rng.uniform(-2, 2, (3, 5, 7, 6))
     p = rng.uniform(-1, 1, (3, 5, 7, 3))
-    c = jax.jit(tour_costs)(q, p, V, A)
+    c = jax.jit(lambda q, p: tour_costs(q, p, V, A))(q, p)
     assert c.tspace.shape == c.cspace.shape == c.time.shape == (3, 5)
     # a closed tour is the sum of its pair costs, the closing leg included
     i, j = 2, 4
@@ -117,7 +143,7 @@ def test_batched_and_jitted_tours():
         total = sum(float(pair_cost(metric, q[i, j, s], q[i, j, t], p[i, j, s], p[i, j, t], V, A)) for s, t in legs)
         assert float(getattr(c, metric)[i, j]) == pytest.approx(total, abs=TOL_SUM)
     # invariant under rotating the tour's starting point
-    c_rot = jax.jit(tour_costs)(np.roll(q, 3, axis=2), np.roll(p, 3, axis=2), V, A)
+    c_rot = jax.jit(lambda q, p: tour_costs(q, p, V, A))(np.roll(q, 3, axis=2), np.roll(p, 3, axis=2))
     for metric in METRICS:
         np.testing.assert_allclose(getattr(c_rot, metric), getattr(c, metric), atol=TOL_SUM)
 

@@ -7,12 +7,14 @@ the full suite its compiled Stage-1 step is shared (jaxseq._position keeps one p
 
 import pathlib
 
+import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
 
 import closed_form_ik as cf
 import jaxseq
+import jaxseq._objective
 from jaxseq import reference as ref
 from jaxseq._initial import entry_goals as _goals
 from random_instances import random_instance, write_instance
@@ -149,9 +151,11 @@ def test_metrics_and_goal_agree_with_jaxseq(robot, problem, jax_result):
     home_p = ref.ClosedFormIK.from_robot(robot).fk(home)[0]
     eps = jax_result.final_eps
     mine = ref.tour_metrics(eps.q, eps.p, robot.v_max, robot.a_max, home, home_p)
-    theirs = jaxseq._metrics.tour_costs(eps.q, eps.p, robot.v_max, robot.a_max, home, home_p)
+    prob = jax_result.prob._replace(home_q=jnp.asarray(home, eps.q.dtype), home_p=jnp.asarray(home_p, eps.q.dtype),
+                                    has_home=jnp.asarray(True))
+    theirs = dict(zip(ref.METRICS, jaxseq._objective.exact_metrics(prob, eps)))
     for key in ref.METRICS:
-        assert mine[key] == pytest.approx(float(getattr(theirs, key)), rel=METRIC_RTOL), key
+        assert mine[key] == pytest.approx(float(theirs[key]), rel=METRIC_RTOL), key
     contours = [ref.Contour(problem.points[t], problem.normals[t]) for t in jax_result.order]
     n = len(contours)
     rng = np.random.default_rng(2)
