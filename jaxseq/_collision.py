@@ -131,21 +131,12 @@ def _chain_bodies(m: mujoco.MjModel, site_id: int) -> list[int]:
     return bodies[::-1]
 
 
-def collision_model(
-    mj_model: mujoco.MjModel,
-    chain: Chain,
-    *,
-    site: str = "flange",
-    base_geoms: Sequence[str] = DEFAULT_BASE_GEOMS,
-) -> CollisionModel:
-    """Read the collision geometry of ``mj_model`` (the robot, optionally with a scene).
+def _geom_name(m: mujoco.MjModel, g: int) -> str:
+    return mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or f"#{g}"
 
-    Geoms with ``contype == conaffinity == 0`` (visual only) are ignored.  Robot
-    geoms must be capsules on the chain's bodies; world geoms must be capsules,
-    spheres, boxes or cylinders.  ``base_geoms`` names the world geoms that are
-    the robot's own base (not checked against link 1).
-    """
-    m = mj_model
+
+def _chain_links(m: mujoco.MjModel, chain: Chain, site: str) -> dict:
+    """``{weld body id: chain link index}`` of the hinge bodies from the base to ``site``."""
     try:
         site_id = m.site(site).id
     except KeyError:
@@ -153,22 +144,28 @@ def collision_model(
     bodies = _chain_bodies(m, site_id)
     if len(bodies) != len(chain.links):
         raise CollisionError(f"collision model: {len(bodies)} hinge bodies, chain has {len(chain.links)}")
-    link_of_body = {b: i for i, b in enumerate(bodies)}
-    names = {mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or f"#{g}": g for g in range(m.ngeom)}
+    return {b: i for i, b in enumerate(bodies)}
+
+
+def _base_ids(m: mujoco.MjModel, base_geoms: Sequence[str]) -> set:
+    names = {_geom_name(m, g): g for g in range(m.ngeom)}
     for n in base_geoms:
         if n not in names or m.geom_bodyid[names[n]] != 0:
             raise CollisionError(f"collision model: base geom '{n}' is not a geom of the world body")
-    base_ids = {names[n] for n in base_geoms}
+    return {names[n] for n in base_geoms}
 
+
+def _read_geoms(m: mujoco.MjModel, link_of_body: dict, base_ids: set) -> tuple[list, list]:
+    """The model's colliding geoms at ``q = 0``: robot capsules in their link frames and
+    world geoms in the world frame (``CollisionError`` for an unsupported one)."""
     d = mujoco.MjData(m)
     d.qpos[:] = 0.0
     mujoco.mj_kinematics(m, d)
-
     capsules, statics = [], []
     for g in range(m.ngeom):
         if m.geom_contype[g] == 0 and m.geom_conaffinity[g] == 0:
             continue
-        name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or f"#{g}"
+        name = _geom_name(m, g)
         weld = int(m.body_weldid[m.geom_bodyid[g]])
         R_wg = d.geom_xmat[g].reshape(3, 3).copy()
         p_wg = d.geom_xpos[g].copy()
@@ -189,11 +186,16 @@ def collision_model(
         half = float(m.geom_size[g, 1])
         a, b = p_bg - half * R_bg[:, 2], p_bg + half * R_bg[:, 2]
         capsules.append(RobotCapsule(g, link_of_body[weld], a, b, float(m.geom_size[g, 0])))
+    return capsules, statics
 
+
+def _mujoco_filter(m: mujoco.MjModel):
+    """``filtered(g1, g2)``: MuJoCo's own contact filter would skip the geom pair (contype /
+    conaffinity, same weld body, parent and child, an ``<exclude>``)."""
     excluded = {int(x) for x in m.exclude_signature}  # (body1 << 16) + body2, body1 < body2
     filter_parent = not (m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_FILTERPARENT)
 
-    def mujoco_filtered(g1, g2):
+    def filtered(g1, g2):
         compatible = (m.geom_contype[g1] & m.geom_conaffinity[g2]) or (
             m.geom_contype[g2] & m.geom_conaffinity[g1]
         )
@@ -204,18 +206,45 @@ def collision_model(
             m.body_parentid[b1] == b2 or m.body_parentid[b2] == b1)
         return (not compatible) or same_weld or parent or ((min(b1, b2) << 16) + max(b1, b2)) in excluded
 
+    return filtered
+
+
+def _pairs(capsules: list, statics: list, filtered) -> list:
+    """Every checked pair: capsule x world geom (link 1 not against the base), then capsule
+    x capsule on different links, each unless MuJoCo's filter skips it."""
     pairs = []
     for i, c in enumerate(capsules):
         for j, s in enumerate(statics):
-            if (s.is_base and c.link == 0) or mujoco_filtered(c.geom, s.geom):
+            if (s.is_base and c.link == 0) or filtered(c.geom, s.geom):
                 continue
             pairs.append(Pair(i, j, "static"))
     for i, c1 in enumerate(capsules):
         for j in range(i + 1, len(capsules)):
             c2 = capsules[j]
-            if c1.link == c2.link or mujoco_filtered(c1.geom, c2.geom):
+            if c1.link == c2.link or filtered(c1.geom, c2.geom):
                 continue
             pairs.append(Pair(min(i, j), max(i, j), "self"))
+    return pairs
+
+
+def collision_model(
+    mj_model: mujoco.MjModel,
+    chain: Chain,
+    *,
+    site: str = "flange",
+    base_geoms: Sequence[str] = DEFAULT_BASE_GEOMS,
+) -> CollisionModel:
+    """Read the collision geometry of ``mj_model`` (the robot, optionally with a scene).
+
+    Geoms with ``contype == conaffinity == 0`` (visual only) are ignored.  Robot
+    geoms must be capsules on the chain's bodies; world geoms must be capsules,
+    spheres, boxes or cylinders.  ``base_geoms`` names the world geoms that are
+    the robot's own base (not checked against link 1).
+    """
+    m = mj_model
+    link_of_body = _chain_links(m, chain, site)
+    capsules, statics = _read_geoms(m, link_of_body, _base_ids(m, base_geoms))
+    pairs = _pairs(capsules, statics, _mujoco_filter(m))
     if not pairs:
         raise CollisionError("collision model: no geom pairs to check")
     return CollisionModel(tuple(capsules), tuple(statics), tuple(pairs))

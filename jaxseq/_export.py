@@ -41,6 +41,7 @@ then rename).
 from __future__ import annotations
 
 import csv
+import functools
 import io
 import json
 import math
@@ -51,6 +52,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from ._report import ResultError
+from ._validate import is_number, show
 
 FORMATS = ("krl", "csv")
 SUMMARY = "summary.json"
@@ -138,33 +140,27 @@ class Tour(NamedTuple):
 # ---------------------------------------------------------------- reading and validation
 
 
-def _is_number(x: Any) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool)
-
-
-def _show(x: Any, limit: int = 60) -> str:
-    s = repr(x) if isinstance(x, float) else json.dumps(x, allow_nan=True)
-    return s if len(s) <= limit else s[: limit - 3] + "..."
+_show = functools.partial(show, limit=60)
 
 
 def _finite(x: Any, key: str, fail) -> float:
-    if not _is_number(x):
-        fail(key, f"expected a number, got {_show(x)}")
+    if not is_number(x):
+        fail(f"{key}: expected a number, got {_show(x)}")
     v = float(x)
     if not math.isfinite(v):
-        fail(key, f"not finite: {_show(x)}")
+        fail(f"{key}: not finite: {_show(x)}")
     return v
 
 
 def _vector(x: Any, n: int, key: str, fail) -> np.ndarray:
     if not isinstance(x, list) or len(x) != n:
-        fail(key, f"expected a list of {n} numbers, got {_show(x)}")
+        fail(f"{key}: expected a list of {n} numbers, got {_show(x)}")
     return np.array([_finite(v, f"{key}[{j}]", fail) for j, v in enumerate(x)], np.float64)
 
 
 def _matrix(x: Any, shape: tuple[int, int], key: str, fail) -> np.ndarray:
     if not isinstance(x, list) or len(x) != shape[0]:
-        fail(key, f"expected a {shape[0]}x{shape[1]} matrix, got {_show(x)}")
+        fail(f"{key}: expected a {shape[0]}x{shape[1]} matrix, got {_show(x)}")
     return np.stack([_vector(row, shape[1], f"{key}[{i}]", fail) for i, row in enumerate(x)])
 
 
@@ -173,7 +169,7 @@ def _kuka_checked(q: np.ndarray, key: str, fail) -> np.ndarray:
     for j in range(DOF):
         lo, hi = KUKA_LIMITS_DEG[j]
         if not (lo - LIMIT_TOL_DEG <= axes[j] <= hi + LIMIT_TOL_DEG):
-            fail(f"{key}[{j}]", f"{AXES[j]} = {axes[j]:.6f} deg outside the KR 30 L16-2 range [{lo:g}, {hi:g}]")
+            fail(f"{key}[{j}]: {AXES[j]} = {axes[j]:.6f} deg outside the KR 30 L16-2 range [{lo:g}, {hi:g}]")
     return axes
 
 
@@ -189,8 +185,8 @@ def _check_goal(q: np.ndarray, goal: np.ndarray, key: str, robot, data, fail) ->
     dp = float(np.linalg.norm(p_world_flange - goal[:3, 3]))
     dr = _rot_angle(R_world_flange, goal[:3, :3])
     if dp > GOAL_TOL_POS or dr > GOAL_TOL_ROT:
-        fail(key, f"FK of q by {robot.path.name} misses the goal by {dp:.3g} m / {dr:.3g} rad "
-                  f"(a run with another robot model, or an edited q?)")
+        fail(f"{key}: FK of q by {robot.path.name} misses the goal by {dp:.3g} m / {dr:.3g} rad "
+             f"(a run with another robot model, or an edited q?)")
 
 
 def _read_summary(run_dir: pathlib.Path) -> tuple[pathlib.Path, dict]:
@@ -208,6 +204,64 @@ def _read_summary(run_dir: pathlib.Path) -> tuple[pathlib.Path, dict]:
     return path, data
 
 
+def _check_top(data: dict, fail) -> tuple[str, list, list]:
+    """The summary's ``(instance, entry_points, sequence)``, checked against each other."""
+    convention = data.get("joint_convention")
+    if convention != JOINT_CONVENTION:
+        fail(f"joint_convention: expected {JOINT_CONVENTION!r}, got {_show(convention)}: a summary of an older "
+             "jaxseq whose joint vector was not the KUKA axis vector; rerun `jaxseq run`")
+    for key in ("instance", "sequence", "home", "entry_points"):
+        if key not in data:
+            fail(f"{key}: missing")
+    instance = data["instance"]
+    if not isinstance(instance, str) or not instance.strip():
+        fail(f"instance: expected a non-empty name, got {_show(instance)}")
+    eps = data["entry_points"]
+    if not isinstance(eps, list) or not eps:
+        fail(f"entry_points: expected a non-empty list, got {_show(eps)}")
+    seq = data["sequence"]
+    if not isinstance(seq, list) or not all(isinstance(s, str) for s in seq):
+        fail(f"sequence: expected a list of task names, got {_show(seq)}")
+    if len(seq) != len(eps):
+        fail(f"sequence: {len(seq)} tasks but {len(eps)} entry_points")
+    return instance, eps, seq
+
+
+def _entry_target(i: int, ep, task_name: str, robot, mj_data, fail) -> Target:
+    """Entry point ``i`` of the summary (the tour's ``task_name``) as point ``i + 1``."""
+    key = f"entry_points[{i}]"
+    if not isinstance(ep, dict):
+        fail(f"{key}: expected an object, got {_show(ep)}")
+    for field in ("task", "k", "a_deg", "b_deg", "c_deg", "q"):
+        if field not in ep:
+            fail(f"{key}.{field}: missing")
+    task = ep["task"]
+    if not isinstance(task, str):
+        fail(f"{key}.task: expected a task name, got {_show(task)}")
+    if task != task_name:
+        fail(f"{key}.task: {task!r} but sequence[{i}] is {task_name!r}")
+    k, a, b, c = (_finite(ep[f], f"{key}.{f}", fail) for f in ("k", "a_deg", "b_deg", "c_deg"))
+    q = _vector(ep["q"], DOF, f"{key}.q", fail)
+    axes = _kuka_checked(q, f"{key}.q", fail)
+    if "goal" in ep:
+        goal = _matrix(ep["goal"], (4, 4), f"{key}.goal", fail)
+        _check_goal(q, goal, f"{key}.goal", robot, mj_data, fail)
+    return Target(i + 1, f"{POINT_PREFIX}{i + 1}", task, q, axes, k, a, b, c)
+
+
+def _header(data: dict, instance: str, n: int, has_home: bool, path: pathlib.Path) -> tuple:
+    header = [f"jaxseq tour of instance {_ascii(instance)}: {n} entry points"
+              + (", from and to HOME" if has_home else ", closed on entry point 1")]
+    metric, final = data.get("metric"), data.get("final")
+    # the objective the run minimised (e.g. "time + 0.01 x cspace"), not only its metric
+    objective = data.get("objective") if isinstance(data.get("objective"), str) else metric
+    if isinstance(objective, str) and isinstance(final, dict) and all(is_number(v) for v in final.values()):
+        header.append(f"objective {_ascii(objective)}; final " + ", ".join(
+            f"{_ascii(str(m))} {float(v):.6g}" for m, v in final.items()))
+    header.append(f"from {_ascii(str(path.resolve()))}")
+    return tuple(header)
+
+
 def load_tour(run_dir: str | pathlib.Path, robot=None) -> Tour:
     """Read and validate ``RUN_DIR/summary.json`` into a :class:`Tour`.
 
@@ -217,28 +271,10 @@ def load_tour(run_dir: str | pathlib.Path, robot=None) -> Tour:
     """
     path, data = _read_summary(pathlib.Path(run_dir))
 
-    def fail(key: str, msg: str):
-        raise ExportError(f"{path}: {key}: {msg}")
+    def fail(msg: str):
+        raise ExportError(f"{path}: {msg}")
 
-    convention = data.get("joint_convention")
-    if convention != JOINT_CONVENTION:
-        fail("joint_convention", f"expected {JOINT_CONVENTION!r}, got {_show(convention)}: a summary of an older "
-                                 "jaxseq whose joint vector was not the KUKA axis vector; rerun `jaxseq run`")
-    for key in ("instance", "sequence", "home", "entry_points"):
-        if key not in data:
-            fail(key, "missing")
-    instance = data["instance"]
-    if not isinstance(instance, str) or not instance.strip():
-        fail("instance", f"expected a non-empty name, got {_show(instance)}")
-    eps = data["entry_points"]
-    if not isinstance(eps, list) or not eps:
-        fail("entry_points", f"expected a non-empty list, got {_show(eps)}")
-    seq = data["sequence"]
-    if not isinstance(seq, list) or not all(isinstance(s, str) for s in seq):
-        fail("sequence", f"expected a list of task names, got {_show(seq)}")
-    if len(seq) != len(eps):
-        fail("sequence", f"{len(seq)} tasks but {len(eps)} entry_points")
-
+    instance, eps, seq = _check_top(data, fail)
     if robot is None:
         from ._robot import load_robot
 
@@ -252,36 +288,8 @@ def load_tour(run_dir: str | pathlib.Path, robot=None) -> Tour:
         q_home = _vector(home, DOF, "home", fail)
         targets.append(Target(0, HOME_POINT, None, q_home, _kuka_checked(q_home, "home", fail),
                               None, None, None, None))
-    for i, ep in enumerate(eps):
-        key = f"entry_points[{i}]"
-        if not isinstance(ep, dict):
-            fail(key, f"expected an object, got {_show(ep)}")
-        for field in ("task", "k", "a_deg", "b_deg", "c_deg", "q"):
-            if field not in ep:
-                fail(f"{key}.{field}", "missing")
-        task = ep["task"]
-        if not isinstance(task, str):
-            fail(f"{key}.task", f"expected a task name, got {_show(task)}")
-        if task != seq[i]:
-            fail(f"{key}.task", f"{task!r} but sequence[{i}] is {seq[i]!r}")
-        k, a, b, c = (_finite(ep[f], f"{key}.{f}", fail) for f in ("k", "a_deg", "b_deg", "c_deg"))
-        q = _vector(ep["q"], DOF, f"{key}.q", fail)
-        axes = _kuka_checked(q, f"{key}.q", fail)
-        if "goal" in ep:
-            goal = _matrix(ep["goal"], (4, 4), f"{key}.goal", fail)
-            _check_goal(q, goal, f"{key}.goal", robot, mj_data, fail)
-        targets.append(Target(i + 1, f"{POINT_PREFIX}{i + 1}", task, q, axes, k, a, b, c))
-
-    header = [f"jaxseq tour of instance {_ascii(instance)}: {len(eps)} entry points"
-              + (", from and to HOME" if home is not None else ", closed on entry point 1")]
-    metric, final = data.get("metric"), data.get("final")
-    # the objective the run minimised (e.g. "time + 0.01 x cspace"), not only its metric
-    objective = data.get("objective") if isinstance(data.get("objective"), str) else metric
-    if isinstance(objective, str) and isinstance(final, dict) and all(_is_number(v) for v in final.values()):
-        header.append(f"objective {_ascii(objective)}; final " + ", ".join(
-            f"{_ascii(str(m))} {float(v):.6g}" for m, v in final.items()))
-    header.append(f"from {_ascii(str(path.resolve()))}")
-    return Tour(instance, tuple(targets), home is not None, tuple(header))
+    targets += [_entry_target(i, ep, seq[i], robot, mj_data, fail) for i, ep in enumerate(eps)]
+    return Tour(instance, tuple(targets), home is not None, _header(data, instance, len(eps), home is not None, path))
 
 
 # ---------------------------------------------------------------- KRL

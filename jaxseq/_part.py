@@ -214,6 +214,31 @@ def read_csv(path, scale: float = 1.0, normal_hint=(0.0, 0.0, 1.0)) -> list[Cont
     """
     path = pathlib.Path(path)
     fail = _failer(path)
+    lines, rows, header = _csv_table(path, fail)
+    has_n = all(c in header for c in ("nx", "ny", "nz"))
+    cols = {c: header.index(c) for c in header}
+    groups: dict[str, list] = {}
+    order: list[str] = []
+    for (lineno, _), row in zip(lines[1:], rows[1:]):
+        if len(row) != len(header):
+            fail(f"line {lineno}: {len(row)} fields for {len(header)} columns")
+        name = row[cols["contour"]].strip() if "contour" in cols else path.stem
+        if not name:
+            fail(f"line {lineno}: empty contour name")
+        if name in groups and order[-1] != name:
+            fail(f"line {lineno}: contour {name!r} continues after contour {order[-1]!r}; "
+                 "the rows of one contour must be consecutive")
+        values = [_csv_number(row[cols[c]].strip(), c, lineno, fail)
+                  for c in (("x", "y", "z", "nx", "ny", "nz") if has_n else ("x", "y", "z"))]
+        if name not in groups:
+            groups[name] = []
+            order.append(name)
+        groups[name].append((lineno, values))
+    return [_csv_contour(name, groups[name], scale, has_n, normal_hint, fail) for name in order]
+
+
+def _csv_table(path: pathlib.Path, fail) -> tuple[list, list, list]:
+    """``(lines [(line number, text)], rows, header)`` of a CSV contour file, the header checked."""
     if not path.is_file():
         fail("contour file not found")
     try:
@@ -241,34 +266,17 @@ def read_csv(path, scale: float = 1.0, normal_hint=(0.0, 0.0, 1.0)) -> list[Cont
     has_n = [c in header for c in ("nx", "ny", "nz")]
     if any(has_n) and not all(has_n):
         fail(f"line {lines[0][0]}: give all of nx, ny, nz or none")
-    cols = {c: header.index(c) for c in header}
-    default_name = path.stem
-    groups: dict[str, list] = {}
-    order: list[str] = []
-    for (lineno, _), row in zip(lines[1:], rows[1:]):
-        if len(row) != len(header):
-            fail(f"line {lineno}: {len(row)} fields for {len(header)} columns")
-        name = row[cols["contour"]].strip() if "contour" in cols else default_name
-        if not name:
-            fail(f"line {lineno}: empty contour name")
-        if name in groups and order[-1] != name:
-            fail(f"line {lineno}: contour {name!r} continues after contour {order[-1]!r}; "
-                 "the rows of one contour must be consecutive")
-        values = []
-        for c in ("x", "y", "z", "nx", "ny", "nz") if all(has_n) else ("x", "y", "z"):
-            cell = row[cols[c]].strip()
-            try:
-                v = float(cell)
-            except ValueError:
-                fail(f"line {lineno}: {c} = {cell!r} is not a number")
-            if not math.isfinite(v):
-                fail(f"line {lineno}: {c} = {cell}, expected a finite number")
-            values.append(v)
-        if name not in groups:
-            groups[name] = []
-            order.append(name)
-        groups[name].append((lineno, values))
-    return [_csv_contour(name, groups[name], scale, all(has_n), normal_hint, fail) for name in order]
+    return lines, rows, header
+
+
+def _csv_number(cell: str, column: str, lineno: int, fail) -> float:
+    try:
+        v = float(cell)
+    except ValueError:
+        fail(f"line {lineno}: {column} = {cell!r} is not a number")
+    if not math.isfinite(v):
+        fail(f"line {lineno}: {column} = {cell}, expected a finite number")
+    return v
 
 
 def _csv_contour(name, rows, scale, has_normals, normal_hint, fail) -> Contour:
@@ -365,14 +373,9 @@ def _chain_loops(edges: np.ndarray, V: np.ndarray, fail) -> list[np.ndarray]:
     return loops
 
 
-def read_mesh(path, scale: float = 1.0, outer: bool = False, flip_normals: bool = False) -> list[Contour]:
-    """The boundary loops of a surface mesh (module docstring), in the part frame, not resampled.
-
-    Holes are named ``hole_1, hole_2, ...`` in the order the mesh meets them, the outer
-    edge(s) (``outer=True`` only) ``outer_1, ...``.  ``scale``: metres per file unit.
-    """
-    path = pathlib.Path(path)
-    fail = _failer(path)
+def _mesh_boundary(path: pathlib.Path, scale: float, fail) -> tuple:
+    """``(V (v, 3) m, F (f, 3), boundary edges)`` of a surface mesh file, its faces wound
+    consistently."""
     if not path.is_file():
         fail("mesh file not found")
     if path.suffix.lower() not in MESH_SUFFIXES:
@@ -404,6 +407,18 @@ def read_mesh(path, scale: float = 1.0, outer: bool = False, flip_normals: bool 
     if len(edges) == 0:
         fail("no boundary loop: the mesh is closed (watertight); jaxseq takes the open edges of a "
              "surface (sheet) mesh as contours, e.g. the part's visible face with its cut-outs")
+    return V, F, edges
+
+
+def read_mesh(path, scale: float = 1.0, outer: bool = False, flip_normals: bool = False) -> list[Contour]:
+    """The boundary loops of a surface mesh (module docstring), in the part frame, not resampled.
+
+    Holes are named ``hole_1, hole_2, ...`` in the order the mesh meets them, the outer
+    edge(s) (``outer=True`` only) ``outer_1, ...``.  ``scale``: metres per file unit.
+    """
+    path = pathlib.Path(path)
+    fail = _failer(path)
+    V, F, edges = _mesh_boundary(path, scale, fail)
     face_n, angles = _face_normals_and_angles(V, F)
     vertex_n = np.zeros_like(V)
     for j in range(3):
@@ -489,28 +504,16 @@ def part_instance(source, out, pose=None, *, name: str | None = None, scale: flo
     """
     source, out = pathlib.Path(source), pathlib.Path(out)
     fail = _failer(source)
-    if not (math.isfinite(scale) and scale > 0):
-        fail(f"scale must be > 0, got {scale:g}")
-    if spacing is not None and not (math.isfinite(spacing) and spacing > 0):
-        fail(f"spacing must be > 0 m, got {spacing:g}")
-    if not (math.isfinite(tool_length) and tool_length > 0):
-        fail(f"tool length must be > 0 m, got {tool_length:g}")
+    for what, x, unit in (("scale", scale, ""), ("spacing", spacing, " m"), ("tool length", tool_length, " m")):
+        if x is not None and not (math.isfinite(x) and x > 0):
+            fail(f"{what} must be > 0{unit}, got {x:g}")
     window = _window_dict(PAPER_WINDOW_DEG if window_deg is None else window_deg, "window_deg", fail)
     contours = read_contours(source, scale, outer, flip_normals, normal_hint)
-    names = [c.name for c in contours]
-    own = {}
-    for task, w in (task_windows or {}).items():
-        if task not in names:
-            fail(f"task window for {task!r}: no such contour (contours: {', '.join(names)})")
-        own[task] = _window_dict(w, f"window_deg of task {task!r}", fail)
+    own = _own_windows(task_windows or {}, [c.name for c in contours], fail)
     if spacing is None and source.suffix.lower() in MESH_SUFFIXES:
         spacing = MESH_SPACING
     if spacing is not None:
-        for j, c in enumerate(contours):
-            contours[j] = resample(c, spacing, corner_deg)
-            if len(contours[j].points) < MIN_POINTS:
-                fail(f"contour {c.name!r} ({loop_length(c.points):.4g} m long): {len(contours[j].points)} points "
-                     f"at spacing {spacing:g} m, a closed contour needs at least {MIN_POINTS}: use a smaller spacing")
+        contours = _resampled(contours, spacing, corner_deg, fail)
     contours = place([orient(c, direction) for c in contours], np.eye(4) if pose is None else pose)
     data = {
         "name": name or source.stem,
@@ -521,6 +524,34 @@ def part_instance(source, out, pose=None, *, name: str | None = None, scale: flo
                    "window_deg": own.get(c.name)} for c in contours],
         "sequence": None,
     }
+    return _write_instance(data, out, robot, fail)
+
+
+def _own_windows(task_windows: Mapping, names: list, fail) -> dict:
+    """``{task: window dict}`` of the tasks with their own window, each naming a contour."""
+    own = {}
+    for task, w in task_windows.items():
+        if task not in names:
+            fail(f"task window for {task!r}: no such contour (contours: {', '.join(names)})")
+        own[task] = _window_dict(w, f"window_deg of task {task!r}", fail)
+    return own
+
+
+def _resampled(contours: list, spacing: float, corner_deg: float, fail) -> list:
+    """Every contour resampled at ``spacing`` m (corners kept), each still a closed contour."""
+    out = []
+    for c in contours:
+        r = resample(c, spacing, corner_deg)
+        if len(r.points) < MIN_POINTS:
+            fail(f"contour {c.name!r} ({loop_length(c.points):.4g} m long): {len(r.points)} points "
+                 f"at spacing {spacing:g} m, a closed contour needs at least {MIN_POINTS}: use a smaller spacing")
+        out.append(r)
+    return out
+
+
+def _write_instance(data: dict, out: pathlib.Path, robot, fail):
+    """Write the instance ``data`` to ``out`` atomically once it loads (and, with ``robot``,
+    every task is reachable); returns it loaded."""
     out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
     try:

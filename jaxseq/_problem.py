@@ -44,7 +44,7 @@ import functools
 import json
 import math
 import pathlib
-from typing import Mapping
+from typing import Mapping, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -52,6 +52,7 @@ import numpy as np
 
 from ._contour import Tasks, make_tasks, window_middle
 from ._goal import entry_goal
+from ._validate import is_number as _is_number, show as _show
 
 TOP_KEYS = {"name", "tool_length", "window_deg", "home", "tasks", "sequence", "environment"}
 ENV_KEYS = ("boxes", "cylinders", "meshes")
@@ -171,7 +172,85 @@ def kernel_geoms(environment) -> list:
     return out
 
 
+def _orientation(o: Mapping, label: str, fail) -> np.ndarray:
+    """An environment object's unit quaternion ``(4,)`` [w, x, y, z]: ``quat``, ``euler_deg`` or none."""
+    if "quat" in o and "euler_deg" in o:
+        fail(f"{label}: give quat or euler_deg, not both")
+    if "quat" in o:
+        qv = o["quat"]
+        if not isinstance(qv, list) or len(qv) != 4:
+            fail(f"{label}.quat: expected 4 numbers [w, x, y, z], got {_show(qv)}")
+        quat = np.array([_number(x, f"{label}.quat[{i}]", fail) for i, x in enumerate(qv)])
+        if np.linalg.norm(quat) < MIN_QUAT_NORM:
+            fail(f"{label}.quat: zero quaternion")
+        return quat / np.linalg.norm(quat)
+    if "euler_deg" in o:
+        return _euler_xyz_quat(_vector(o["euler_deg"], f"{label}.euler_deg", 3, fail))
+    return np.array([1.0, 0.0, 0.0, 0.0])
+
+
+def _shape(key: str, o: Mapping, label: str, base: pathlib.Path, fail) -> tuple:
+    """``(kind, size (3,), mesh file or None)`` of an object of the list ``key``."""
+    def positive(k):
+        v = _number(o[k], f"{label}.{k}", fail)
+        if v <= 0:
+            fail(f"{label}.{k}: must be > 0 m, got {v:g}")
+        return v
+
+    if key == "boxes":
+        size = _vector(o["half_size"], f"{label}.half_size", 3, fail)
+        if np.any(size <= 0):
+            fail(f"{label}.half_size: every half-size must be > 0 m, got {size.tolist()}")
+        return "box", size, None
+    if key == "cylinders":
+        return "cylinder", np.array([positive("radius"), positive("half_height"), 0.0]), None
+    f = o["file"]
+    if not isinstance(f, str) or not f:
+        fail(f"{label}.file: expected a file path, got {_show(f)}")
+    mesh = (base / f).resolve()
+    if mesh.suffix.lower() not in MESH_SUFFIXES:
+        fail(f"{label}.file: {f!r} is not an STL or OBJ file")
+    if not mesh.is_file():
+        fail(f"{label}.file: mesh file {str(mesh)!r} not found")
+    size = _vector(o.get("scale", [1.0, 1.0, 1.0]), f"{label}.scale", 3, fail)
+    if np.any(size <= 0):
+        fail(f"{label}.scale: must be > 0, got {size.tolist()}")
+    return "mesh", size, mesh
+
+
+def _env_object(key: str, j: int, o, names: set, base: pathlib.Path, fail) -> EnvGeom:
+    """Object ``j`` of the environment's list ``key``, checked (its name added to ``names``)."""
+    label = f"environment.{key}[{j}]"
+    if not isinstance(o, Mapping):
+        fail(f"{label}: expected an object, got {_show(o)}")
+    name = o.get("name")
+    if not isinstance(name, str) or not name:
+        fail(f"{label}.name: expected a non-empty string, got {_show(name)}")
+    label = f"environment.{key}[{j}] ({name!r})"
+    required, optional = ENV_OBJECT_KEYS[key]
+    bad = sorted(set(o) - required - optional)
+    if bad:
+        fail(f"{label}.{bad[0]}: unknown key (expected {', '.join(sorted(required | optional))})")
+    for r in sorted(required):
+        if r not in o:
+            fail(f"{label}.{r}: missing")
+    if name in names:
+        fail(f"{label}.name: {name!r} is used twice in the environment")
+    names.add(name)
+    pos = _vector(o["pos"], f"{label}.pos", 3, fail)
+    quat = _orientation(o, label, fail)
+    kind, size, mesh = _shape(key, o, label, base, fail)
+    geom = EnvGeom(name, kind, tuple(pos.tolist()), tuple(quat.tolist()), tuple(size.tolist()), mesh)
+    if mesh is not None:
+        try:
+            mesh_stand_in(geom)
+        except ValueError as e:
+            fail(f"{label}.file: MuJoCo cannot load the mesh: {str(e).splitlines()[0]}")
+    return geom
+
+
 def _parse_environment(env, base: pathlib.Path, fail) -> tuple:
+    """The instance's ``environment`` as :class:`EnvGeom` s (``base``: the folder mesh files are relative to)."""
     if env is None:
         return ()
     if not isinstance(env, Mapping):
@@ -184,74 +263,7 @@ def _parse_environment(env, base: pathlib.Path, fail) -> tuple:
         items = env.get(key, [])
         if not isinstance(items, list):
             fail(f"environment.{key}: expected a list of objects, got {_show(items)}")
-        required, optional = ENV_OBJECT_KEYS[key]
-        for j, o in enumerate(items):
-            label = f"environment.{key}[{j}]"
-            if not isinstance(o, Mapping):
-                fail(f"{label}: expected an object, got {_show(o)}")
-            name = o.get("name")
-            if not isinstance(name, str) or not name:
-                fail(f"{label}.name: expected a non-empty string, got {_show(name)}")
-            label = f"environment.{key}[{j}] ({name!r})"
-            bad = sorted(set(o) - required - optional)
-            if bad:
-                fail(f"{label}.{bad[0]}: unknown key (expected {', '.join(sorted(required | optional))})")
-            for r in sorted(required):
-                if r not in o:
-                    fail(f"{label}.{r}: missing")
-            if name in names:
-                fail(f"{label}.name: {name!r} is used twice in the environment")
-            names.add(name)
-            pos = _vector(o["pos"], f"{label}.pos", 3, fail)
-            if "quat" in o and "euler_deg" in o:
-                fail(f"{label}: give quat or euler_deg, not both")
-            if "quat" in o:
-                qv = o["quat"]
-                if not isinstance(qv, list) or len(qv) != 4:
-                    fail(f"{label}.quat: expected 4 numbers [w, x, y, z], got {_show(qv)}")
-                quat = np.array([_number(x, f"{label}.quat[{i}]", fail) for i, x in enumerate(qv)])
-                if np.linalg.norm(quat) < MIN_QUAT_NORM:
-                    fail(f"{label}.quat: zero quaternion")
-                quat = quat / np.linalg.norm(quat)
-            elif "euler_deg" in o:
-                quat = _euler_xyz_quat(_vector(o["euler_deg"], f"{label}.euler_deg", 3, fail))
-            else:
-                quat = np.array([1.0, 0.0, 0.0, 0.0])
-
-            def positive(k):
-                v = _number(o[k], f"{label}.{k}", fail)
-                if v <= 0:
-                    fail(f"{label}.{k}: must be > 0 m, got {v:g}")
-                return v
-
-            mesh = None
-            if key == "boxes":
-                size = _vector(o["half_size"], f"{label}.half_size", 3, fail)
-                if np.any(size <= 0):
-                    fail(f"{label}.half_size: every half-size must be > 0 m, got {size.tolist()}")
-                kind = "box"
-            elif key == "cylinders":
-                size, kind = np.array([positive("radius"), positive("half_height"), 0.0]), "cylinder"
-            else:
-                f = o["file"]
-                if not isinstance(f, str) or not f:
-                    fail(f"{label}.file: expected a file path, got {_show(f)}")
-                mesh = (base / f).resolve()
-                if mesh.suffix.lower() not in MESH_SUFFIXES:
-                    fail(f"{label}.file: {f!r} is not an STL or OBJ file")
-                if not mesh.is_file():
-                    fail(f"{label}.file: mesh file {str(mesh)!r} not found")
-                size = _vector(o.get("scale", [1.0, 1.0, 1.0]), f"{label}.scale", 3, fail)
-                if np.any(size <= 0):
-                    fail(f"{label}.scale: must be > 0, got {size.tolist()}")
-                kind = "mesh"
-            geom = EnvGeom(name, kind, tuple(pos.tolist()), tuple(quat.tolist()), tuple(size.tolist()), mesh)
-            if mesh is not None:
-                try:
-                    mesh_stand_in(geom)
-                except ValueError as e:
-                    fail(f"{label}.file: MuJoCo cannot load the mesh: {str(e).splitlines()[0]}")
-            out.append(geom)
+        out.extend(_env_object(key, j, o, names, base, fail) for j, o in enumerate(items))
     return tuple(out)
 
 
@@ -284,21 +296,12 @@ class Problem:
         return len(self.task_names)
 
 
-def _is_number(x) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool)
-
-
 def _number(x, where: str, fail) -> float:
     if not _is_number(x):
         fail(f"{where}: expected a number, got {_show(x)}")
     if not math.isfinite(x):
         fail(f"{where}: expected a finite number, got {x}")
     return float(x)
-
-
-def _show(x) -> str:
-    s = json.dumps(x) if not isinstance(x, float) else repr(x)
-    return s if len(s) <= 40 else s[:37] + "..."
 
 
 def _vectors(x, where: str, dim: int, fail) -> np.ndarray:
@@ -354,7 +357,14 @@ def parse_window(w, where: str, fail) -> np.ndarray:
     return out
 
 
-def _parse_task(t, i: int, default_window: np.ndarray, fail):
+class _TaskRecord(NamedTuple):
+    name: str
+    points: np.ndarray  # (m, 3) m
+    normals: np.ndarray  # (m, 3)
+    window: np.ndarray  # (3, 2) deg
+
+
+def _parse_task(t, i: int, default_window: np.ndarray, fail) -> _TaskRecord:
     if not isinstance(t, Mapping):
         fail(f"tasks[{i}]: expected an object, got {_show(t)}")
     label = f"tasks[{i}]"
@@ -392,7 +402,7 @@ def _parse_task(t, i: int, default_window: np.ndarray, fail):
         fail(f"{label}.normals[{bad[0]}]: (nearly) parallel to the contour; normals must point off the surface")
     w = t.get("window_deg")
     window = default_window if w is None else parse_window(w, f"{label}.window_deg", fail)
-    return name, points, normals, window
+    return _TaskRecord(name, points, normals, window)
 
 
 def _parse_sequence(seq, names: tuple[str, ...], fail):
@@ -419,19 +429,8 @@ def _parse_sequence(seq, names: tuple[str, ...], fail):
     return tuple(out)
 
 
-def load_problem(path, window_override_deg=None, dtype=None) -> Problem:
-    """Load and validate an instance file.
-
-    ``window_override_deg``: optional window (``{"a": .., "b": .., "c": ..}`` or
-    ``(3, 2)``, degrees) that replaces the instance's and every task's own window
-    (experiments sweep windows over a fixed workpiece).  ``dtype``: float dtype
-    of the splines (default: JAX's default float).
-    """
-    path = pathlib.Path(path)
-
-    def fail(msg: str):
-        raise ProblemError(f"{path}: {msg}")
-
+def _read_json(path: pathlib.Path, fail) -> dict:
+    """The instance file's top-level object, its keys checked."""
     if path.is_dir():
         fail("a folder, not an instance file")
     if not path.is_file():
@@ -448,6 +447,44 @@ def load_problem(path, window_override_deg=None, dtype=None) -> Problem:
     for key in TOP_REQUIRED:
         if key not in data:
             fail(f"{key}: missing")
+    return data
+
+
+def _home(home, fail):
+    """``home`` as ``(6,)`` rad, or None."""
+    if home is None:
+        return None
+    if not isinstance(home, list) or len(home) != 6:
+        fail(f"home: expected null or the 6 axis values A1..A6 (rad), got {_show(home)}")
+    return np.array([_number(x, f"home[{j}]", fail) for j, x in enumerate(home)])
+
+
+def _parse_tasks(tasks_in, window: np.ndarray, fail) -> list:
+    """Every task's :class:`_TaskRecord` (``window``: the instance's, for tasks without their own)."""
+    if not isinstance(tasks_in, list) or not tasks_in:
+        fail(f"tasks: expected a non-empty list of tasks, got {_show(tasks_in)}")
+    parsed = [_parse_task(t, i, window, fail) for i, t in enumerate(tasks_in)]
+    names = [p.name for p in parsed]
+    if len(set(names)) != len(names):
+        dup = next(n for n in names if names.count(n) > 1)
+        fail(f"tasks: task name {dup!r} is used twice")
+    return parsed
+
+
+def load_problem(path, window_override_deg=None, dtype=None) -> Problem:
+    """Load and validate an instance file.
+
+    ``window_override_deg``: optional window (``{"a": .., "b": .., "c": ..}`` or
+    ``(3, 2)``, degrees) that replaces the instance's and every task's own window
+    (experiments sweep windows over a fixed workpiece).  ``dtype``: float dtype
+    of the splines (default: JAX's default float).
+    """
+    path = pathlib.Path(path)
+
+    def fail(msg: str):
+        raise ProblemError(f"{path}: {msg}")
+
+    data = _read_json(path, fail)
     name = data.get("name", path.stem)
     if not isinstance(name, str) or not name:
         fail(f"name: expected a non-empty string, got {_show(name)}")
@@ -457,22 +494,12 @@ def load_problem(path, window_override_deg=None, dtype=None) -> Problem:
     window = parse_window(data["window_deg"], "window_deg", fail)
     if window_override_deg is not None:
         window = parse_window(window_override_deg, "window override", fail)
-    home = data.get("home")
-    if home is not None:
-        if not isinstance(home, list) or len(home) != 6:
-            fail(f"home: expected null or the 6 axis values A1..A6 (rad), got {_show(home)}")
-        home = np.array([_number(x, f"home[{j}]", fail) for j, x in enumerate(home)])
-    tasks_in = data["tasks"]
-    if not isinstance(tasks_in, list) or not tasks_in:
-        fail(f"tasks: expected a non-empty list of tasks, got {_show(tasks_in)}")
-    parsed = [_parse_task(t, i, window, fail) for i, t in enumerate(tasks_in)]
-    names = tuple(p[0] for p in parsed)
-    if len(set(names)) != len(names):
-        dup = next(n for n in names if names.count(n) > 1)
-        fail(f"tasks: task name {dup!r} is used twice")
-    points = [p[1] for p in parsed]
-    normals = [p[2] for p in parsed]
-    windows = np.stack([window if window_override_deg is not None else p[3] for p in parsed])
+    home = _home(data.get("home"), fail)
+    parsed = _parse_tasks(data["tasks"], window, fail)
+    names = tuple(p.name for p in parsed)
+    points = [p.points for p in parsed]
+    normals = [p.normals for p in parsed]
+    windows = np.stack([window if window_override_deg is not None else p.window for p in parsed])
     sequence = _parse_sequence(data.get("sequence"), names, fail)
     environment = _parse_environment(data.get("environment"), path.parent, fail)
     tasks = make_tasks(points, normals, np.radians(windows), dtype=dtype)

@@ -247,7 +247,8 @@ def cmd_sweep(args) -> int:
     return 0
 
 
-def main(argv=None) -> int:
+def _parser() -> argparse.ArgumentParser:
+    """Every subcommand's arguments (each with its ``fn``)."""
     ap = argparse.ArgumentParser(prog="jaxseq", description="Improve robotic task sequences with freedom of execution.")
     sub = ap.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="optimise an experiment (default: configs/default.toml, test B, time)")
@@ -304,7 +305,11 @@ def main(argv=None) -> int:
     u = sub.add_parser("warmup", help=WARMUP_HELP, description=WARMUP_HELP)
     warmup_arguments(u)
     u.set_defaults(fn=warmup_cli)
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
     profile = None
     if getattr(args, "profile", False):
         from jaxseq._profile import Profile, process_start
