@@ -39,9 +39,10 @@ from . import _ik
 from ._buckets import on_task_rows
 from ._collision import CollisionArrays, robot_collision_free
 from ._configuration import base_config
-from ._contour import window_middle
+from ._contour import Tasks, window_middle
 from ._global import GridSettings, _grid, _grid_goals, _solve_all
-from ._problem import Problem, ProblemError, middle_goals
+from ._goal import entry_goal
+from ._problem import Problem, ProblemError
 
 # the orientation grid of a task whose window middle is feasible nowhere: 20 deg steps of a
 # over the paper's [30, 150], b at both ends and the middle, c at both ends (the middle added)
@@ -68,6 +69,22 @@ class Feasibility(NamedTuple):
     middle_q: np.ndarray
     middle_valid: np.ndarray
     middle_free: np.ndarray
+
+
+def middle_goals(problem: Problem, n_k: int = 64):
+    """Flange goals at ``n_k`` evenly spaced k of every task, window-middle orientation.
+
+    Returns ``(p_world_flange (n_tasks, n_k, 3), R_world_flange (n_tasks, n_k, 3, 3))``.
+    """
+    return _middle_goals(problem.tasks, problem.tool_length, n_k)
+
+
+@functools.partial(jax.jit, static_argnames=("n_k",))
+def _middle_goals(tasks: Tasks, tool_length, n_k: int):
+    k = jnp.arange(n_k, dtype=tasks.coeffs.dtype) / n_k
+    ti = jnp.arange(tasks.n_tasks)[:, None]
+    abc = window_middle(tasks)[:, None, :]  # (n_tasks, 1, 3)
+    return entry_goal(tasks, ti, k[None, :], abc[..., 0], abc[..., 1], abc[..., 2], tool_length)
 
 
 @functools.partial(jax.jit, static_argnames=("robot",))

@@ -13,7 +13,6 @@ All functions are element-wise over leading batch axes and jit-able.
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
 from ._validate import Checker, Spec, raise_value_error

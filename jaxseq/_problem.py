@@ -40,18 +40,14 @@ names the file and the key or task.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import math
 import pathlib
 from typing import Mapping, NamedTuple
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
-from ._contour import Tasks, make_tasks, window_middle
-from ._goal import entry_goal
+from ._contour import Tasks, make_tasks
 from ._validate import is_number as _is_number, show as _show
 
 TOP_KEYS = {"name", "tool_length", "window_deg", "home", "tasks", "sequence", "environment"}
@@ -517,19 +513,3 @@ def load_problem(path, window_override_deg=None, dtype=None) -> Problem:
         tasks=tasks,
         environment=environment,
     )
-
-
-def middle_goals(problem: Problem, n_k: int = 64):
-    """Flange goals at ``n_k`` evenly spaced k of every task, window-middle orientation.
-
-    Returns ``(p_world_flange (n_tasks, n_k, 3), R_world_flange (n_tasks, n_k, 3, 3))``.
-    """
-    return _middle_goals(problem.tasks, problem.tool_length, n_k)
-
-
-@functools.partial(jax.jit, static_argnames=("n_k",))
-def _middle_goals(tasks: Tasks, tool_length, n_k: int):
-    k = jnp.arange(n_k, dtype=tasks.coeffs.dtype) / n_k
-    ti = jnp.arange(tasks.n_tasks)[:, None]
-    abc = window_middle(tasks)[:, None, :]  # (n_tasks, 1, 3)
-    return entry_goal(tasks, ti, k[None, :], abc[..., 0], abc[..., 1], abc[..., 2], tool_length)

@@ -149,19 +149,38 @@ def _bar(total: int, progress: bool):
     return tqdm(total=total, unit="frame", desc="render", file=sys.stderr, dynamic_ncols=True, disable=not progress)
 
 
-def render_run(run_dir, out_dir=None, width: int = 480, height: int = 360, frames_per_move: int = FRAMES_PER_MOVE,
-               animation: bool = True, progress: bool = False) -> list:
-    """Render the run in ``run_dir``; returns the paths written (module docstring).
-    ``progress``: a frame counter on stderr."""
+class _Frames:
+    """Pictures of one scene (``model``): the robot at ``q``, the flange and tool marks."""
+
+    def __init__(self, model, width: int, height: int, tool_local: np.ndarray):
+        import mujoco
+
+        self.mujoco, self.model, self.tool_local = mujoco, model, tool_local
+        self.data = mujoco.MjData(model)
+        self.renderer = _renderer(model, width, height)
+        self.site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "flange")
+
+    def flange(self, qk) -> np.ndarray:
+        self.data.qpos[:] = qk
+        self.mujoco.mj_kinematics(self.model, self.data)
+        return self.data.site_xpos[self.site].copy()
+
+    def picture(self, qk, camera, entry=None) -> np.ndarray:
+        flange = self.flange(qk)
+        R = self.data.site_xmat[self.site].reshape(3, 3)
+        self.renderer.update_scene(self.data, camera=camera)
+        _add_marks(self.renderer.scene, flange, flange + R @ self.tool_local, entry)
+        return self.renderer.render().copy()
+
+
+def _scene_of_run(run_dir: pathlib.Path, s: dict, names: list):
+    """``(problem, scene model, contours, tool in the flange frame (3,), entry points (n, 3))`` of a run."""
     import mujoco
 
     from ._problem import load_problem
     from ._robot import load_robot
     from ._scene import scene_xml
 
-    run_dir = pathlib.Path(run_dir)
-    out_dir = pathlib.Path(out_dir) if out_dir else run_dir
-    s, q, names = _load_run(run_dir)
     try:  # the tool in the flange frame, from the first entry point's goal and node frame
         goal0, node0 = (np.array(s["entry_points"][0][k], np.float64) for k in ("goal", "node_frame"))
         entries = np.array([e["node_frame"] for e in s["entry_points"]], np.float64)[:, :3, 3]
@@ -172,55 +191,53 @@ def render_run(run_dir, out_dir=None, width: int = 480, height: int = 360, frame
     robot = load_robot(s.get("robot_model"))
     contours = [problem.points[problem.task_names.index(n)] for n in names]
     model = mujoco.MjModel.from_xml_string(scene_xml(robot, problem.environment, _contour_geoms(contours)))
-    model.vis.global_.offwidth, model.vis.global_.offheight = width, height
-    data = mujoco.MjData(model)
-    cam = _camera(np.concatenate(contours).mean(axis=0) * np.array([0.55, 1.0, 1.0]) + np.array([0.0, 0.0, 0.45]))
     model.vis.headlight.ambient[:] = 0.35
     model.vis.headlight.diffuse[:] = 0.55
-    renderer = _renderer(model, width, height)
+    return problem, model, contours, tool_local, entries
 
-    site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "flange")
 
-    def frame(qk, camera=cam, entry=None):
-        data.qpos[:] = qk
-        mujoco.mj_kinematics(model, data)
-        flange, R = data.site_xpos[site].copy(), data.site_xmat[site].reshape(3, 3)
-        renderer.update_scene(data, camera=camera)
-        _add_marks(renderer.scene, flange, flange + R @ tool_local, entry)
-        return renderer.render().copy()
+def _stops(s: dict, q) -> list:
+    """The joint vectors the animation moves between: the closed tour, from and to home when there is one."""
+    if s.get("home") is not None:
+        return [np.asarray(s["home"])] + list(q) + [np.asarray(s["home"])]
+    return list(q) + [q[0]]
 
-    def flange_at(qk):
-        data.qpos[:] = qk
-        mujoco.mj_kinematics(model, data)
-        return data.site_xpos[site].copy()
 
-    moves = len(q) + (0 if s.get("home") is None else 1)  # closed tour; from and to home when there is one
-    n_frames = len(q) + (frames_per_move * moves + 1 if animation else 0)
+def render_run(run_dir, out_dir=None, width: int = 480, height: int = 360, frames_per_move: int = FRAMES_PER_MOVE,
+               animation: bool = True, progress: bool = False) -> list:
+    """Render the run in ``run_dir``; returns the paths written (module docstring).
+    ``progress``: a frame counter on stderr."""
+    run_dir = pathlib.Path(run_dir)
+    out_dir = pathlib.Path(out_dir) if out_dir else run_dir
+    s, q, names = _load_run(run_dir)
+    problem, model, contours, tool_local, entries = _scene_of_run(run_dir, s, names)
+    model.vis.global_.offwidth, model.vis.global_.offheight = width, height
+    cam = _camera(np.concatenate(contours).mean(axis=0) * np.array([0.55, 1.0, 1.0]) + np.array([0.0, 0.0, 0.45]))
+    frames = _Frames(model, width, height, tool_local)
+    stops = _stops(s, q)
+    n_frames = len(q) + (frames_per_move * (len(stops) - 1) + 1 if animation else 0)
     bar = _bar(n_frames, progress)
     try:
         shots = []
         for qk, e in zip(q, entries):
-            shots.append(frame(qk, _panel_camera(e, flange_at(qk)), e))
+            shots.append(frames.picture(qk, _panel_camera(e, frames.flange(qk)), e))
             bar.update(1)
         written = [out_dir / "contact_sheet.png"]
         sheet = _contact_sheet(shots, [f"{i + 1}: {n}" for i, n in enumerate(names)], problem.name)
         gif = None
         if animation:
-            stops = list(q) + [q[0]]
-            if s.get("home") is not None:
-                stops = [np.asarray(s["home"])] + list(q) + [np.asarray(s["home"])]
-            frames = []
+            movie = []
             for a, b in zip(stops[:-1], stops[1:]):
                 for t in np.linspace(0.0, 1.0, frames_per_move, endpoint=False):
-                    frames.append(frame((1.0 - t) * a + t * b))
+                    movie.append(frames.picture((1.0 - t) * a + t * b, cam))
                     bar.update(1)
-            frames.append(frame(stops[-1]))
+            movie.append(frames.picture(stops[-1], cam))
             bar.update(1)
-            gif = _gif(frames)
+            gif = _gif(movie)
             written.append(out_dir / "tour.gif")
     finally:
         bar.close()
-        renderer.close()
+        frames.renderer.close()
     out_dir.mkdir(parents=True, exist_ok=True)
     written[0].write_bytes(sheet)
     if gif is not None:

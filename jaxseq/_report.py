@@ -267,33 +267,12 @@ def _label_offsets(pts: np.ndarray, scale: float) -> np.ndarray:
     return out
 
 
-def tour_png(contours: Sequence[np.ndarray], records: list, title: str, robot=None, environment=()) -> bytes:
-    """The tour like the paper's Fig. 3, beside a top view of the cell.
-
-    Left (3-D): contours, entry points, the tool of each entry point (entry point to
-    flange), the closed flange path with its order numbers.  Right (top view, x-y):
-    the robot's base and its arm at entry point 1 (``robot``), the environment's
-    footprints, contours and the tour.  ``contours``: ``[(m_i, 3)]`` m in tour order;
-    ``records``: :func:`entry_point_records`."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig = plt.figure(figsize=(13, 6.2))
-    ax = fig.add_subplot(1, 2, 1, projection="3d")
-    top = fig.add_subplot(1, 2, 2)
-    ep = np.array([r["node_frame"] for r in records])[:, :3, 3]
-    fl = np.array([r["goal"] for r in records])[:, :3, 3]
+def _tour_3d(ax, ep: np.ndarray, fl: np.ndarray, path: np.ndarray) -> None:
+    """The left panel: entry points ``ep (n, 3)``, tools to the flanges ``fl (n, 3)``, the flange path, order numbers."""
     lo, hi = np.minimum(ep.min(0), fl.min(0)), np.maximum(ep.max(0), fl.max(0))
     mid, half = 0.5 * (lo + hi), 0.5 * max(float(np.max(hi - lo)), 1e-3)
-    path = np.vstack([fl, fl[:1]])
     labels = _label_offsets(fl, 0.12 * half)
     box = dict(boxstyle="round,pad=0.15", fc="white", ec="tab:blue", lw=0.5, alpha=0.85)
-    for j, pts in enumerate(contours):
-        c = np.vstack([pts, pts[:1]])
-        ax.plot(c[:, 0], c[:, 1], c[:, 2], color="0.35", lw=1.0, label="contours (tasks)" if j == 0 else None)
-        top.plot(c[:, 0], c[:, 1], color="0.35", lw=1.0)
     ax.scatter(ep[:, 0], ep[:, 1], ep[:, 2], color="tab:red", s=18, label="entry points", depthshade=False)
     for j, (a, b) in enumerate(zip(ep, fl)):
         ax.plot([a[0], b[0]], [a[1], b[1]], [a[2], b[2]], color="tab:orange", lw=1.2,
@@ -310,6 +289,11 @@ def tour_png(contours: Sequence[np.ndarray], records: list, title: str, robot=No
     ax.set_zlabel("z (m)")
     ax.set_title("tour (robot frame)", fontsize=9)
     ax.legend(loc="upper left", fontsize=7)
+
+
+def _cell_top(top, ep: np.ndarray, fl: np.ndarray, path: np.ndarray, records: list, robot, environment) -> None:
+    """The right panel: the cell from above, environment footprints, the robot's base and arm, the tour."""
+    import matplotlib
 
     for j, (name, xy) in enumerate(_footprints(environment)):  # a floor or table is drawn under the rest
         top.fill(xy[:, 0], xy[:, 1], fc="0.88", ec="0.55", lw=0.8, alpha=0.6, zorder=0,
@@ -336,6 +320,33 @@ def tour_png(contours: Sequence[np.ndarray], records: list, title: str, robot=No
     top.grid(alpha=0.3)
     top.set_title("cell, top view", fontsize=9)
     top.legend(loc="best", fontsize=7)
+
+
+def tour_png(contours: Sequence[np.ndarray], records: list, title: str, robot=None, environment=()) -> bytes:
+    """The tour like the paper's Fig. 3, beside a top view of the cell.
+
+    Left (3-D): contours, entry points, the tool of each entry point (entry point to
+    flange), the closed flange path with its order numbers.  Right (top view, x-y):
+    the robot's base and its arm at entry point 1 (``robot``), the environment's
+    footprints, contours and the tour.  ``contours``: ``[(m_i, 3)]`` m in tour order;
+    ``records``: :func:`entry_point_records`."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig = plt.figure(figsize=(13, 6.2))
+    ax = fig.add_subplot(1, 2, 1, projection="3d")
+    top = fig.add_subplot(1, 2, 2)
+    ep = np.array([r["node_frame"] for r in records])[:, :3, 3]
+    fl = np.array([r["goal"] for r in records])[:, :3, 3]
+    path = np.vstack([fl, fl[:1]])
+    for j, pts in enumerate(contours):
+        c = np.vstack([pts, pts[:1]])
+        ax.plot(c[:, 0], c[:, 1], c[:, 2], color="0.35", lw=1.0, label="contours (tasks)" if j == 0 else None)
+        top.plot(c[:, 0], c[:, 1], color="0.35", lw=1.0)
+    _tour_3d(ax, ep, fl, path)
+    _cell_top(top, ep, fl, path, records, robot, environment)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     return _png(fig)

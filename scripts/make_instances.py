@@ -262,7 +262,8 @@ def measure(path, n_k: int = 16) -> None:
     import jaxseq
     from jaxseq._collision import CollisionArrays, env_arrays, robot_collision_free
     from jaxseq import CollisionSettings
-    from jaxseq._problem import kernel_geoms, load_problem, middle_goals
+    from jaxseq._feasibility import middle_goals
+    from jaxseq._problem import kernel_geoms, load_problem
 
     robot, prob, cs = jaxseq.load_robot(), load_problem(path), CollisionSettings()
     p, R = middle_goals(prob, n_k)

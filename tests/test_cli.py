@@ -187,7 +187,7 @@ def test_run_refuses_a_colliding_result(tmp_path):
     import mujoco
 
     import jaxseq
-    from jaxseq import OptimizerSettings, optimize
+    from jaxseq import optimize
     from jaxseq._report import ResultError, result_files, write_outputs
 
     cfg = jaxseq.load_config(_config(tmp_path))

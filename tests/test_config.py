@@ -278,8 +278,6 @@ def test_schema_walk_covers_every_key():
 def test_schema_walk_every_key_wrong_type_and_out_of_range(tmp_path, key):
     """Each bad value of each key is a ConfigError of one line that starts with the file and
     the key (the way `jaxseq run` reads a config: load_config, then the [optimizer] table)."""
-    from jaxseq import OptimizerSettings
-
     wrong, out_of_range = SCHEMA_BAD[key]
     for kind, value in [("type", wrong)] + [("range", v) for v in out_of_range]:
         path = _write(tmp_path, _config_with(key, value))

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from jaxseq._feasibility import task_feasibility
-from jaxseq._problem import ProblemError, load_problem, middle_goals
+from jaxseq._feasibility import middle_goals
+from jaxseq._problem import ProblemError, load_problem
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 INSTANCES = ROOT / "configs" / "instances"
