@@ -157,6 +157,7 @@ def render_run(run_dir, out_dir=None, width: int = 480, height: int = 360, frame
 
     from ._problem import load_problem
     from ._robot import load_robot
+    from ._outdir import write_outputs
     from ._scene import scene_xml
 
     run_dir = pathlib.Path(run_dir)
@@ -221,10 +222,9 @@ def render_run(run_dir, out_dir=None, width: int = 480, height: int = 360, frame
     finally:
         bar.close()
         renderer.close()
-    out_dir.mkdir(parents=True, exist_ok=True)
-    written[0].write_bytes(sheet)
-    if gif is not None:
-        written[1].write_bytes(gif)
+    # the run folder gains its pictures in one atomic swap under its lock, like every jaxseq write
+    files = {"contact_sheet.png": sheet, **({} if gif is None else {"tour.gif": gif})}
+    write_outputs(out_dir, files)
     return written
 
 
