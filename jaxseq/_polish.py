@@ -341,6 +341,8 @@ def polish(robot, prob: ProblemArrays, eps: EntryPoints, objective: Objective, i
         if not np.isfinite(costs[r]) or not costs[r] < cost_in:
             break
         k, abc = from_z(window, carry.best_z[r])
+        # z times the window's width can land one float32 step past a bound: put it back on the bound
+        abc = jnp.clip(abc, window[..., 0], window[..., 1])
         cand, ok = _finish(robot, ik_config, prob, eps, k, abc, carry.best_q[r])
         cost = float(_exact_cost(exact, prob, cand))
         if bool(ok) and cost < cost_in:  # the fused kernel's goal agrees: accept

@@ -124,7 +124,7 @@ def test_polish_never_worse_and_valid(robot, cases, settings):
         assert bool(jnp.all(reached(robot, IK, out.q, p, R)))
         w = np.asarray(prob.tasks.window)
         abc = np.asarray(out.abc)
-        assert np.all((abc >= w[:, :, 0] - 1e-12) & (abc <= w[:, :, 1] + 1e-12))
+        assert np.all((abc >= w[:, :, 0]) & (abc <= w[:, :, 1]))  # exactly: no rounding past a bound
         assert np.all((np.asarray(out.k) >= 0) & (np.asarray(out.k) < 1))
         if not info.improved:
             assert out is eps
