@@ -207,6 +207,8 @@ def render_run(run_dir, out_dir=None, width: int = 480, height: int = 360, frame
                animation: bool = True, progress: bool = False) -> list:
     """Render the run in ``run_dir``; returns the paths written (module docstring).
     ``progress``: a frame counter on stderr."""
+    from ._outdir import write_outputs
+
     run_dir = pathlib.Path(run_dir)
     out_dir = pathlib.Path(out_dir) if out_dir else run_dir
     s, q, names = _load_run(run_dir)
@@ -238,10 +240,9 @@ def render_run(run_dir, out_dir=None, width: int = 480, height: int = 360, frame
     finally:
         bar.close()
         frames.renderer.close()
-    out_dir.mkdir(parents=True, exist_ok=True)
-    written[0].write_bytes(sheet)
-    if gif is not None:
-        written[1].write_bytes(gif)
+    # the run folder gains its pictures in one atomic swap under its lock, like every jaxseq write
+    files = {"contact_sheet.png": sheet, **({} if gif is None else {"tour.gif": gif})}
+    write_outputs(out_dir, files)
     return written
 
 
