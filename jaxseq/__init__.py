@@ -33,6 +33,7 @@ _EXPORTS = {  # public name -> the private module that defines it
     **dict.fromkeys(("GridSettings", "global_initial_solution"), "._global"),
     # optimise: the pipeline and its parts
     **dict.fromkeys(("optimize",), "._optimize"),
+    **dict.fromkeys(("Phases",), "._phases"),
     **dict.fromkeys(("Result",), "._result"),
     **dict.fromkeys(("start",), "._pipeline"),
     **dict.fromkeys(("InitialSolution", "StartDeviation", "initial_solution"), "._initial"),

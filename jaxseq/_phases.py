@@ -13,7 +13,6 @@ parts of :meth:`Phases.breakdown` therefore sum to :meth:`Phases.elapsed` exactl
 from __future__ import annotations
 
 import contextlib
-import sys
 import time
 from typing import Optional, TextIO
 
@@ -87,11 +86,6 @@ def merged(parts) -> list:
     for name, s in parts:
         out[name] = out.get(name, 0.0) + s
     return list(out.items())
-
-
-def stderr_phases(quiet: bool) -> Phases:
-    """The CLI's phases: progress lines on stderr unless ``quiet``."""
-    return Phases(None if quiet else sys.stderr)
 
 
 # ----------------------------------------------------------------------------- compile time

@@ -315,11 +315,11 @@ def main(argv=None) -> int:
         from jaxseq._profile import Profile, process_start
 
         profile = Profile(process_start()).start()
-    from jaxseq._phases import Phases, stderr_phases
+    from jaxseq import Phases
 
     # run and init announce their phases on stderr; the one clock starts here
     timed = args.command in ("run", "init")
-    args.phases = stderr_phases(getattr(args, "quiet", False)) if timed else Phases()
+    args.phases = Phases(None if getattr(args, "quiet", False) else sys.stderr) if timed else Phases()
     args.phases.profile = profile  # --profile: the same phases, split into trace / compile / cache load
     if not timed:  # run and init set jax up inside their phase "startup"
         _setup_jax()

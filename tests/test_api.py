@@ -42,3 +42,40 @@ def test_readme_python_example_runs(tmp_path, monkeypatch):
     res = ns["result"]
     assert res.iterations == 30 and res.final["time"] < res.initial["time"]
     assert json.loads((out / "summary.json").read_text())["final"] == res.final
+
+
+# The application side: files, folders, reports, export, render, the CLI.  The library (every
+# other module) imports none of it, so it can move into its own package unchanged.
+APPLICATION = {"_config", "_sweep", "_report", "_export", "_render", "_outdir", "_profile", "_warmup",
+               "_reference_engine", "_part", "_cache", "cli"}
+
+
+def _relative_imports(path: pathlib.Path) -> set:
+    import ast
+
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.level == 1:
+            out |= {node.module} if node.module else {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("jaxseq."):
+            out.add(node.module.removeprefix("jaxseq."))
+    return {m.split(".")[0] for m in out}
+
+
+def test_the_library_imports_no_application_module():
+    for path in sorted((ROOT / "jaxseq").glob("*.py")):
+        if path.stem in APPLICATION | {"__init__"}:
+            continue
+        assert not _relative_imports(path) & APPLICATION, (path.name, _relative_imports(path) & APPLICATION)
+
+
+def test_the_cli_takes_library_names_from_the_public_api():
+    """``jaxseq/cli.py`` reaches the library only through ``jaxseq``'s public names (its own
+    application modules it imports directly), and every public name resolves."""
+    import jaxseq
+
+    private = _relative_imports(ROOT / "jaxseq" / "cli.py")
+    assert private <= APPLICATION, private - APPLICATION
+    assert sorted(jaxseq.__all__) == sorted(jaxseq._EXPORTS)
+    for name in jaxseq.__all__:
+        assert getattr(jaxseq, name) is not None, name
