@@ -60,9 +60,9 @@ from typing import Callable, Optional
 import numpy as np
 
 from ._config import Config, ConfigError, _Reader, load_config
-from ._validate import type_name
 from ._metrics import METRICS, check_metric
 from ._outdir import claim_output, write_file_atomic, write_outputs
+from ._validate import type_name
 
 SWEEP_KEYS = {"name", "base", "grid", "output"}
 GRID_KEYS = ("a_half_width_deg", "b_half_width_deg", "c_range_deg", "tool_length", "metric", "instance", "seed")
