@@ -39,7 +39,7 @@ from . import _ik
 from ._buckets import on_task_rows
 from ._collision import CollisionArrays, robot_collision_free
 from ._configuration import base_config
-from ._contour import Tasks, window_middle
+from ._contour import Tasks, take_tasks, window_middle
 from ._global import GridSettings, _grid, _grid_goals, _solve_all
 from ._goal import entry_goal
 from ._problem import Problem, ProblemError
@@ -144,6 +144,43 @@ def why_infeasible(robot, problem: Problem, collision, p, R, q, valid) -> str:
             f"deg, range [{math.degrees(robot.q_lower[j]):g}, {math.degrees(robot.q_upper[j]):g}] deg)")
 
 
+def _window_search(robot, problem: Problem, ik_config, collision, coll_arrays, todo: np.ndarray, mid: np.ndarray,
+                   n_k: int, ik_chunk: int) -> list:
+    """For each task of ``todo`` (its window middle feasible at no k): ``(task, feasible (n_k,),
+    abc (n_k, 3) rad)``, the orientation of its window grid nearest to the middle ``mid[task]``
+    at each k (NaN where none is feasible); a one-line :class:`ProblemError` for a task
+    feasible nowhere."""
+    if not todo.size:
+        return []
+    dtype = problem.tasks.coeffs.dtype
+    windows = np.asarray(problem.tasks.window, np.float64)[todo]
+    grid = WINDOW_GRID._replace(n_k=n_k, ik_chunk=ik_chunk)
+    kg, ag, ok = _grid(windows, grid, np.zeros(todo.size), mid[todo], 0)
+    pg, Rg = _grid_goals(take_tasks(problem.tasks, todo), jnp.asarray(problem.tool_length, dtype),
+                         jnp.asarray(kg, dtype), jnp.asarray(ag, dtype))
+    pg, Rg = np.asarray(pg).reshape(-1, 3), np.asarray(Rg).reshape(-1, 3, 3)
+    base_q, base_valid, _, cand_valid = _solve_all(robot, ik_config, pg, Rg, ik_chunk, coll_arrays)
+    m, G = kg.shape
+    good_all = cand_valid.reshape(m, G, -1).any(-1) & ok
+    out = []
+    for j, t in enumerate(todo):
+        # task j's real goals come first, k-major (every orientation at k[0], then at k[1], ...)
+        # at the k of the middle stage
+        O = int(ok[j].sum()) // n_k
+        good, aj = good_all[j, : n_k * O].reshape(n_k, O), ag[j, : n_k * O].reshape(n_k, O, 3)
+        if not good.any():
+            why = why_infeasible(robot, problem, collision, pg.reshape(m, G, 3)[j], Rg.reshape(m, G, 3, 3)[j],
+                                 base_q.reshape(m, G, -1, 6)[j], base_valid.reshape(m, G, -1)[j])
+            raise ProblemError(
+                f"{problem.path}: tasks[{t}] ({problem.task_names[t]!r}): no feasible configuration anywhere "
+                f"in its window ({n_k} evenly spaced k x {O} orientations): {why}")
+        dist = np.linalg.norm(np.degrees(aj - mid[t]), axis=-1)
+        best = np.argmin(np.where(good, dist, np.inf), axis=-1)  # (n_k,)
+        feasible_t = good.any(-1)
+        out.append((t, feasible_t, np.where(feasible_t[:, None], aj[np.arange(n_k), best], np.nan)))
+    return out
+
+
 def task_feasibility(robot, problem: Problem, ik_config: Optional[_ik.IKConfig] = None, collision=None,
                      coll_arrays: Optional[CollisionArrays] = None, n_k: int = 64,
                      ik_chunk: int = GridSettings().ik_chunk) -> Feasibility:
@@ -177,33 +214,9 @@ def task_feasibility(robot, problem: Problem, ik_config: Optional[_ik.IKConfig] 
     mid = np.asarray(window_middle(problem.tasks), np.float64)
     abc = np.where(middle[..., None], mid[:, None, :], np.nan)
     feasible = middle.copy()
-    todo = np.flatnonzero(~middle.any(1))
-    if todo.size:
-        windows = np.asarray(problem.tasks.window, np.float64)[todo]
-        grid = WINDOW_GRID._replace(n_k=n_k, ik_chunk=ik_chunk)
-        kg, ag, ok = _grid(windows, grid, np.zeros(todo.size), mid[todo], 0)
-        sub = jax.tree.map(lambda x: x[todo], problem.tasks)
-        pg, Rg = _grid_goals(sub, jnp.asarray(problem.tool_length, dtype), jnp.asarray(kg, dtype),
-                             jnp.asarray(ag, dtype))
-        pg, Rg = np.asarray(pg).reshape(-1, 3), np.asarray(Rg).reshape(-1, 3, 3)
-        base_q, base_valid, _, cand_valid = _solve_all(robot, ik_config, pg, Rg, ik_chunk, coll_arrays)
-        m, G = kg.shape
-        good_all = cand_valid.reshape(m, G, -1).any(-1) & ok
-        for j, t in enumerate(todo):
-            # task j's real goals come first, k-major (every orientation at k[0], then at k[1], ...)
-            # at the k of the middle stage
-            O = int(ok[j].sum()) // n_k
-            good, aj = good_all[j, : n_k * O].reshape(n_k, O), ag[j, : n_k * O].reshape(n_k, O, 3)
-            if not good.any():
-                why = why_infeasible(robot, problem, collision, pg.reshape(m, G, 3)[j], Rg.reshape(m, G, 3, 3)[j],
-                                     base_q.reshape(m, G, -1, 6)[j], base_valid.reshape(m, G, -1)[j])
-                raise ProblemError(
-                    f"{problem.path}: tasks[{t}] ({problem.task_names[t]!r}): no feasible configuration anywhere "
-                    f"in its window ({n_k} evenly spaced k x {O} orientations): {why}")
-            dist = np.linalg.norm(np.degrees(aj - mid[t]), axis=-1)
-            best = np.argmin(np.where(good, dist, np.inf), axis=-1)  # (n_k,)
-            feasible[t] = good.any(-1)
-            abc[t] = np.where(feasible[t][:, None], aj[np.arange(n_k), best], np.nan)
+    for t, feasible_t, abc_t in _window_search(robot, problem, ik_config, collision, coll_arrays,
+                                               np.flatnonzero(~middle.any(1)), mid, n_k, ik_chunk):
+        feasible[t], abc[t] = feasible_t, abc_t
     return Feasibility(k, middle, feasible, abc, np.asarray(sols.q), valid, free)
 
 
