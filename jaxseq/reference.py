@@ -610,6 +610,17 @@ def reference_optimize(robot, problem, order, eps0, metric: str = "time", max_it
     return r.eps, r.history, r.wall_s
 
 
+def _start(robot, problem, order, eps0, settings: ReferenceSettings, valid):
+    """The run's context and its first entry points ``eps0`` (checked: ``n`` of each)."""
+    ctx = _context(robot, problem, order, settings, valid)
+    n = problem.n_tasks
+    shapes = tuple(np.shape(x) for x in (eps0.k, eps0.abc, eps0.q))
+    if shapes != ((n,), (n, 3), (n, 6)):
+        raise ValueError(f"reference_optimize: {problem.path}: eps0 must hold {n} entry points "
+                         f"(k (n,), abc (n, 3), q (n, 6)), got k {shapes[0]}, abc {shapes[1]}, q {shapes[2]}")
+    return ctx, _as_entry_points(ctx, eps0)
+
+
 def reference_run(robot, problem, order, eps0, metric: str = "time", max_iterations: int = 100, *,
                   settings: Optional[ReferenceSettings] = None, max_time_s: float = math.inf,
                   rel_tol: float = 0.0, callback: Optional[Callable[[RefRow], None]] = None,
@@ -626,18 +637,12 @@ def reference_run(robot, problem, order, eps0, metric: str = "time", max_iterati
     None: every in-limit solution is valid).  ``callback(row)`` on the initial row and
     after every iteration.
     """
-    s = (settings or ReferenceSettings())._replace(metric=metric)
     if max_iterations < 0:
         raise ValueError(f"reference_optimize: max_iterations must be >= 0, got {max_iterations}")
     if not rel_tol >= 0:
         raise ValueError(f"reference_optimize: rel_tol must be >= 0, got {rel_tol}")
-    ctx = _context(robot, problem, order, s, valid)
+    ctx, eps = _start(robot, problem, order, eps0, (settings or ReferenceSettings())._replace(metric=metric), valid)
     n = problem.n_tasks
-    shapes = tuple(np.shape(x) for x in (eps0.k, eps0.abc, eps0.q))
-    if shapes != ((n,), (n, 3), (n, 6)):
-        raise ValueError(f"reference_optimize: {problem.path}: eps0 must hold {n} entry points "
-                         f"(k (n,), abc (n, 3), q (n, 6)), got k {shapes[0]}, abc {shapes[1]}, q {shapes[2]}")
-    eps = _as_entry_points(ctx, eps0)
 
     def row(it, task, wall, improved, evals):
         m = tour_metrics(eps.q, eps.p, ctx.v_max, ctx.a_max, ctx.home_q, ctx.home_p)
