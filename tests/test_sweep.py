@@ -450,7 +450,8 @@ def test_checkpoint_written_during_a_batch_at_the_promised_interval(robot, done,
         on_disk = -1 if snap is None else sum(s.iteration for s in snap.states)
         reports.append((time.perf_counter(), sum(s.iteration for s in states), on_disk))
 
-    monkeypatch.setattr(_sweep, "run_sweep", functools.partial(_sweep.run_sweep, robot=robot, callback=look))
+    # the CLI calls the public name (jaxseq.run_sweep)
+    monkeypatch.setattr(jaxseq, "run_sweep", functools.partial(_sweep.run_sweep, robot=robot, callback=look))
     assert cli.main(["sweep", str(path), "--out", str(out)]) == 0
     total = 8 * N_ITER
     err = capsys.readouterr().err
