@@ -19,10 +19,10 @@ _os.environ.setdefault("MUJOCO_GL", "egl")
 # subcommands load only what they use.
 _EXPORTS = {  # public name -> the private module that defines it
     # load: an experiment file (the application's TOML layer), an instance, the robot
-    **dict.fromkeys(("Config", "ConfigError", "load_config", "optimizer_settings"), "._config"),
+    **dict.fromkeys(("Config", "ConfigError", "load_config", "optimizer_settings"), ".app._config"),
     **dict.fromkeys(("Problem", "ProblemError", "load_problem"), "._problem"),
     **dict.fromkeys(("ModelError", "Robot", "load_robot"), "._robot"),
-    **dict.fromkeys(("Contour", "ContourError", "part_instance", "pose_matrix", "read_contours"), "._part"),
+    **dict.fromkeys(("Contour", "ContourError", "part_instance", "pose_matrix", "read_contours"), ".app._part"),
     # configure: the settings types (the one way: OptimizerSettings; the stage objects derive from it)
     **dict.fromkeys(("CollisionSettings", "OptimizerSettings", "StopRule"), "._settings"),
     **dict.fromkeys(("IKConfig", "IKSolutions", "add_2pi_variants", "ik_refine", "ik_solve"), "._ik"),
@@ -44,11 +44,11 @@ _EXPORTS = {  # public name -> the private module that defines it
     **dict.fromkeys(("get_goal",), "._goal"),
     **dict.fromkeys(("fk", "fk_jacobian"), "._kinematics"),
     # sweep, report, export
-    **dict.fromkeys(("SweepConfig", "load_sweep", "run_sweep"), "._sweep"),
-    **dict.fromkeys(("ResultError", "write_run"), "._report"),
-    **dict.fromkeys(("OutputError",), "._outdir"),
-    **dict.fromkeys(("ExportError", "load_tour"), "._export"),
-    **dict.fromkeys(("RenderError",), "._render"),
+    **dict.fromkeys(("SweepConfig", "load_sweep", "run_sweep"), ".app._sweep"),
+    **dict.fromkeys(("ResultError", "write_run"), ".app._report"),
+    **dict.fromkeys(("OutputError",), ".app._outdir"),
+    **dict.fromkeys(("ExportError", "load_tour"), ".app._export"),
+    **dict.fromkeys(("RenderError",), ".app._render"),
 }
 
 

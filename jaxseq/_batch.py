@@ -1,6 +1,6 @@
 """Many problems at once: the rubber band (Alg. 1) over a leading problem axis.
 
-A research sweep (:mod:`jaxseq._sweep`) or a set of restarts runs ``P`` problems that
+A research sweep (:mod:`jaxseq.app._sweep`) or a set of restarts runs ``P`` problems that
 share their static settings (robot, IK config, objective, Stage-2 settings) and differ
 in traced arrays only: windows, tool length, instance, start.  They are stacked along
 a leading axis and run by two jitted kernels over them, built from the single-problem

@@ -1,7 +1,7 @@
 """Shapes that do not change with the instance: array sizes rounded up to a few buckets.
 
 XLA compiles one executable per input shape, and the persistent compile cache
-(:mod:`jaxseq._cache`) can only serve a shape it has seen.  Every kernel whose shape
+(:mod:`jaxseq.app._cache`) can only serve a shape it has seen.  Every kernel whose shape
 follows the instance therefore sees sizes rounded up to a bucket, so that instances of
 8 and 20 contours share the executables of 8 and 24, and ``jaxseq warmup`` can compile
 every shipped bucket ahead of time.

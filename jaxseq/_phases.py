@@ -2,7 +2,7 @@
 
 One clock (:func:`time.perf_counter`) from the moment the :class:`Phases` object is made:
 the library marks its phases only here, and ``jaxseq run --profile``'s
-:class:`jaxseq._profile.Profile`, when given as ``profile``, receives the same phases and splits each into
+:class:`jaxseq.app._profile.Profile`, when given as ``profile``, receives the same phases and splits each into
 JAX's tracing, compiling and cache loads.
 each phase is a ``with phases("name"):`` block, phases do not nest (an inner block
 inside an open phase is timed by the outer one only, so nothing is counted twice), and
@@ -19,7 +19,7 @@ from typing import Optional, TextIO
 
 class Phases:
     """Timed phases of a command.  ``out``: where progress lines go (None: silent);
-    ``profile``: a started :class:`jaxseq._profile.Profile` that times the same phases."""
+    ``profile``: a started :class:`jaxseq.app._profile.Profile` that times the same phases."""
 
     def __init__(self, out: Optional[TextIO] = None, clock=time.perf_counter, profile=None):
         self.out, self.clock, self.profile = out, clock, profile

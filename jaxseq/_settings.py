@@ -1,7 +1,7 @@
 """The library's settings types: what a run is told, however it was configured.
 
 :class:`OptimizerSettings` is the one way to configure the optimiser: the flat
-``[optimizer]`` table of an experiment file (read by :func:`jaxseq._config.optimizer_settings`)
+``[optimizer]`` table of an experiment file (read by :func:`jaxseq.app._config.optimizer_settings`)
 or :meth:`OptimizerSettings.for_pipeline` in Python.  The stage objects the rubber band
 runs with (:class:`~jaxseq.RubberBand` with its :class:`~jaxseq.PositionSettings` and
 :class:`~jaxseq.OrientationSettings`, :class:`~jaxseq.PolishSettings`, the grid DP's
@@ -83,7 +83,7 @@ class OptimizerSettings:
 
     Build with :meth:`for_pipeline` (keys not given take the pipeline's defaults,
     :data:`PIPELINE_DEFAULTS`), or from a file's table with
-    :func:`jaxseq._config.optimizer_settings`; both :meth:`check` the result.
+    :func:`jaxseq.app._config.optimizer_settings`; both :meth:`check` the result.
     """
 
     pipeline: str = "paper"

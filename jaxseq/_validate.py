@@ -1,8 +1,8 @@
 """One validator family for every input the library or the application reads.
 
-Every reader (the experiment and sweep TOML of :mod:`jaxseq._config` and
-:mod:`jaxseq._sweep`, the instance JSON of :mod:`jaxseq._problem`, a run's summary in
-:mod:`jaxseq._export`, and :class:`jaxseq.OptimizerSettings` built in Python) reports bad
+Every reader (the experiment and sweep TOML of :mod:`jaxseq.app._config` and
+:mod:`jaxseq.app._sweep`, the instance JSON of :mod:`jaxseq._problem`, a run's summary in
+:mod:`jaxseq.app._export`, and :class:`jaxseq.OptimizerSettings` built in Python) reports bad
 input through one callable ``fail(msg) -> NoReturn``: it raises the reader's own error with
 the file (or object) it names in front of ``msg``, and ``msg`` starts with the key
 (``"optimizer.dk0: must be ..."``).  So every message has one form and a check written

@@ -4,7 +4,7 @@ This is what a user would otherwise write, the way the paper's Python + IKFast
 implementation worked: every Stage-3 probe is evaluated on its own, one after the
 other, with a closed-form IK of the spherical-wrist arm.  It is the baseline of
 ``scripts/bench_reference.py``, the rubber band of ``jaxseq run CONFIG --reference``
-(:mod:`jaxseq._reference_engine`) and a cross-check that jaxseq's batched optimiser
+(:mod:`jaxseq.app._reference_engine`) and a cross-check that jaxseq's batched optimiser
 reaches the same quality from the same initial solution.  It is independent of jaxseq's
 optimiser on purpose: no JAX, none of its IK, kernels or search code.
 

@@ -96,8 +96,8 @@ def main() -> int:
     python = sys.executable
     work = pathlib.Path(tempfile.mkdtemp(prefix="bench_startup_"))
     env = {**os.environ, "PYTHONPATH": str(TREE)}
-    has_profile = "--profile" in timed([python, "-m", "jaxseq.cli", "run", "--help"], env, TREE)[1].stdout
-    has_warmup = timed([python, "-m", "jaxseq.cli", "warmup", "--help"], env, TREE)[1].returncode == 0
+    has_profile = "--profile" in timed([python, "-m", "jaxseq.app.cli", "run", "--help"], env, TREE)[1].stdout
+    has_warmup = timed([python, "-m", "jaxseq.app.cli", "warmup", "--help"], env, TREE)[1].returncode == 0
     t_import = import_time(python, env, TREE, "import jaxseq", args.import_repeats)
     t_api = import_time(python, env, TREE, "import jaxseq; jaxseq.optimize; jaxseq.load_robot", args.import_repeats)
     print(f"tree {TREE}; load {load()}; import jaxseq {t_import:.2f} s; whole API {t_api:.2f} s; "
@@ -112,14 +112,14 @@ def main() -> int:
         fill = 0.0
         if cache_kind == "warm":
             for c in ("test_a.toml", "test_b.toml", "default.toml"):
-                dt, p = timed([python, "-m", "jaxseq.cli", "run", str(TREE / "configs" / c), "--quiet",
+                dt, p = timed([python, "-m", "jaxseq.app.cli", "run", str(TREE / "configs" / c), "--quiet",
                                "--out", str(work / "fill" / c)], cenv, TREE)
                 fill += dt
                 if p.returncode:
                     print(p.stderr[-2000:])
                     return 1
         elif cache_kind == "warmup":
-            fill, p = timed([python, "-m", "jaxseq.cli", "warmup", "--quiet", *args.warmup_args.split()], cenv, TREE)
+            fill, p = timed([python, "-m", "jaxseq.app.cli", "warmup", "--quiet", *args.warmup_args.split()], cenv, TREE)
             if p.returncode:
                 print(p.stderr[-2000:])
                 return 1
@@ -131,7 +131,7 @@ def main() -> int:
                 folder.mkdir(parents=True)
                 cfg = write_config(folder, n, pipeline, args.seed)
                 out = folder / "run"
-                cmd = [python, "-m", "jaxseq.cli", "run", str(cfg), "--quiet", "--out", str(out)]
+                cmd = [python, "-m", "jaxseq.app.cli", "run", str(cfg), "--quiet", "--out", str(out)]
                 if has_profile:
                     cmd.append("--profile")
                 la = load()

@@ -66,7 +66,7 @@ def main() -> None:
     import numpy as np
 
     import jaxseq
-    from jaxseq import _sweep
+    from jaxseq.app import _sweep
     from jaxseq import _batch as _batch_mod
     from jaxseq._batch import compile_batch, run_batch
 

@@ -18,6 +18,6 @@ def pytest_configure(config):
     """Every compiled kernel goes to the persistent cache (``JAXSEQ_CACHE_DIR``, default
     ``~/.cache/jaxseq/xla``), as in the ``jaxseq`` command: a second run of the suite loads
     its executables instead of compiling them.  ``JAXSEQ_CACHE_DIR=""`` turns it off."""
-    from jaxseq._cache import setup_compile_cache
+    from jaxseq.app._cache import setup_compile_cache
 
     setup_compile_cache()

@@ -44,38 +44,43 @@ def test_readme_python_example_runs(tmp_path, monkeypatch):
     assert json.loads((out / "summary.json").read_text())["final"] == res.final
 
 
-# The application side: files, folders, reports, export, render, the CLI.  The library (every
-# other module) imports none of it, so it can move into its own package unchanged.
-APPLICATION = {"_config", "_sweep", "_report", "_export", "_render", "_outdir", "_profile", "_warmup",
-               "_reference_engine", "_part", "_cache", "cli"}
+# The application side (files, folders, reports, export, render, the CLI) is the package
+# jaxseq.app; the library (every module of jaxseq/ itself) imports none of it.
 
 
-def _relative_imports(path: pathlib.Path) -> set:
+def _imports(path: pathlib.Path) -> set:
+    """The modules ``path`` imports from, absolute (``jaxseq.app._sweep``, ``jaxseq._ik``)."""
     import ast
 
+    package = ".".join(path.relative_to(ROOT).with_suffix("").parts[:-1])  # jaxseq or jaxseq.app
     out = set()
     for node in ast.walk(ast.parse(path.read_text())):
-        if isinstance(node, ast.ImportFrom) and node.level == 1:
-            out |= {node.module} if node.module else {a.name for a in node.names}
-        elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("jaxseq."):
-            out.add(node.module.removeprefix("jaxseq."))
-    return {m.split(".")[0] for m in out}
+        if isinstance(node, ast.ImportFrom):
+            base = package.rsplit(".", node.level - 1)[0] if node.level > 1 else package
+            mod = node.module if node.level == 0 else ".".join(filter(None, [base, node.module]))
+            out |= {f"{mod}.{a.name}" for a in node.names} if node.module is None or node.level == 0 and mod == "jaxseq" else {mod}
+        elif isinstance(node, ast.Import):
+            out |= {a.name for a in node.names}
+    return {m for m in out if m == "jaxseq" or m.startswith("jaxseq.")}
 
 
 def test_the_library_imports_no_application_module():
     for path in sorted((ROOT / "jaxseq").glob("*.py")):
-        if path.stem in APPLICATION | {"__init__"}:
+        if path.name == "__main__.py":  # `python -m jaxseq` is the command itself
             continue
-        assert not _relative_imports(path) & APPLICATION, (path.name, _relative_imports(path) & APPLICATION)
+        bad = {m for m in _imports(path) if m.startswith("jaxseq.app")}
+        assert not bad, (path.name, bad)
 
 
 def test_the_cli_takes_library_names_from_the_public_api():
-    """``jaxseq/cli.py`` reaches the library only through ``jaxseq``'s public names (its own
+    """``jaxseq/app/cli.py`` reaches the library only through ``jaxseq``'s public names (its own
     application modules it imports directly), and every public name resolves."""
     import jaxseq
 
-    private = _relative_imports(ROOT / "jaxseq" / "cli.py")
-    assert private <= APPLICATION, private - APPLICATION
+    library = {m for m in _imports(ROOT / "jaxseq" / "app" / "cli.py") if not m.startswith("jaxseq.app")} - {"jaxseq"}
+    private = {m for m in library if m.split(".")[-1].startswith("_") or m.removeprefix("jaxseq.").count(".")}
+    assert not private, private
+    assert {m.split(".")[-1] for m in library} <= set(jaxseq.__all__) | {"reference"}, library
     assert sorted(jaxseq.__all__) == sorted(jaxseq._EXPORTS)
     for name in jaxseq.__all__:
         assert getattr(jaxseq, name) is not None, name

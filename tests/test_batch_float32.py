@@ -34,7 +34,7 @@ from jaxseq._batch import run_batch
 from jaxseq import OptimizerSettings, start
 
 assert not jax.config.jax_enable_x64
-from jaxseq._cache import setup_compile_cache
+from jaxseq.app._cache import setup_compile_cache
 setup_compile_cache()  # the suite's persistent cache (conftest.py): a second run loads, not compiles
 d, n_iter = sys.argv[1], int(sys.argv[2])
 robot = jaxseq.load_robot()

@@ -7,7 +7,7 @@ import pathlib
 import numpy as np
 import pytest
 
-from jaxseq import cli
+from jaxseq.app import cli
 from random_instances import random_instance, write_instance
 
 
@@ -188,7 +188,7 @@ def test_run_refuses_a_colliding_result(tmp_path):
 
     import jaxseq
     from jaxseq import optimize
-    from jaxseq._report import ResultError, result_files, write_outputs
+    from jaxseq.app._report import ResultError, result_files, write_outputs
 
     cfg = jaxseq.load_config(_config(tmp_path))
     robot = cfg.load_robot()
@@ -256,7 +256,7 @@ def test_impossible_output_is_one_line_before_compute(tmp_path, capsys, command,
 
 HOLDER = """
 import sys, time
-from jaxseq._outdir import claim_output
+from jaxseq.app._outdir import claim_output
 with claim_output(sys.argv[1]):
     print("locked", flush=True)
     time.sleep(120)
@@ -289,10 +289,10 @@ def test_second_run_into_a_locked_folder_is_refused(tmp_path, capsys, compare):
 
 NOBODY = """
 import os, sys
-import jaxseq, jaxseq.cli, jaxseq._optimize, jaxseq._sweep, jaxseq._export, jaxseq._render, jaxseq._outdir
+import jaxseq, jaxseq.app.cli, jaxseq._optimize, jaxseq.app._sweep, jaxseq.app._export, jaxseq.app._render, jaxseq.app._outdir
 os.setgid(65534)
 os.setuid(65534)
-sys.exit(jaxseq.cli.main(sys.argv[1:]))
+sys.exit(jaxseq.app.cli.main(sys.argv[1:]))
 """
 
 
@@ -364,14 +364,14 @@ def test_run_without_config_uses_the_working_directory_default(tmp_path, capsys,
     assert "t2" in line and "out of reach" in line, line
     assert cli._default_config() == tmp_path / "configs" / "default.toml"
     monkeypatch.chdir(tmp_path / "configs")  # no configs/ here: the checkout's default (test B)
-    assert cli._default_config() == pathlib.Path(cli.__file__).resolve().parents[1] / "configs" / "default.toml"
+    assert cli._default_config() == pathlib.Path(__file__).resolve().parents[1] / "configs" / "default.toml"
 
 
 CHILD = """
 import json, sys
 import jax
 from jax import monitoring
-from jaxseq import cli
+from jaxseq.app import cli
 
 counts = {"requests": 0, "hits": 0}
 names = {"/jax/compilation_cache/compile_requests_use_cache": "requests", "/jax/compilation_cache/cache_hits": "hits"}

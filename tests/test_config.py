@@ -6,7 +6,7 @@ import re
 import numpy as np
 import pytest
 
-from jaxseq._config import Config, ConfigError, load_config
+from jaxseq.app._config import Config, ConfigError, load_config
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
@@ -237,7 +237,7 @@ SCHEMA_BAD = {
 def _schema_keys() -> set:
     import dataclasses
 
-    from jaxseq._config import (COLLISION_KEYS, INSTANCE_KEYS, OUTPUT_KEYS, ROBOT_KEYS, STOP_KEYS,
+    from jaxseq.app._config import (COLLISION_KEYS, INSTANCE_KEYS, OUTPUT_KEYS, ROBOT_KEYS, STOP_KEYS,
                                 TOP_SCALARS)
     from jaxseq._ik import IKConfig
     from jaxseq import OptimizerSettings
@@ -295,7 +295,7 @@ def test_schema_walk_every_key_wrong_type_and_out_of_range(tmp_path, key):
 def test_no_cspace_tie_breaker_on_the_cspace_metric():
     """The jaxseq pipeline's C-space tie-breaker (0.01 s/rad) applies to time and tspace;
     on cspace itself it would only scale the objective: the printed objective is "cspace"."""
-    from jaxseq._config import StopRule
+    from jaxseq.app._config import StopRule
     from jaxseq._ik import IKConfig
     from jaxseq import OptimizerSettings
 

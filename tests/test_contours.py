@@ -15,10 +15,10 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 import jaxseq
-from jaxseq import cli
-from jaxseq._part import vector_area
+from jaxseq.app import cli
+from jaxseq.app._part import vector_area
 from jaxseq._problem import load_problem
-from jaxseq._report import environment_record
+from jaxseq.app._report import environment_record
 
 CELL = 0.01  # m, the plate's grid
 RECT = (0.05, 0.05, 0.15, 0.10)  # x0, y0, x1, y1 of the rectangular cut-out

@@ -22,13 +22,13 @@ import mujoco
 import numpy as np
 import pytest
 
-from jaxseq import _export
-from jaxseq._export import ExportError, cmd_export, krl_name
+from jaxseq.app import _export
+from jaxseq.app._export import ExportError, cmd_export, krl_name
 
 DATA = pathlib.Path(__file__).parent / "data" / "summary_test_a.json"
 # deg: what the issue asks the parsed KRL to recover; the exporter writes 6 decimals (5e-7)
 KRL_ANGLE_TOL_DEG = 1e-3
-# m / rad: the run accepts IK to 1e-5 m / 1e-4 rad of the goal (jaxseq._report); 1e-3 deg of
+# m / rad: the run accepts IK to 1e-5 m / 1e-4 rad of the goal (jaxseq.app._report); 1e-3 deg of
 # rounding at 3.3 m reach adds < 6e-5 m, so the KUKA chain must land within these
 GOAL_POS_TOL = 1e-4
 GOAL_ROT_TOL = 2e-4

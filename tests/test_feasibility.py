@@ -27,7 +27,7 @@ IK = IKConfig(include_2pi=True)
 COLL = CollisionSettings()
 CHUNK = 256  # poses per window-grid IK call (tests/test_pipelines.py's grid_ik_chunk)
 N_K = 16
-CLEAR_TOL = 1e-5  # m: the kernel's verdict read by MuJoCo's distances (jaxseq._report.CLEARANCE_TOL)
+CLEAR_TOL = 1e-5  # m: the kernel's verdict read by MuJoCo's distances (jaxseq.app._report.CLEARANCE_TOL)
 FIXED_MIDDLE = {"a": [90, 90], "b": [0, 0], "c": [5, 5]}  # a zero-width window: its middle only
 
 

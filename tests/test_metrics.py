@@ -171,7 +171,7 @@ def test_zero_length_tour_reports_cleanly():
     of nan%, and there is no convergence plot (no RuntimeWarning on the way)."""
     import warnings
 
-    from jaxseq._report import convergence_png, table_one
+    from jaxseq.app._report import convergence_png, table_one
 
     zero = dict(tspace=0.0, cspace=0.0, time=0.0)
     with warnings.catch_warnings():
@@ -190,7 +190,7 @@ def test_history_csv_has_units_stages_and_no_doubled_iteration():
     import csv
     import io
 
-    from jaxseq._report import convergence_png, history_csv
+    from jaxseq.app._report import convergence_png, history_csv
     from jaxseq._rubber_band import HistoryRow
 
     rows = [HistoryRow(0, -1, 3.0, 1, 1, 3.0, 0.0, False), HistoryRow(1, 0, 2.0, 1, 1, 2.0, 0.1, True),
@@ -212,7 +212,7 @@ def test_tour_picture_parts(robot):
     import numpy as np
 
     from jaxseq._problem import EnvGeom
-    from jaxseq._report import _arm_points, _footprints, _label_offsets
+    from jaxseq.app._report import _arm_points, _footprints, _label_offsets
 
     c, s = np.cos(np.pi / 4), np.sin(np.pi / 4)
     box = EnvGeom("b", "box", (1.0, 0.0, 0.3), (np.cos(np.pi / 8), 0.0, 0.0, np.sin(np.pi / 8)), (0.5, 0.2, 0.3))
@@ -236,7 +236,7 @@ def test_tour_picture_parts(robot):
 def test_table_one_is_relative_to_the_paper_initial_solution():
     """Table I's % column is final / the paper's initial solution; the grid-DP start is a
     column of its own (jaxseq pipeline), not the reference."""
-    from jaxseq._report import iterations_line, table_one
+    from jaxseq.app._report import iterations_line, table_one
 
     paper = dict(tspace=2.0, cspace=10.0, time=8.0)
     grid = dict(tspace=1.5, cspace=5.0, time=2.0)

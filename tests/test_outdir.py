@@ -1,4 +1,4 @@
-"""Output folders (jaxseq/_outdir.py): all-or-nothing under a real SIGKILL, locked across
+"""Output folders (jaxseq/app/_outdir.py): all-or-nothing under a real SIGKILL, locked across
 processes, owned by the run that writes them.
 
 The writer processes load ``_outdir.py`` by its path (it imports only the standard library),
@@ -15,8 +15,8 @@ import time
 
 import pytest
 
-from jaxseq import _outdir
-from jaxseq._outdir import OutputError, claim_output, output_lock, recover, write_outputs
+from jaxseq.app import _outdir
+from jaxseq.app._outdir import OutputError, claim_output, output_lock, recover, write_outputs
 
 OUTDIR_PY = pathlib.Path(_outdir.__file__)
 N_FILES = 4

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from jaxseq import cli
+from jaxseq.app import cli
 from jaxseq import ConfigError, optimizer_settings
 from jaxseq import OptimizerSettings
 from random_instances import low_near_instance, random_instance, write_instance

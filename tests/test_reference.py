@@ -225,7 +225,7 @@ def test_stopping_rules(robot, problem, jax_result):
 
 # MuJoCo's convex distance against the kernel's exact capsule-box distance: within ~1e-6 m
 # (tests/test_collision.py); a configuration whose clearance lies this close to the margin
-# may get either verdict (jaxseq/_report.py's CLEARANCE_TOL, for the same reason)
+# may get either verdict (jaxseq/app/_report.py's CLEARANCE_TOL, for the same reason)
 VERDICT_TOL = 1e-5
 N_CONFIGS = 400
 

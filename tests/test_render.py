@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from jaxseq import cli
+from jaxseq.app import cli
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 DATA = ROOT / "tests" / "data" / "summary_test_a.json"  # a real `jaxseq run configs/test_a.toml`
@@ -39,7 +39,7 @@ def test_osmesa_without_its_library_is_one_line(run_dir):
     traceback of MuJoCo's half-made GLContext after it."""
     env = dict(os.environ, MUJOCO_GL="osmesa")
     env.pop("JAXSEQ_NO_GL", None)
-    p = subprocess.run([sys.executable, "-m", "jaxseq.cli", "render", str(run_dir), "--no-animation",
+    p = subprocess.run([sys.executable, "-m", "jaxseq.app.cli", "render", str(run_dir), "--no-animation",
                         "--width", "32", "--height", "24"], capture_output=True, text=True, env=env, timeout=300)
     if p.returncode == 0:
         pytest.skip("osmesa works here")
@@ -72,7 +72,7 @@ def test_render_tiny_images(run_dir):
     env.pop("MUJOCO_GL", None)
     env.pop("JAXSEQ_NO_GL", None)
     out = run_dir / "pics"
-    p = subprocess.run([sys.executable, "-m", "jaxseq.cli", "render", str(run_dir), "--out", str(out),
+    p = subprocess.run([sys.executable, "-m", "jaxseq.app.cli", "render", str(run_dir), "--out", str(out),
                         "--width", "64", "--height", "48", "--frames", "2"], capture_output=True, text=True, env=env, timeout=300)
     if p.returncode == 2 and "OpenGL backend" in p.stderr:
         assert len(p.stderr.strip().splitlines()) == 1  # the clear line, never a traceback

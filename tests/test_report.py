@@ -3,7 +3,7 @@
 120 deg = 2.0943951023931953 rad has no float32; its nearest, 2.0943951606750488, is
 120.0000033 deg: a float32 run that accepted a probe on that bound reported it.  Both the
 source (the float32 window rounded inward, :func:`jaxseq._contour.inward_window`) and the
-report (:func:`jaxseq._report.reported_entry_points`: clipped, goal from the clipped angles)
+report (:func:`jaxseq.app._report.reported_entry_points`: clipped, goal from the clipped angles)
 must keep it inside.
 """
 
@@ -16,7 +16,7 @@ import pytest
 import jaxseq
 from jaxseq import reference as ref
 from jaxseq._contour import inward_window, make_tasks
-from jaxseq._report import GOAL_TOL_POS, GOAL_TOL_ROT, ResultError, reported_entry_points
+from jaxseq.app._report import GOAL_TOL_POS, GOAL_TOL_ROT, ResultError, reported_entry_points
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 WINDOW_DEG = {"a": [60, 120], "b": [-15, 15], "c": [0, 10]}

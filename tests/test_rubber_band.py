@@ -17,7 +17,7 @@ import pytest
 import jaxseq
 from jaxseq._configuration import Choice
 from jaxseq._orientation import OrientationSettings, optimize_orientation
-from jaxseq._report import ResultError, result_files, write_outputs
+from jaxseq.app._report import ResultError, result_files, write_outputs
 from random_instances import random_instance, write_instance
 
 N_ITER = 8  # two sweeps over 4 tasks

@@ -12,7 +12,7 @@ import jaxseq
 from jaxseq._buckets import PIECE_BUCKETS, TASK_BUCKETS, bucket, on_task_rows
 from jaxseq._initial import FeatureCost
 from jaxseq._objective import Objective
-from jaxseq._profile import Profile
+from jaxseq.app._profile import Profile
 
 
 def test_robot_is_a_static_argument_by_value(robot):

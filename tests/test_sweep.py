@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 import jaxseq
-from jaxseq import _sweep
+from jaxseq.app import _sweep
 from jaxseq._batch import pad_problem
 from jaxseq._entry_points import neighbours, tour_cost
 from jaxseq import OptimizerSettings
@@ -206,7 +206,8 @@ import jax
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 assert jax.device_count() == 2, jax.devices()
-from jaxseq import _batch, _sweep
+from jaxseq import _batch
+from jaxseq.app import _sweep
 seen = []  # how each Stage-2 call's problem-axis arrays (inputs and result) are laid out over the devices
 
 def layout(tree):
@@ -311,7 +312,7 @@ def test_checkpoint_of_another_sweep_is_refused(done, sweep_dir, tmp_path):
 
 
 def test_cli_sweep_error_is_one_line(tmp_path, capsys):
-    from jaxseq import cli
+    from jaxseq.app import cli
 
     bad = tmp_path / "s.toml"
     bad.write_text("base = 'missing.toml'")
@@ -322,7 +323,7 @@ def test_cli_sweep_error_is_one_line(tmp_path, capsys):
 
 def test_cli_sweep_prints_table(done, sweep_dir, capsys):
     """`jaxseq sweep` on the finished fixture sweep: everything comes from its checkpoint."""
-    from jaxseq import cli
+    from jaxseq.app import cli
 
     assert cli.main(["sweep", str(sweep_dir / "sweep.toml"), "--out", str(sweep_dir / "out"), "--quiet"]) == 0
     text = capsys.readouterr().out
@@ -348,7 +349,7 @@ def test_sigkill_during_a_batch_leaves_a_consistent_resumable_folder(robot, done
     (out / _sweep.CHECKPOINT).write_bytes(pickle.dumps(dict(
         version=_sweep.CHECKPOINT_VERSION, fingerprint=sweep.fingerprint(), starts=full["starts"], groups={})))
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
-    proc = subprocess.Popen([sys.executable, "-m", "jaxseq.cli", "sweep", str(path), "--out", str(out)],
+    proc = subprocess.Popen([sys.executable, "-m", "jaxseq.app.cli", "sweep", str(path), "--out", str(out)],
                             stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=env)
     for line in proc.stderr:  # progress on: the batch announces its compile
         if "compiling" in line:
@@ -406,7 +407,7 @@ def test_cli_sweep_fresh_ignores_the_checkpoint(done, sweep_dir, tmp_path, monke
     import shutil
 
     import jaxseq._pipeline
-    from jaxseq import cli
+    from jaxseq.app import cli
 
     class Started(Exception):
         pass
@@ -435,7 +436,7 @@ def test_checkpoint_written_during_a_batch_at_the_promised_interval(robot, done,
     mid-batch, not only at the batch's end."""
     import functools
 
-    from jaxseq import cli
+    from jaxseq.app import cli
 
     interval, slack = 0.3, 0.5  # slack: a checkpoint's pickle write and the file read here, on a loaded machine
     monkeypatch.setattr(_sweep, "CHECKPOINT_EVERY_S", interval)

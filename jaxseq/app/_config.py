@@ -48,10 +48,10 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from ._metrics import check_metric
-from ._problem import parse_window
-from ._settings import OPTIMIZER_SPECS, PIPELINE_DEFAULTS, CollisionSettings, OptimizerSettings, StopRule
-from ._validate import Checker, Spec, is_number, type_name
+from .._metrics import check_metric
+from .._problem import parse_window
+from .._settings import OPTIMIZER_SPECS, PIPELINE_DEFAULTS, CollisionSettings, OptimizerSettings, StopRule
+from .._validate import Checker, Spec, is_number, type_name
 
 
 class ConfigError(ValueError):
@@ -87,7 +87,7 @@ class Config:
 
     def ik_config(self):
         """The :class:`jaxseq._ik.IKConfig` with this file's overrides."""
-        from ._ik import IKConfig
+        from .._ik import IKConfig
 
         return IKConfig()._replace(**self.ik)
 
@@ -102,13 +102,13 @@ class Config:
 
     def load_problem(self, dtype=None):
         """The instance, with this file's window override applied."""
-        from ._problem import load_problem
+        from .._problem import load_problem
 
         return load_problem(self.instance, self.window_deg, dtype=dtype)
 
     def load_robot(self):
         """The robot model with this file's speed/acceleration overrides (converted to rad)."""
-        from ._robot import load_robot
+        from .._robot import load_robot
 
         robot = load_robot(self.robot.model)
         v = None if self.robot.v_max_deg_s is None else np.radians(self.robot.v_max_deg_s)
@@ -193,7 +193,7 @@ def _ik_overrides(r: _Reader, table: dict) -> dict:
     """Validate ``[ik]`` against :data:`IK_SPECS` (a field without one: its default's type)."""
     if not table:
         return {}
-    from ._ik import IKConfig, _check_config
+    from .._ik import IKConfig, _check_config
 
     fields = IKConfig()._asdict()
     out = {}

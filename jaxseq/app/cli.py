@@ -26,14 +26,14 @@ def _default_config() -> pathlib.Path:
     here = pathlib.Path.cwd() / DEFAULT_CONFIG
     if here.is_file():
         return here
-    repo = pathlib.Path(__file__).resolve().parents[1] / DEFAULT_CONFIG
+    repo = pathlib.Path(__file__).resolve().parents[2] / DEFAULT_CONFIG
     if repo.is_file():
         return repo
     raise FileNotFoundError(f"{DEFAULT_CONFIG}: no default config here or in the jaxseq checkout; pass CONFIG")
 
 
 def _setup_jax() -> None:
-    from jaxseq._cache import setup_compile_cache
+    from jaxseq.app._cache import setup_compile_cache
 
     setup_compile_cache()  # a second `jaxseq run` reuses the compiled kernels instead of compiling again
 
@@ -64,7 +64,7 @@ def _progress(total: int, phases):
 
 
 def _note_removed(out, removed) -> None:
-    from jaxseq._outdir import removed_note
+    from jaxseq.app._outdir import removed_note
 
     note = removed_note(out, removed)
     if note:
@@ -73,7 +73,7 @@ def _note_removed(out, removed) -> None:
 
 def _claimed(*folders):
     """Check and lock every output folder of a command before it computes anything."""
-    from jaxseq._outdir import claim_output
+    from jaxseq.app._outdir import claim_output
 
     stack = contextlib.ExitStack()
     try:
@@ -87,7 +87,7 @@ def _claimed(*folders):
 
 def _run_one(cfg, robot, problem, settings, out, phases, engine="jax"):
     from jaxseq import optimize
-    from jaxseq._reference_engine import optimize_reference
+    from jaxseq.app._reference_engine import optimize_reference
 
     rba = cfg.rubber_band(settings)
     total = rba.max_iterations if rba.max_iterations < 10**9 else None
@@ -152,7 +152,7 @@ def cmd_run(args) -> int:
 
 def _run_claimed(args, cfg, robot, problem, settings, out) -> int:
     from jaxseq import Status, optimizer_settings
-    from jaxseq._report import iterations_line, table_compare, table_one
+    from jaxseq.app._report import iterations_line, table_compare, table_one
 
     if args.compare:
         paper_table = {k: v for k, v in cfg.optimizer.items() if k in _PAPER_KEYS}
@@ -223,7 +223,7 @@ def cmd_init(args) -> int:
 
 def cmd_sweep(args) -> int:
     from jaxseq import load_sweep, run_sweep
-    from jaxseq._sweep import CHECKPOINT, table
+    from jaxseq.app._sweep import CHECKPOINT, table
 
     sweep = load_sweep(args.config)
     out = pathlib.Path(args.out) if args.out else sweep.output_dir
@@ -270,12 +270,12 @@ def _parser() -> argparse.ArgumentParser:
     i.add_argument("--out", help="output folder")
     i.set_defaults(fn=cmd_init)
     w = sub.add_parser("sweep", help="run a grid of experiments (windows, tool, metric, instance, seed) as batches")
-    w.add_argument("config", help="sweep TOML file (schema: jaxseq/_sweep.py)")
+    w.add_argument("config", help="sweep TOML file (schema: jaxseq/app/_sweep.py)")
     w.add_argument("--out", help="output folder (default: the sweep's output.dir)")
     w.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint and start over")
     w.add_argument("--quiet", action="store_true", help="no progress bars")
     w.set_defaults(fn=cmd_sweep)
-    from jaxseq._export import EXPORT_DESCRIPTION, EXPORT_HELP, FORMATS, run_cli
+    from jaxseq.app._export import EXPORT_DESCRIPTION, EXPORT_HELP, FORMATS, run_cli
 
     x = sub.add_parser("export", help=EXPORT_HELP, description=EXPORT_DESCRIPTION)
     x.add_argument("run_dir", help="output folder of `jaxseq run` (holds summary.json)")
@@ -283,8 +283,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="krl: KUKA .src/.dat pair; csv: joint_targets.csv")
     x.add_argument("--out", help="folder to write into (default: RUN_DIR)")
     x.set_defaults(fn=run_cli)
-    from jaxseq._render import RENDER_HELP
-    from jaxseq._render import run_cli as render_cli
+    from jaxseq.app._render import RENDER_HELP
+    from jaxseq.app._render import run_cli as render_cli
 
     g = sub.add_parser("render", help=RENDER_HELP, description=RENDER_HELP)
     g.add_argument("run_dir", help="output folder of `jaxseq run` (holds summary.json)")
@@ -294,13 +294,13 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--frames", type=int, default=10, help="animation frames per PTP move")
     g.add_argument("--no-animation", action="store_true", help="contact sheet only")
     g.set_defaults(fn=render_cli)
-    from jaxseq._part import CONTOURS_DESCRIPTION, CONTOURS_HELP, add_arguments
-    from jaxseq._part import run_cli as contours_cli
+    from jaxseq.app._part import CONTOURS_DESCRIPTION, CONTOURS_HELP, add_arguments
+    from jaxseq.app._part import run_cli as contours_cli
 
     c = sub.add_parser("contours", help=CONTOURS_HELP, description=CONTOURS_DESCRIPTION)
     add_arguments(c)
     c.set_defaults(fn=contours_cli)
-    from jaxseq._warmup import WARMUP_HELP, add_arguments as warmup_arguments, run_cli as warmup_cli
+    from jaxseq.app._warmup import WARMUP_HELP, add_arguments as warmup_arguments, run_cli as warmup_cli
 
     u = sub.add_parser("warmup", help=WARMUP_HELP, description=WARMUP_HELP)
     warmup_arguments(u)
@@ -312,7 +312,7 @@ def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     profile = None
     if getattr(args, "profile", False):
-        from jaxseq._profile import Profile, process_start
+        from jaxseq.app._profile import Profile, process_start
 
         profile = Profile(process_start()).start()
     from jaxseq import Phases

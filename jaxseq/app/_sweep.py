@@ -1,6 +1,6 @@
 """``jaxseq sweep CONFIG``: a grid of experiments run as batches (:mod:`jaxseq._batch`).
 
-A sweep file (TOML) names a base experiment (:mod:`jaxseq._config`: instance, stop
+A sweep file (TOML) names a base experiment (:mod:`jaxseq.app._config`: instance, stop
 rule, IK, robot, optimizer) and a grid of axes; every combination is one *cell*::
 
     name = "sweep_windows"          # default: the file's stem
@@ -60,9 +60,9 @@ from typing import Callable, Optional
 import numpy as np
 
 from ._config import Config, ConfigError, _Reader, load_config
-from ._metrics import METRICS, check_metric
+from .._metrics import METRICS, check_metric
 from ._outdir import claim_output, write_file_atomic, write_outputs
-from ._validate import type_name
+from .._validate import type_name
 
 SWEEP_KEYS = {"name", "base", "grid", "output"}
 GRID_KEYS = ("a_half_width_deg", "b_half_width_deg", "c_range_deg", "tool_length", "metric", "instance", "seed")
@@ -92,7 +92,7 @@ class Cell:
 
     def problem(self, dtype=None):
         """The cell's instance with its window and tool length."""
-        from ._problem import load_problem
+        from .._problem import load_problem
 
         p = load_problem(self.instance, [list(r) for r in self.window_deg], dtype=dtype)
         return p if self.tool_length is None else dataclasses.replace(p, tool_length=self.tool_length)
@@ -204,10 +204,10 @@ def seeded_start(robot, rba, prob, eps0, seed: int):
         return eps0
     import jax.numpy as jnp
 
-    from ._feasibility import free_of_collision
-    from ._initial import entry_goals, initial_entry_points
-    from . import _ik
-    from ._configuration import base_config
+    from .._feasibility import free_of_collision
+    from .._initial import entry_goals, initial_entry_points
+    from .. import _ik
+    from .._configuration import base_config
 
     rng = np.random.default_rng(seed)
     n = int(eps0.k.shape[0])
@@ -243,8 +243,8 @@ def cell_starts(sweep: SweepConfig, robot, cells, problems: Optional[dict] = Non
     loaded."""
     import jax
 
-    from ._arrays import problem_arrays
-    from ._pipeline import start
+    from .._arrays import problem_arrays
+    from .._pipeline import start
 
     settings = sweep.settings()
     cache = {}
@@ -291,7 +291,7 @@ def run_sweep(sweep: SweepConfig, out_dir=None, *, robot=None, fresh: bool = Fal
     :func:`jaxseq._batch.run_batch`); a ``KeyboardInterrupt`` from it (or Ctrl-C) stops
     the sweep with the checkpoint of the booked iterations and nothing else written
     (``interrupted=True``).  On success the outputs are written.  The output folder is
-    checked and locked before anything is computed (:func:`jaxseq._outdir.claim_output`).
+    checked and locked before anything is computed (:func:`jaxseq.app._outdir.claim_output`).
     """
     out_dir = pathlib.Path(out_dir) if out_dir is not None else sweep.output_dir
     with claim_output(out_dir):
@@ -299,9 +299,9 @@ def run_sweep(sweep: SweepConfig, out_dir=None, *, robot=None, fresh: bool = Fal
 
 
 def _run_sweep(sweep, out_dir, robot, fresh, progress, callback, devices) -> SweepOutcome:
-    from ._batch import compile_batch, run_batch
-    from ._arrays import problem_arrays
-    from ._rubber_band import Status
+    from .._batch import compile_batch, run_batch
+    from .._arrays import problem_arrays
+    from .._rubber_band import Status
 
     robot = robot if robot is not None else sweep.base.load_robot()
     settings = sweep.settings()
@@ -404,8 +404,8 @@ def _outputs(sweep: SweepConfig, robot, problems: dict, ck: dict):
     import jax
     import jax.numpy as jnp
 
-    from ._arrays import problem_arrays
-    from ._result import Result
+    from .._arrays import problem_arrays
+    from .._result import Result
     from ._report import result_summary, summary_json
 
     final = {}

@@ -8,7 +8,7 @@ and 1e-4 rad of the goal, no NaN, and (collision check on) every chosen configur
 keeps the margin from the environment (and itself) by MuJoCo's C distances,
 :func:`jaxseq._scene.min_clearances`, within ``CLEARANCE_TOL``.  Files are rendered in memory, written into a
 complete new folder beside the output folder and swapped in with one rename
-(:func:`jaxseq._outdir.write_outputs`), so a failed or killed run writes nothing half-way.
+(:func:`jaxseq.app._outdir.write_outputs`), so a failed or killed run writes nothing half-way.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ import mujoco
 import numpy as np
 
 from ._outdir import write_outputs  # noqa: F401  (the home of output writing)
-from ._phases import merged
+from .._phases import merged
 
 GOAL_TOL_POS = 1e-5  # m: the acceptance of IK, re-checked in float64
 GOAL_TOL_ROT = 1e-4  # rad
@@ -231,8 +231,8 @@ def _png(fig) -> bytes:
 def _footprints(environment) -> list:
     """Top-view outlines ``[(name, (m, 2) xy)]`` of the environment's boxes and cylinders
     (a mesh by its collision stand-in box, :func:`jaxseq._problem.kernel_geoms`)."""
-    from ._cih import _hull_2d
-    from ._problem import kernel_geoms
+    from .._cih import _hull_2d
+    from .._problem import kernel_geoms
 
     out = []
     for g, (kind, R, p, size) in zip(environment, kernel_geoms(environment)):
@@ -405,8 +405,8 @@ def _frames_and_goals(problem, order, eps):
     import jax
     import jax.numpy as jnp
 
-    from ._contour import make_tasks, node_frames
-    from ._goal import goal_pose
+    from .._contour import make_tasks, node_frames
+    from .._goal import goal_pose
 
     order = np.asarray(order)
     with jax.enable_x64(True):
@@ -432,7 +432,7 @@ def check_clearance(robot, problem, collision, task_names, q, records=None) -> n
     """MuJoCo-C clearance ``(n,)`` m of the chosen configurations ``q (n, 6)``; raises
     :class:`ResultError` naming the entry point when one breaks ``collision.margin_m``.
     Stores ``min_clearance_m`` in ``records`` when given."""
-    from ._scene import min_clearances
+    from .._scene import min_clearances
 
     d = min_clearances(robot, problem.environment, q, collision.self_check)
     for i, name in enumerate(task_names):
@@ -542,7 +542,7 @@ def write_run(result, out_dir, robot=None, title: str | None = None, *, summary_
     """Write a :class:`~jaxseq.Result` as ``jaxseq run`` does: ``summary.json``,
     ``history.csv``, ``tour.png`` and ``convergence.png`` (when something iterated) into
     ``out_dir``, validated first (:func:`result_summary`; :class:`ResultError`, nothing
-    written, when a check fails) and swapped in whole (:func:`jaxseq._outdir.write_outputs`;
+    written, when a check fails) and swapped in whole (:func:`jaxseq.app._outdir.write_outputs`;
     files of an earlier run there are replaced).  ``robot``: the model the result was
     optimised with (default: :func:`jaxseq.load_robot`'s).  ``summary_extra``: keys added
     to ``summary.json``; ``extra_files``: ``{name: str | bytes | callable}`` written beside
@@ -551,7 +551,7 @@ def write_run(result, out_dir, robot=None, title: str | None = None, *, summary_
     ``jaxseq export`` / ``jaxseq render`` take ``out_dir`` as their RUN_DIR."""
     import pathlib
 
-    from ._robot import load_robot
+    from .._robot import load_robot
 
     robot = robot if robot is not None else load_robot()
     out_dir = pathlib.Path(out_dir)

@@ -177,9 +177,9 @@ def _scene_of_run(run_dir: pathlib.Path, s: dict, names: list):
     """``(problem, scene model, contours, tool in the flange frame (3,), entry points (n, 3))`` of a run."""
     import mujoco
 
-    from ._problem import load_problem
-    from ._robot import load_robot
-    from ._scene import scene_xml
+    from .._problem import load_problem
+    from .._robot import load_robot
+    from .._scene import scene_xml
 
     try:  # the tool in the flange frame, from the first entry point's goal and node frame
         goal0, node0 = (np.array(s["entry_points"][0][k], np.float64) for k in ("goal", "node_frame"))

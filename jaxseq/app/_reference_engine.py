@@ -16,14 +16,14 @@ from typing import Callable, NamedTuple, Optional
 
 import numpy as np
 
-from . import reference
+from .. import reference
 from ._config import ConfigError  # --reference refuses in the CLI's one-line form
-from ._ik import IKConfig
-from ._pipeline import start
-from ._result import Result
-from ._settings import CollisionSettings, OptimizerSettings
-from ._phases import Phases
-from ._rubber_band import RubberBand, Status
+from .._ik import IKConfig
+from .._pipeline import start
+from .._result import Result
+from .._settings import CollisionSettings, OptimizerSettings
+from .._phases import Phases
+from .._rubber_band import RubberBand, Status
 
 
 def refusal(settings: OptimizerSettings, ik_config: IKConfig) -> Optional[str]:

@@ -32,7 +32,7 @@ controller keeps about 3e-5° at 350°: far below the 1e-3° the export is teste
 **Validation.** Before anything is written, the summary is checked: every key the export
 reads is present with the right type and length, every number finite, the KUKA axis angles
 inside the KR 30 L16-2 ranges, and, where the summary gives an entry point's ``goal``, MuJoCo's
-FK of its ``q`` lands on it (the tolerances of :mod:`jaxseq._report`), so the program moves
+FK of its ``q`` lands on it (the tolerances of :mod:`jaxseq.app._report`), so the program moves
 the robot where the summary says.  Any problem is an :class:`ExportError` whose one-line
 message names the file and the key.  Files are written all-or-nothing (temporary folder,
 then rename).
@@ -52,7 +52,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from ._report import ResultError
-from ._validate import is_number, show
+from .._validate import is_number, show
 
 FORMATS = ("krl", "csv")
 SUMMARY = "summary.json"
@@ -276,7 +276,7 @@ def load_tour(run_dir: str | pathlib.Path, robot=None) -> Tour:
 
     instance, eps, seq = _check_top(data, fail)
     if robot is None:
-        from ._robot import load_robot
+        from .._robot import load_robot
 
         robot = load_robot()
     import mujoco

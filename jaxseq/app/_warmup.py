@@ -22,7 +22,7 @@ WARMUP_HELP = "compile the kernels of the shipped shape buckets into the persist
 
 
 def add_arguments(p) -> None:
-    from ._buckets import TASK_BUCKETS
+    from .._buckets import TASK_BUCKETS
 
     p.add_argument("--tasks", type=int, nargs="+", default=list(TASK_BUCKETS[:3]),
                    help=f"task buckets to compile (default {' '.join(map(str, TASK_BUCKETS[:3]))})")
@@ -54,11 +54,11 @@ dir = "{inst.parent / 'out'}"
 
 
 def run_cli(args) -> int:
-    from ._buckets import bucket
+    from .._buckets import bucket
     from ._cache import cache_dir
     from ._config import load_config
-    from ._optimize import optimize
-    from ._random_instances import random_instance, write_instance
+    from .._optimize import optimize
+    from .._random_instances import random_instance, write_instance
 
     t0 = time.perf_counter()
     robot = None

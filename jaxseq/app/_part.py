@@ -47,7 +47,7 @@ from typing import Mapping, NamedTuple, Sequence
 
 import numpy as np
 
-from ._problem import ProblemError, _quat_to_mat, load_problem, parse_window
+from .._problem import ProblemError, _quat_to_mat, load_problem, parse_window
 
 MESH_SUFFIXES = (".stl", ".obj", ".ply")
 CSV_SUFFIXES = (".csv",)
@@ -561,7 +561,7 @@ def _write_instance(data: dict, out: pathlib.Path, robot, fail):
         try:  # messages name the source, not the temporary file
             problem = load_problem(tmp)
             if robot is not None:
-                from ._feasibility import task_feasibility
+                from .._feasibility import task_feasibility
 
                 what = "placed by this pose, the robot cannot reach a task"
                 task_feasibility(robot, problem)
@@ -628,7 +628,7 @@ def run_cli(args) -> int:
             fail(f"--task-window {' '.join(t)}: expected a task name and 6 numbers")
     robot = None
     if args.check:
-        from ._robot import load_robot
+        from .._robot import load_robot
 
         robot = load_robot()
     problem = part_instance(
