@@ -26,7 +26,7 @@ def pytest_configure(config):
     its executables instead of compiling them, and within a run a process (an xdist worker,
     a float32 subprocess) loads what another one compiled.  ``JAXSEQ_CACHE_DIR=""`` turns
     it off."""
-    from jaxseq._cache import setup_compile_cache
+    from jaxseq.app._cache import setup_compile_cache
 
     setup_compile_cache()
 

@@ -38,10 +38,10 @@ import json, sys, dataclasses
 import jax, jax.numpy as jnp
 import jaxseq
 from jaxseq._batch import run_batch
-from jaxseq._optimize import OptimizerSettings, start
+from jaxseq import OptimizerSettings, start
 
 assert not jax.config.jax_enable_x64
-from jaxseq._cache import setup_compile_cache
+from jaxseq.app._cache import setup_compile_cache
 setup_compile_cache()  # the suite's persistent cache (conftest.py): a second run loads, not compiles
 d, n_iter, settings_ = sys.argv[1], int(sys.argv[2]), json.loads(sys.argv[3])
 robot = jaxseq.load_robot()

@@ -7,7 +7,7 @@ import pathlib
 import numpy as np
 import pytest
 
-from jaxseq import cli
+from jaxseq.app import cli
 from random_instances import random_instance, write_instance
 
 
@@ -164,12 +164,12 @@ def test_task_where_everything_collides_is_a_one_line_error(tmp_path, capsys):
 def test_out_of_range_home_refused_before_any_optimisation(tmp_path, capsys, monkeypatch):
     """issue 14: a home outside the datasheet ranges is one line, before the initial solution
     (nothing is compiled: the optimiser's start is replaced by a failure here)."""
-    from jaxseq import _optimize
+    from jaxseq import _pipeline
 
     def no_optimisation(*args, **kwargs):
         raise AssertionError("the optimiser started")
 
-    monkeypatch.setattr(_optimize, "paper_initial", no_optimisation)
+    monkeypatch.setattr(_pipeline, "initial_solution", no_optimisation)
     data = random_instance(11)
     data["home"] = [0.0, -1.5, 1.5, 0.0, 10.0, 0.0]  # A5 = 10 rad, range +-130 deg
     cfg = _config(tmp_path, instance=data)
@@ -187,15 +187,14 @@ def test_run_refuses_a_colliding_result(tmp_path):
     import mujoco
 
     import jaxseq
-    from jaxseq._optimize import OptimizerSettings, optimize
-    from jaxseq._report import ResultError, result_files, write_outputs
+    from jaxseq import optimize
+    from jaxseq.app._report import ResultError, result_files, write_outputs
 
     cfg = jaxseq.load_config(_config(tmp_path))
     robot = cfg.load_robot()
     problem = cfg.load_problem()
-    settings = OptimizerSettings.from_table(cfg.optimizer, str(cfg.path))
-    res = optimize(problem, cfg, robot=robot, rba=settings.rubber_band(cfg.metric, cfg.ik_config(), cfg.stop),
-                   settings=settings)
+    settings = cfg.settings()
+    res = optimize(problem, cfg, robot=robot, rba=cfg.rubber_band(settings), settings=settings)
     d = mujoco.MjData(robot.mj_model)
     d.qpos[:] = np.asarray(res.final_eps.q[1], np.float64)
     mujoco.mj_kinematics(robot.mj_model, d)
@@ -257,7 +256,7 @@ def test_impossible_output_is_one_line_before_compute(tmp_path, capsys, command,
 
 HOLDER = """
 import sys, time
-from jaxseq._outdir import claim_output
+from jaxseq.app._outdir import claim_output
 with claim_output(sys.argv[1]):
     print("locked", flush=True)
     time.sleep(120)
@@ -290,10 +289,10 @@ def test_second_run_into_a_locked_folder_is_refused(tmp_path, capsys, compare):
 
 NOBODY = """
 import os, sys
-import jaxseq, jaxseq.cli, jaxseq._optimize, jaxseq._sweep, jaxseq._export, jaxseq._render, jaxseq._outdir
+import jaxseq, jaxseq.app.cli, jaxseq._optimize, jaxseq.app._sweep, jaxseq.app._export, jaxseq.app._render, jaxseq.app._outdir
 os.setgid(65534)
 os.setuid(65534)
-sys.exit(jaxseq.cli.main(sys.argv[1:]))
+sys.exit(jaxseq.app.cli.main(sys.argv[1:]))
 """
 
 
@@ -365,14 +364,14 @@ def test_run_without_config_uses_the_working_directory_default(tmp_path, capsys,
     assert "t2" in line and "out of reach" in line, line
     assert cli._default_config() == tmp_path / "configs" / "default.toml"
     monkeypatch.chdir(tmp_path / "configs")  # no configs/ here: the checkout's default (test B)
-    assert cli._default_config() == pathlib.Path(cli.__file__).resolve().parents[1] / "configs" / "default.toml"
+    assert cli._default_config() == pathlib.Path(__file__).resolve().parents[1] / "configs" / "default.toml"
 
 
 CHILD = """
 import json, sys
 import jax
 from jax import monitoring
-from jaxseq import cli
+from jaxseq.app import cli
 
 counts = {"requests": 0, "hits": 0}
 names = {"/jax/compilation_cache/compile_requests_use_cache": "requests", "/jax/compilation_cache/cache_hits": "hits"}
@@ -414,7 +413,7 @@ def test_cli_progress_cache_and_ctrl_c_in_real_processes(tmp_path, request):
     import sys
     import time
 
-    from jaxseq._cache import cache_dir
+    from jaxseq.app._cache import cache_dir
 
     cache = cache_dir() or request.config.cache.mkdir("jaxseq_xla")
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path), JAXSEQ_CACHE_DIR=str(cache))

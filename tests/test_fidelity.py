@@ -23,8 +23,8 @@ import pytest
 
 import jaxseq
 from jaxseq import reference
-from jaxseq._config import CollisionSettings
-from jaxseq._optimize import OptimizerSettings
+from jaxseq import CollisionSettings
+from jaxseq import OptimizerSettings
 from jaxseq._random_instances import fidelity_instance, write_instance
 
 N_TASKS = 6
@@ -71,12 +71,12 @@ _F32_SCRIPT = r"""
 import json, statistics, sys
 import numpy as np, jax, jaxseq
 from jaxseq import reference
-from jaxseq._config import CollisionSettings
-from jaxseq._optimize import OptimizerSettings
+from jaxseq import CollisionSettings
+from jaxseq import OptimizerSettings
 from jaxseq._random_instances import fidelity_instance, write_instance
 import pathlib
 assert not jax.config.jax_enable_x64
-from jaxseq._cache import setup_compile_cache
+from jaxseq.app._cache import setup_compile_cache
 setup_compile_cache()  # the suite's persistent cache (conftest.py): a second run loads, not compiles
 folder, n_tasks, n_iter, n_inst = pathlib.Path(sys.argv[1]), *map(int, sys.argv[2:5])
 robot = jaxseq.load_robot()
