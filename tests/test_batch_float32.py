@@ -28,10 +28,8 @@ ALONE_RTOL = 1e-4  # the issue's bound on a cell against its run alone
 # Each metric once and each collision setting at least once, not their product: the metric
 # enters the kernels as the pair cost only, the collision check as a mask of the IK
 # candidates only, and no code path depends on both; each pair is a compile of its own.
-# The product default (time, check on) is among them, first: test_cli.py's float32 processes
-# run it on the same buckets and may load it from the suite's compile cache; test_sweep.py
-# checks it in float64 too.
-SETTINGS = (("time", True), ("tspace", False), ("cspace", False))
+# The product default (time, check on) is among them; test_sweep.py checks it in float64 too.
+SETTINGS = (("tspace", False), ("cspace", False), ("time", True))
 
 _SCRIPT = r"""
 import json, sys, dataclasses
