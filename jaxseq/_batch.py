@@ -52,6 +52,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _aot
 from ._buckets import repeat_last as _repeat_last
 from ._collision import pad_env
 from ._entry_points import EntryPoints, ProblemArrays, tour_cost
@@ -147,7 +148,7 @@ def _rows(idx, P: int):
             lambda full, part: full.at[idx].set(part, mode="drop"), real)
 
 
-@functools.partial(jax.jit, static_argnames=_STATIC)
+@functools.partial(_aot.jit, static_argnames=_STATIC)
 def batched_start(robot, ik_config, objective, orientation, prob: ProblemArrays, eps: EntryPoints, idx, i, dk,
                   ks, state: OrientationState):
     """Start a new Stage-1 step (:func:`start_probes`: the IK discovery) of the problems
@@ -162,7 +163,7 @@ def batched_start(robot, ik_config, objective, orientation, prob: ProblemArrays,
     return put(ks, ks_b), jax.tree.map(put, state, state_b)
 
 
-@functools.partial(jax.jit, static_argnames=_STATIC + ("n_iters",))
+@functools.partial(_aot.jit, static_argnames=_STATIC + ("n_iters",))
 def batched_advance(robot, ik_config, objective, orientation, n_iters: int, prob: ProblemArrays, eps: EntryPoints,
                     idx, i, ks, state: OrientationState):
     """At most ``n_iters`` (static) more Stage-2 iterations of both probes of the problems
@@ -207,15 +208,21 @@ def _gather_index(rows, buckets, P_pad: int) -> jax.Array:
     return jnp.asarray(idx)
 
 
-def _empty_probes(robot, rba: RubberBand, prob, eps):
-    """Zero ``(ks (P, 2), OrientationState (P, 2, ...))`` of the shapes :func:`batched_start` fills."""
+@functools.partial(_aot.jit, static_argnames=_STATIC)
+def _zero_probes(robot, ik_config, objective, orientation, prob, eps):
+    # a kernel, not an eval_shape: its shapes come with the stored executable, untraced
     P = eps.k.shape[0]
-    shapes = jax.eval_shape(jax.vmap(_start_one(robot, rba.ik, rba.objective, rba.orientation)), prob, eps,
+    shapes = jax.eval_shape(jax.vmap(_start_one(robot, ik_config, objective, orientation)), prob, eps,
                             jnp.zeros(P, jnp.int32), jnp.zeros(P, eps.k.dtype))
     return jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
 
 
-@jax.jit
+def _empty_probes(robot, rba: RubberBand, prob, eps):
+    """Zero ``(ks (P, 2), OrientationState (P, 2, ...))`` of the shapes :func:`batched_start` fills."""
+    return _zero_probes(robot, rba.ik, rba.objective, rba.orientation, prob, eps)
+
+
+@_aot.jit
 def _accept_masked(eps, i, probes, j, mask):
     """Problems with ``mask`` take probe ``j`` at entry point ``i``; the others keep theirs."""
     def one(e, i, pr, j, m):
@@ -224,7 +231,7 @@ def _accept_masked(eps, i, probes, j, mask):
     return jax.vmap(one)(eps, i, probes, j, mask)
 
 
-@jax.jit
+@_aot.jit
 def _select(mask, new, old):
     def pick(a, b):
         return jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b)
@@ -238,7 +245,7 @@ def exact_costs(objective, prob: ProblemArrays, eps: EntryPoints):
     return (tour_cost(prob, eps, objective.pair_cost(prob)), *tour_metrics(prob, eps))
 
 
-@functools.partial(jax.jit, static_argnames=("objective",))
+@functools.partial(_aot.jit, static_argnames=("objective",))
 def batched_costs(objective, prob, eps):
     """:func:`exact_costs` of every problem: four ``(P,)`` arrays."""
     return jax.vmap(functools.partial(exact_costs, objective))(prob, eps)

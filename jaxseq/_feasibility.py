@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _ik
+from . import _aot, _ik
 from ._buckets import on_task_rows
 from ._collision import CollisionArrays, robot_collision_free
 from ._configuration import base_config
@@ -70,7 +70,7 @@ class Feasibility(NamedTuple):
     middle_free: np.ndarray
 
 
-@functools.partial(jax.jit, static_argnames=("robot",))
+@functools.partial(_aot.jit, static_argnames=("robot",))
 def _free(robot, q, coll):
     return robot_collision_free(robot, q, coll)
 

@@ -64,6 +64,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _aot
 from . import _ik
 from ._configuration import base_config, candidate_set
 from ._entry_points import EntryPoints, ProblemArrays, tour_cost
@@ -181,14 +182,14 @@ def _grid(windows: np.ndarray, grid: GridSettings, k_centre, abc_centre, r: int)
 # -------------------------------------------------------------------------------------- IK
 
 
-@jax.jit
+@_aot.jit
 def _grid_goals(tasks, tool_length, k, abc):
     """Goals ``(p (n, G, 3), R (n, G, 3, 3))`` of every task's grid ``k (n, G)``, ``abc (n, G, 3)``."""
     ti = jnp.broadcast_to(jnp.arange(k.shape[0], dtype=jnp.int32)[:, None], k.shape)
     return entry_goal(tasks, ti, k, abc[..., 0], abc[..., 1], abc[..., 2], tool_length)
 
 
-@functools.partial(jax.jit, static_argnames=("robot", "ik_config"))
+@functools.partial(_aot.jit, static_argnames=("robot", "ik_config"))
 def _solve_chunk(robot, ik_config, p, R, collision=None):
     """Base IK of a chunk of poses ``(C, 3)``, ``(C, 3, 3)`` and all their joint vectors.
 
@@ -281,7 +282,7 @@ def _one_round(robot, prob, ik_config, objective, grid, k_centre, abc_centre, r:
     return _Round(float(res.cost), eps, counts, G, ik_s, dp_s)
 
 
-@functools.partial(jax.jit, static_argnames=("objective",))
+@functools.partial(_aot.jit, static_argnames=("objective",))
 def _tour_objective(objective: Objective, prob: ProblemArrays, eps: EntryPoints):
     return tour_cost(prob, eps, objective.pair_cost(prob))
 

@@ -48,6 +48,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _aot
 from ._kinematics import _chain_frames, _cross, _fk_jac_terms, _fk_terms, _mul, _sum, fused_outputs
 from ._robot import Chain, Robot
 
@@ -590,7 +591,7 @@ def enumerate_2pi_variants(robot: Robot, q, valid):
     return qv.reshape(*batch, V * K, 6), vv.reshape(*batch, V * K)
 
 
-@functools.partial(jax.jit, static_argnames=("robot", "max_solutions"))
+@functools.partial(_aot.jit, static_argnames=("robot", "max_solutions"))
 def add_2pi_variants(robot: Robot, sols: IKSolutions, max_solutions: int) -> IKSolutions:
     """Every in-limit ``+-2 pi k`` variant (on A1, A4, A6) of each valid solution.
 
@@ -619,7 +620,7 @@ def add_2pi_variants(robot: Robot, sols: IKSolutions, max_solutions: int) -> IKS
     return IKSolutions(*(x.reshape(*batch, max_solutions, *x.shape[2:]) for x in out))
 
 
-@functools.partial(jax.jit, static_argnames=("robot", "config", "outside"))
+@functools.partial(_aot.jit, static_argnames=("robot", "config", "outside"))
 def ik_solve(robot: Robot, p_goal, R_goal, config: IKConfig = IKConfig(), key: Optional[Array] = None,
              outside: bool = False) -> IKSolutions:
     """All IK branches of flange poses by staged, batched DLS from fixed seeds (module docstring).
@@ -718,7 +719,7 @@ def ik_solve(robot: Robot, p_goal, R_goal, config: IKConfig = IKConfig(), key: O
     return IKSolutions(*(x.reshape(*batch, K, *x.shape[2:]) for x in sols))
 
 
-@functools.partial(jax.jit, static_argnames=("robot", "config", "outside"))
+@functools.partial(_aot.jit, static_argnames=("robot", "config", "outside"))
 def ik_refine(robot: Robot, p_goal, R_goal, q_init, valid_init, config: IKConfig = IKConfig(),
               outside: bool = False) -> IKSolutions:
     """Warm start: ``refine_iters`` 6-DOF DLS steps from each known solution ``q_init (*batch, M, 6)``.

@@ -25,6 +25,7 @@ from typing import Union
 import jax
 import jax.numpy as jnp
 import numpy as np
+from . import _aot
 from ._robot import Chain, Robot, mjx_module
 
 Term = Union[float, jax.Array]  # a trace-time constant or a (B,) array
@@ -223,7 +224,7 @@ def _mjx_kinematics(robot: Robot, q: jax.Array, with_jacobian: bool):
     return tuple(o.reshape(*batch, *s).astype(q.dtype) for o, s in zip(out, shapes))
 
 
-@functools.partial(jax.jit, static_argnames=("robot", "backend"))
+@functools.partial(_aot.jit, static_argnames=("robot", "backend"))
 def fk(robot: Robot, q: jax.Array, backend: str = "chain"):
     """Flange pose ``(p (*batch, 3) m, R (*batch, 3, 3))`` for joints ``q (*batch, 6)`` rad."""
     if backend == "chain":
@@ -233,7 +234,7 @@ def fk(robot: Robot, q: jax.Array, backend: str = "chain"):
     raise ValueError(f"fk backend: expected 'chain' or 'mjx', got {backend!r}")
 
 
-@functools.partial(jax.jit, static_argnames=("robot", "backend"))
+@functools.partial(_aot.jit, static_argnames=("robot", "backend"))
 def fk_jacobian(robot: Robot, q: jax.Array, backend: str = "chain"):
     """Flange pose and its geometric Jacobian ``J (*batch, 6, 6)``.
 

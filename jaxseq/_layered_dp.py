@@ -58,6 +58,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _aot
+
 PairCost = Callable[[jax.Array, jax.Array], jax.Array]
 
 STATUS_OK = 0
@@ -368,7 +370,7 @@ def _tour_cost(pair_cost, feats, choice):
     return jnp.sum(_sanitize(pair_cost(x, jnp.roll(x, -1, axis=0))))
 
 
-@functools.partial(jax.jit, static_argnums=0)
+@functools.partial(_aot.jit, static_argnums=0)
 def _jit_forward_bound(pair_cost, feats, valid):
     """Relaxed forward pass + repaired tour: (F, F_close, relaxed min, UB tour, UB)."""
     F, F_close, path = _relaxed_forward(pair_cost, feats, valid)
@@ -376,7 +378,7 @@ def _jit_forward_bound(pair_cost, feats, valid):
     return F, F_close, jnp.min(F_close), choice, ub
 
 
-@functools.partial(jax.jit, static_argnums=0)
+@functools.partial(_aot.jit, static_argnums=0)
 def _jit_lower_bounds(pair_cost, feats, valid, F, F_close):
     return _relaxed_lower_bounds(pair_cost, feats, valid, F, F_close)
 
@@ -387,7 +389,7 @@ def _jit_bounds(pair_cost, feats, valid):
     return _jit_lower_bounds(pair_cost, feats, valid, F, F_close), choice, ub
 
 
-@functools.partial(jax.jit, static_argnums=0)
+@functools.partial(_aot.jit, static_argnums=0)
 def _jit_starts(pair_cost, starts, feats, valid):
     cost, Vs = _cycles_from_starts(pair_cost, starts, feats, valid)
     best = jnp.argmin(cost)
@@ -395,12 +397,12 @@ def _jit_starts(pair_cost, starts, feats, valid):
     return cost[best], choice
 
 
-@functools.partial(jax.jit, static_argnums=0)
+@functools.partial(_aot.jit, static_argnums=0)
 def _jit_layered_dp(pair_cost, feats, valid, home):
     return layered_dp(feats, valid, pair_cost, home)
 
 
-@functools.partial(jax.jit, static_argnums=0)
+@functools.partial(_aot.jit, static_argnums=0)
 def _jit_layered_dp_closed(pair_cost, feats, valid):
     return layered_dp(feats, valid, pair_cost, None)
 

@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _ik
+from . import _aot, _ik
 from ._batch import compile_batch, pad_problem
 from ._buckets import bucket, on_task_rows, pad_rows
 from ._cih import cih_tour
@@ -251,7 +251,7 @@ def problem_arrays(problem: Problem, robot, order, collision: Optional[Collision
     )
 
 
-_positions = jax.jit(positions)  # contour points (n, S, 3) m of tasks (n, 1) at k (1, S)
+_positions = _aot.jit(positions)  # contour points (n, S, 3) m of tasks (n, 1) at k (1, S)
 
 
 class StartDeviation(NamedTuple):
@@ -326,7 +326,7 @@ def initial_solution(robot, problem: Problem, rba: RubberBand, samples: int = 64
     return init[:4] if return_removed else init[:3]
 
 
-@jax.jit
+@_aot.jit
 def _goals(prob, k, abc):
     return probe_goal(prob, jnp.arange(k.shape[0], dtype=jnp.int32), k, abc)
 
@@ -357,7 +357,7 @@ def _initial_entry_points(robot, ik_config, objective, prob, k, abc):
     return EntryPoints(k, abc, q, p, base.q, base.valid), removed
 
 
-@jax.jit
+@_aot.jit
 def _exact_metrics(prob, eps):
     return tour_metrics(prob, eps)
 

@@ -44,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from . import _ik
+from . import _aot, _ik
 from ._configuration import base_config
 from ._collision import robot_collision_free
 from ._contour import frame_terms, gather_pieces
@@ -228,7 +228,7 @@ def _one_cost(robot, ik_config, smooth: Objective, exact: Objective, prob, eps, 
     return cost, (q_s, jax.lax.stop_gradient(exact_cost), valid)
 
 
-@functools.partial(jax.jit, static_argnames=("robot", "ik_config", "smooth", "exact", "settings"))
+@functools.partial(_aot.jit, static_argnames=("robot", "ik_config", "smooth", "exact", "settings"))
 def _polish_chunk(robot, ik_config, smooth, exact, settings: PolishSettings, prob, eps, carry: _Carry):
     """``settings.steps_per_check`` adam steps on every restart at once."""
     opt = _optimizer(settings)
@@ -270,12 +270,12 @@ def _starts(settings: PolishSettings, window, z0, q0):
     return z, jnp.broadcast_to(q0, (R,) + q0.shape)
 
 
-@functools.partial(jax.jit, static_argnames=("objective",))
+@functools.partial(_aot.jit, static_argnames=("objective",))
 def _exact_cost(objective, prob, eps):
     return tour_cost(prob, eps, objective.pair_cost(prob))
 
 
-@functools.partial(jax.jit, static_argnames=("robot", "ik_config"))
+@functools.partial(_aot.jit, static_argnames=("robot", "ik_config"))
 def _finish(robot, ik_config, prob, eps, k, abc, q):
     """The polished tour as :class:`EntryPoints`: goals from the fused kernel (what the
     rest of jaxseq evaluates), branches refined from the input's, validity re-checked."""

@@ -50,6 +50,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _aot
 from ._contour import Tasks, make_tasks, window_middle
 from ._goal import entry_goal
 
@@ -500,7 +501,7 @@ def middle_goals(problem: Problem, n_k: int = 64):
     return _middle_goals(problem.tasks, problem.tool_length, n_k)
 
 
-@functools.partial(jax.jit, static_argnames=("n_k",))
+@functools.partial(_aot.jit, static_argnames=("n_k",))
 def _middle_goals(tasks: Tasks, tool_length, n_k: int):
     k = jnp.arange(n_k, dtype=tasks.coeffs.dtype) / n_k
     ti = jnp.arange(tasks.n_tasks)[:, None]

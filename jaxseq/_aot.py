@@ -1,0 +1,267 @@
+"""Compiled kernels stored ahead of time, so that a fresh process neither traces nor compiles them.
+
+The persistent compile cache (:mod:`jaxseq._cache`) serves XLA's compilation, but a fresh
+process still traces and lowers every kernel before it can ask the cache, and for the
+Stage-1 step (Stage 2 and 3 with the IK and collision kernels inlined) that tracing costs
+far more than the cache load.  :func:`jit` is ``jax.jit`` plus a store of serialized
+executables (``jax.experimental.serialize_executable``) keyed by what is known *before*
+tracing: this module's :func:`environment` (jax, jaxlib and the libraries a trace reads,
+their versions; the backend and its devices; the jax settings that change a trace; the
+hash of every jaxseq source file), the function's name, its static arguments' values
+(:func:`fingerprint`) and the shapes, dtypes and devices of its array arguments.  Any
+change to the code, a static setting or a shape gives another key, so an entry can only
+be loaded by the code that wrote it.
+
+A call with a key the process has seen runs the loaded executable directly (one
+dictionary look-up more than ``jax.jit``); a new key loads it from
+``<compile cache dir>/aot/<key>.bin``, or else traces, compiles (the compile cache still
+serves XLA) and writes it there.  The store is on exactly when jax's persistent cache is
+(:func:`jaxseq._cache.setup_compile_cache`; ``JAXSEQ_AOT=0`` turns it off alone).  Calls
+inside another trace, with arguments spread over several devices, or whose executable
+cannot be serialized go to the plain ``jax.jit``; results are the same executable's either
+way.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import inspect
+import os
+import pathlib
+import pickle
+import sys
+import tempfile
+from typing import Any, Callable, Optional
+
+import jax
+import numpy as np
+
+_FORMAT = 1  # bump when the entry layout changes
+_LIBRARIES = ("jax", "jaxlib", "numpy", "mujoco", "mujoco-mjx", "optax")
+_CONFIG = ("jax_enable_x64", "jax_numpy_dtype_promotion", "jax_default_matmul_precision",
+           "jax_default_prng_impl", "jax_threefry_partitionable", "jax_numpy_rank_promotion")
+_stats = {"memo": 0, "loaded": 0, "stored": 0, "plain": 0}
+
+
+def stats() -> dict:
+    """This process's counts: calls served from memory, entries loaded, entries written,
+    calls that went to the plain ``jax.jit``."""
+    return dict(_stats)
+
+
+@functools.lru_cache(maxsize=1)
+def _source_hash() -> str:
+    """Hash of every file of the jaxseq package (sources and assets)."""
+    root = pathlib.Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*")):
+        if p.is_file() and p.suffix in (".py", ".xml", ".stl", ".obj", ".json", ".toml") and "__pycache__" not in p.parts:
+            h.update(str(p.relative_to(root)).encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def _cpu_flags() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next((ln for ln in f if ln.startswith(("flags", "Features"))), "")
+    except OSError:
+        return ""
+
+
+@functools.lru_cache(maxsize=1)
+def environment() -> str:
+    """Everything outside a kernel's own arguments that its executable depends on."""
+    from importlib import metadata
+
+    versions = []
+    for lib in _LIBRARIES:
+        try:
+            versions.append((lib, metadata.version(lib)))
+        except metadata.PackageNotFoundError:
+            versions.append((lib, None))
+    dev = jax.devices()[0]
+    parts = (_FORMAT, sys.version, versions, dev.platform, dev.client.platform_version, dev.device_kind,
+             jax.device_count(), [(k, str(getattr(jax.config, k, None))) for k in _CONFIG],
+             os.environ.get("XLA_FLAGS", ""), _cpu_flags(), _source_hash())
+    return hashlib.sha256(repr(parts).encode()).hexdigest()
+
+
+def fingerprint(x) -> str:
+    """A value's text for the key: equal for equal static arguments across processes.
+    Raises TypeError for values without one (then the call is not stored)."""
+    key = getattr(x, "_key", None)  # jaxseq.Robot: its value (model file hash and limits)
+    if key is not None and type(x).__name__ == "Robot":
+        return "Robot" + fingerprint(key)
+    if x is None or isinstance(x, (bool, int, float, str, bytes)):
+        return repr(x)
+    if isinstance(x, np.ndarray):
+        return f"nd{x.dtype}{x.shape}" + hashlib.sha256(np.ascontiguousarray(x).tobytes()).hexdigest()
+    if isinstance(x, np.generic):
+        return repr(x.item()) + str(x.dtype)
+    if isinstance(x, tuple):  # NamedTuple settings: their type and fields
+        name = type(x).__qualname__ if hasattr(x, "_fields") else "tuple"
+        return name + "(" + ",".join(fingerprint(v) for v in x) + ")"
+    if isinstance(x, frozenset):
+        return "frozenset(" + ",".join(sorted(fingerprint(v) for v in x)) + ")"
+    import dataclasses
+
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return type(x).__qualname__ + "(" + ",".join(
+            f"{f.name}={fingerprint(getattr(x, f.name))}" for f in dataclasses.fields(x)) + ")"
+    raise TypeError(f"no fingerprint for {type(x).__qualname__}")
+
+
+def store_dir() -> Optional[pathlib.Path]:
+    """The folder of stored executables, None while the store is off."""
+    if os.environ.get("JAXSEQ_AOT", "1") == "0":
+        return None
+    d = jax.config.jax_compilation_cache_dir
+    return pathlib.Path(d) / "aot" if d else None
+
+
+def _aval(x):
+    if isinstance(x, jax.Array):
+        devs = x.sharding.device_set
+        if len(devs) != 1:
+            raise _Plain
+        return (x.shape, x.dtype, x.weak_type, next(iter(devs)).id)
+    a = jax.api_util.shaped_abstractify(x)
+    return (a.shape, a.dtype, a.weak_type, None)
+
+
+class _Plain(Exception):
+    """This call goes to the plain ``jax.jit``."""
+
+
+class AotJit:
+    """``jax.jit(fun, static_argnames=...)`` with the executable store of this module."""
+
+    def __init__(self, fun: Callable, static_argnames=(), static_argnums=()):
+        self._fun = fun
+        self._sig = inspect.signature(fun)
+        names = list(self._sig.parameters)
+        static = set(static_argnames if not isinstance(static_argnames, str) else (static_argnames,))
+        static |= {names[i] for i in ((static_argnums,) if isinstance(static_argnums, int) else static_argnums)}
+        self._static = frozenset(static)
+        self._jit = jax.jit(fun, static_argnames=tuple(sorted(static)))
+        self._name = f"{fun.__module__}.{fun.__qualname__}"
+        self._memo: dict = {}
+        functools.update_wrapper(self, fun)
+
+    # what jax.jit offers that callers here use
+    def lower(self, *args, **kwargs):
+        return self._jit.lower(*args, **kwargs)
+
+    def trace(self, *args, **kwargs):
+        return self._jit.trace(*args, **kwargs)
+
+    def _cache_size(self) -> int:
+        return self._jit._cache_size() + len(self._memo)
+
+    def clear_cache(self) -> None:
+        self._memo.clear()
+        self._jit.clear_cache()
+
+    def __get__(self, obj, objtype=None):  # a plain function in a class body stays unbound
+        return self
+
+    def __call__(self, *args, **kwargs):
+        try:
+            bound = self._sig.bind(*args, **kwargs)
+        except TypeError:
+            return self._jit(*args, **kwargs)
+        static = tuple((n, v) for n, v in bound.arguments.items() if n in self._static)
+        pos = tuple(v for n, v in zip(self._sig.parameters, bound.args) if n not in self._static)
+        kw = {n: v for n, v in bound.kwargs.items() if n not in self._static}
+        leaves, tree = jax.tree.flatten((pos, kw))
+        try:
+            if any(isinstance(x, jax.core.Tracer) for x in leaves):
+                raise _Plain
+            memo_key = (static, tree, tuple(_aval(x) for x in leaves))
+            compiled = self._memo.get(memo_key)
+            if compiled is None:
+                compiled, path = self._load_or_compile(memo_key, bound)
+                if compiled is None:
+                    raise _Plain
+                if path is not None:  # a loaded entry: its first run tells whether it is whole
+                    try:
+                        out = compiled(*pos, **kw)
+                    except jax.errors.JaxRuntimeError:
+                        path.unlink(missing_ok=True)
+                        self._memo[memo_key] = compiled = self._jit.lower(*bound.args, **bound.kwargs).compile()
+                        return compiled(*pos, **kw)
+                    self._memo[memo_key] = compiled
+                    return out
+                self._memo[memo_key] = compiled
+            else:
+                _stats["memo"] += 1
+        except (_Plain, TypeError):
+            _stats["plain"] += 1
+            return self._jit(*args, **kwargs)
+        return compiled(*pos, **kw)
+
+    def _key(self, memo_key) -> str:
+        static, tree, avals = memo_key
+        parts = (environment(), self._name, [(n, fingerprint(v)) for n, v in static], str(tree),
+                 [(s, str(d), w, dev) for s, d, w, dev in avals])
+        return hashlib.sha256(repr(parts).encode()).hexdigest()
+
+    def _load_or_compile(self, memo_key, bound):
+        folder = store_dir()
+        if folder is None:
+            return None, None
+        from jax.experimental import serialize_executable as se
+
+        path = folder / f"{self._key(memo_key)}.bin"
+        if path.is_file():
+            try:
+                with open(path, "rb") as f:
+                    name, blob, in_tree, out_tree = pickle.load(f)
+                if name == self._name:
+                    compiled = se.deserialize_and_load(blob, in_tree, out_tree)
+                    _stats["loaded"] += 1
+                    return compiled, path
+            except Exception:  # a torn or foreign entry: compile and replace it
+                pass
+        compiled = _fresh_compile(self._jit.lower(*bound.args, **bound.kwargs))
+        try:
+            blob, in_tree, out_tree = se.serialize(compiled)
+            data = pickle.dumps((self._name, blob, in_tree, out_tree))
+        except Exception:  # not serializable (constants closed over): kept in this process only
+            return compiled, None
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp_")
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+            os.replace(tmp, path)  # atomic: a concurrent reader sees the whole entry or none
+            _stats["stored"] += 1
+        except OSError:
+            pass
+        return compiled, None
+
+
+def _fresh_compile(lowered):
+    """``lowered.compile()`` by XLA itself, never from the persistent cache: an executable
+    loaded from that cache serializes without its compiled functions on XLA:CPU (its
+    reload fails to run), a freshly compiled one whole."""
+    from jax._src import compilation_cache as cc
+
+    was = jax.config.jax_enable_compilation_cache
+    jax.config.update("jax_enable_compilation_cache", False)
+    cc.reset_cache()
+    try:
+        return lowered.compile()
+    finally:
+        jax.config.update("jax_enable_compilation_cache", was)
+        cc.reset_cache()
+
+
+def jit(fun: Optional[Callable] = None, *, static_argnames=(), static_argnums=()) -> Any:
+    """``jax.jit`` with the executable store; use as ``@jit`` or
+    ``@functools.partial(jit, static_argnames=(...))``."""
+    if fun is None:
+        return functools.partial(jit, static_argnames=static_argnames, static_argnums=static_argnums)
+    return AotJit(fun, static_argnames, static_argnums)
