@@ -113,15 +113,27 @@ def fingerprint(x) -> str:
     raise TypeError(f"no fingerprint for {type(x).__qualname__}")
 
 
+_STORE: list = []  # [folder or None], settled on the first kernel call (as jax settles its cache)
+
+
 def store_dir() -> Optional[pathlib.Path]:
-    """The folder of stored executables, None while the store is off."""
-    if os.environ.get("JAXSEQ_AOT", "1") == "0":
-        return None
-    d = jax.config.jax_compilation_cache_dir
-    return pathlib.Path(d) / "aot" if d else None
+    """The folder of stored executables, None while the store is off: ``aot/`` in jax's
+    persistent cache folder, read on the first call of a kernel (:func:`reset` reads again)."""
+    if not _STORE:
+        d = jax.config.jax_compilation_cache_dir
+        _STORE.append(pathlib.Path(d) / "aot" if d and os.environ.get("JAXSEQ_AOT", "1") != "0" else None)
+    return _STORE[0]
+
+
+def reset() -> None:
+    """Forget the store folder and every executable this process has loaded."""
+    _STORE.clear()
+    for f in _ALL:
+        f._memo.clear()
 
 
 def _aval(x):
+    """``(shape, dtype, weak_type, device id)`` of one argument for the stored key."""
     if isinstance(x, jax.Array):
         devs = x.sharding.device_set
         if len(devs) != 1:
@@ -131,8 +143,31 @@ def _aval(x):
     return (a.shape, a.dtype, a.weak_type, None)
 
 
+_ARRAY: list = []  # the concrete jax.Array type, found on the first call (not at import: no backend yet)
+
+
+def _signature(leaves) -> tuple:
+    """What the in-process memo tells calls apart by: per leaf its abstract value (shape,
+    dtype, weak type); raises :class:`_Plain` for a tracer."""
+    if not _ARRAY:
+        _ARRAY.append(type(jax.numpy.zeros(())))
+    array = _ARRAY[0]
+    out = []
+    for x in leaves:
+        if type(x) is array:  # its placement is checked by the executable's call (see __call__)
+            out.append(x.aval)
+        elif isinstance(x, jax.core.Tracer):
+            raise _Plain
+        else:
+            out.append(jax.api_util.shaped_abstractify(x))
+    return tuple(out)
+
+
 class _Plain(Exception):
     """This call goes to the plain ``jax.jit``."""
+
+
+_ALL: list = []  # every AotJit, for reset()
 
 
 class AotJit:
@@ -145,9 +180,11 @@ class AotJit:
         static = set(static_argnames if not isinstance(static_argnames, str) else (static_argnames,))
         static |= {names[i] for i in ((static_argnums,) if isinstance(static_argnums, int) else static_argnums)}
         self._static = frozenset(static)
+        self._static_pos = frozenset(i for i, n in enumerate(names) if n in static)
         self._jit = jax.jit(fun, static_argnames=tuple(sorted(static)))
         self._name = f"{fun.__module__}.{fun.__qualname__}"
         self._memo: dict = {}
+        _ALL.append(self)
         functools.update_wrapper(self, fun)
 
     # what jax.jit offers that callers here use
@@ -168,53 +205,61 @@ class AotJit:
         return self
 
     def __call__(self, *args, **kwargs):
-        try:
-            bound = self._sig.bind(*args, **kwargs)
-        except TypeError:
+        if store_dir() is None:
             return self._jit(*args, **kwargs)
-        static = tuple((n, v) for n, v in bound.arguments.items() if n in self._static)
+        sp = self._static_pos
+        try:
+            pos = tuple(a for i, a in enumerate(args) if i not in sp)
+            if kwargs:
+                kw = {k: v for k, v in kwargs.items() if k not in self._static}
+                skw = tuple(sorted((k, v) for k, v in kwargs.items() if k in self._static))
+            else:
+                kw, skw = kwargs, ()
+            leaves, tree = jax.tree.flatten((pos, kw))
+            memo_key = (len(args), tuple(a for i, a in enumerate(args) if i in sp), skw, tree, _signature(leaves))
+            compiled = self._memo.get(memo_key)
+            if compiled is not None:
+                _stats["memo"] += 1
+                try:
+                    return compiled(*pos, **kw)
+                except ValueError:  # arguments placed elsewhere (sharded, another device): refused before running
+                    return self._jit(*args, **kwargs)
+            bound = self._sig.bind(*args, **kwargs)
+            compiled, path = self._load_or_compile(bound)
+        except (_Plain, TypeError):
+            compiled = None
+        if compiled is None:
+            _stats["plain"] += 1
+            return self._jit(*args, **kwargs)
+        if path is not None:  # a loaded entry: its first run tells whether it is whole
+            try:
+                out = compiled(*pos, **kw)
+            except jax.errors.JaxRuntimeError:
+                path.unlink(missing_ok=True)
+                compiled = self._jit.lower(*bound.args, **bound.kwargs).compile()
+                out = compiled(*pos, **kw)
+        else:
+            out = compiled(*pos, **kw)
+        self._memo[memo_key] = compiled
+        return out
+
+    def _key(self, bound) -> str:
+        """The stored entry's name: a hash of everything the executable depends on."""
+        static = [(n, fingerprint(v)) for n, v in bound.arguments.items() if n in self._static]
         pos = tuple(v for n, v in zip(self._sig.parameters, bound.args) if n not in self._static)
         kw = {n: v for n, v in bound.kwargs.items() if n not in self._static}
         leaves, tree = jax.tree.flatten((pos, kw))
-        try:
-            if any(isinstance(x, jax.core.Tracer) for x in leaves):
-                raise _Plain
-            memo_key = (static, tree, tuple(_aval(x) for x in leaves))
-            compiled = self._memo.get(memo_key)
-            if compiled is None:
-                compiled, path = self._load_or_compile(memo_key, bound)
-                if compiled is None:
-                    raise _Plain
-                if path is not None:  # a loaded entry: its first run tells whether it is whole
-                    try:
-                        out = compiled(*pos, **kw)
-                    except jax.errors.JaxRuntimeError:
-                        path.unlink(missing_ok=True)
-                        self._memo[memo_key] = compiled = self._jit.lower(*bound.args, **bound.kwargs).compile()
-                        return compiled(*pos, **kw)
-                    self._memo[memo_key] = compiled
-                    return out
-                self._memo[memo_key] = compiled
-            else:
-                _stats["memo"] += 1
-        except (_Plain, TypeError):
-            _stats["plain"] += 1
-            return self._jit(*args, **kwargs)
-        return compiled(*pos, **kw)
-
-    def _key(self, memo_key) -> str:
-        static, tree, avals = memo_key
-        parts = (environment(), self._name, [(n, fingerprint(v)) for n, v in static], str(tree),
-                 [(s, str(d), w, dev) for s, d, w, dev in avals])
+        avals = [(s, str(d), w, dev) for s, d, w, dev in map(_aval, leaves)]
+        parts = (environment(), self._name, static, str(tree), avals)
         return hashlib.sha256(repr(parts).encode()).hexdigest()
 
-    def _load_or_compile(self, memo_key, bound):
+    def _load_or_compile(self, bound):
         folder = store_dir()
         if folder is None:
             return None, None
         from jax.experimental import serialize_executable as se
 
-        path = folder / f"{self._key(memo_key)}.bin"
+        path = folder / f"{self._key(bound)}.bin"
         if path.is_file():
             try:
                 with open(path, "rb") as f:

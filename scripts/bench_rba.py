@@ -5,7 +5,7 @@ initial and final costs, wall time of the loop (warm: compile excluded), the Sta
 step's compile time, and the initial solution's time.  Each run is done twice in the
 same process; the second, warm run is the one whose wall time counts.
 
-    python scripts/bench_rba.py [--json out.json] [--cases A:time,B:cspace,...] [--collision on|off|both]
+    python scripts/bench_rba.py [--json out.json] [--cases A:time,B:cspace,...] [--collision on|off|both] [--cache]
 
 ``--collision`` (default ``on``, the config default): the collision check of issue 7
 (``[collision]`` defaults: margin 0.01 m, self-collision on, the instance's environment);
@@ -53,7 +53,13 @@ def main() -> None:
     ap.add_argument("--json")
     ap.add_argument("--cases", default="A:cspace,A:time,B:cspace,B:time")
     ap.add_argument("--collision", choices=("on", "off", "both"), default="on")
+    ap.add_argument("--cache", action="store_true", help="the persistent compile cache and the executable store "
+                    "(jaxseq._aot) on, as in `jaxseq run` (JAXSEQ_CACHE_DIR)")
     args = ap.parse_args()
+    if args.cache:
+        from jaxseq._cache import setup_compile_cache
+
+        setup_compile_cache()
     modes = {"on": [True], "off": [False], "both": [False, True]}[args.collision]
     import jax
 

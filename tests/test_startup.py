@@ -68,3 +68,65 @@ def test_import_loads_no_jax():
             "assert 'jax' not in sys.modules and 'mujoco' not in sys.modules, sorted(sys.modules); "
             "assert os.environ['MUJOCO_GL'] == 'egl'; jaxseq.Robot; assert 'mujoco.mjx' not in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=300)
+
+
+def _traces(fn):
+    """``(result of fn(), number of jaxpr traces it ran)``."""
+    from jax import monitoring
+
+    seen = []
+    listener = lambda event, duration, **kw: event == "/jax/core/compile/jaxpr_trace_duration" and seen.append(1)
+    monitoring.register_event_duration_secs_listener(listener)
+    try:
+        return fn(), len(seen)
+    finally:
+        monitoring.unregister_event_duration_listener(listener)
+
+
+def test_stored_executable_runs_untraced_and_bit_identical(robot, tmp_path, monkeypatch):
+    """jaxseq._aot: a kernel's first call writes its executable; after the process forgets it
+    (the memo cleared, as in a fresh process) the next call loads it and traces nothing, with
+    the plain jit's bits; another static value, shape or dtype is another entry; a torn entry
+    is compiled again and replaced; inside a trace the plain jit runs."""
+    from jaxseq import _aot
+    from jaxseq._kinematics import fk
+
+    monkeypatch.setattr(_aot, "_STORE", [tmp_path])
+    monkeypatch.setattr(fk, "_memo", {})
+    q = jnp.linspace(-1.0, 1.0, 12).reshape(2, 6)
+    plain = fk._jit(robot, q)
+    first = fk(robot, q)
+    entries = sorted(tmp_path.glob("*.bin"))
+    assert len(entries) == 1
+    fk._memo.clear()
+    loaded, n_traces = _traces(lambda: jax.block_until_ready(fk(robot, q)))
+    assert n_traces == 0 and sorted(tmp_path.glob("*.bin")) == entries
+    for a, b, c in zip(jax.tree.leaves(plain), jax.tree.leaves(first), jax.tree.leaves(loaded)):
+        np.testing.assert_array_equal(a, b)  # the same executable: exact
+        np.testing.assert_array_equal(a, c)
+    fk(robot, q[:1])  # another shape
+    fk(robot, q.astype(jnp.float32))  # another dtype
+    fk(robot.with_limits(v_max=robot.v_max * 2), q)  # another static value
+    assert len(list(tmp_path.glob("*.bin"))) == 4
+    entries[0].write_bytes(entries[0].read_bytes()[:100])  # torn
+    fk._memo.clear()
+    np.testing.assert_array_equal(fk(robot, q)[0], plain[0])
+    assert entries[0].stat().st_size > 100  # replaced by a whole entry
+    inner = jax.jit(lambda x: fk(robot, x)[0])(q)  # tracers: the plain jit inlines it
+    np.testing.assert_allclose(inner, plain[0], rtol=0, atol=1e-12)  # fused differently: rounding only
+
+
+def test_stored_key_follows_code_and_settings(robot, monkeypatch):
+    """The key of a stored executable changes with the environment (library versions, the
+    jaxseq sources' hash, jax settings) and with the static arguments' values."""
+    from jaxseq import _aot
+    from jaxseq._kinematics import fk
+
+    q = jnp.zeros((2, 6))
+    key = lambda r=robot: fk._key(fk._sig.bind(r, q))
+    k0 = key()
+    assert k0 == key(jaxseq.load_robot())  # equal robots, equal keys
+    assert k0 != key(robot.with_limits(v_max=robot.v_max * 2))
+    monkeypatch.setattr(_aot, "environment", lambda: "another jaxseq source tree")
+    assert key() != k0
+    assert _aot.fingerprint(Objective("time", 0.01)) != _aot.fingerprint(Objective("time", 0.02))
