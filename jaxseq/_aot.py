@@ -14,8 +14,10 @@ be loaded by the code that wrote it.
 
 A call with a key the process has seen runs the loaded executable directly (one
 dictionary look-up more than ``jax.jit``); a new key loads it from
-``<compile cache dir>/aot/<key>.bin``, or else traces, compiles (the compile cache still
-serves XLA) and writes it there.  The store is on exactly when jax's persistent cache is
+``<compile cache dir>/aot/<key>.bin``, or else traces and compiles it, loads its serialized
+form back and runs that, and only then writes it there (an executable XLA:CPU loaded from the
+persistent compile cache serializes without its functions, so this compilation bypasses
+that cache).  The store is on exactly when jax's persistent cache is
 (:func:`jaxseq._cache.setup_compile_cache`; ``JAXSEQ_AOT=0`` turns it off alone).  Calls
 inside another trace, with arguments spread over several devices, or whose executable
 cannot be serialized go to the plain ``jax.jit``; results are the same executable's either
@@ -168,6 +170,7 @@ class _Plain(Exception):
 
 
 _ALL: list = []  # every AotJit, for reset()
+_NO_KEY = object()  # memo value of calls that go to the plain jax.jit
 
 
 class AotJit:
@@ -218,74 +221,74 @@ class AotJit:
             leaves, tree = jax.tree.flatten((pos, kw))
             memo_key = (len(args), tuple(a for i, a in enumerate(args) if i in sp), skw, tree, _signature(leaves))
             compiled = self._memo.get(memo_key)
+            if compiled is _NO_KEY:
+                _stats["plain"] += 1
+                return self._jit(*args, **kwargs)
             if compiled is not None:
                 _stats["memo"] += 1
                 try:
                     return compiled(*pos, **kw)
                 except ValueError:  # arguments placed elsewhere (sharded, another device): refused before running
+                    _stats["plain"] += 1
                     return self._jit(*args, **kwargs)
-            bound = self._sig.bind(*args, **kwargs)
-            compiled, path = self._load_or_compile(bound)
-        except (_Plain, TypeError):
-            compiled = None
-        if compiled is None:
+        except (_Plain, TypeError):  # a tracer, an unhashable static argument
             _stats["plain"] += 1
             return self._jit(*args, **kwargs)
-        if path is not None:  # a loaded entry: its first run tells whether it is whole
-            try:
-                out = compiled(*pos, **kw)
-            except jax.errors.JaxRuntimeError:
-                path.unlink(missing_ok=True)
-                compiled = self._jit.lower(*bound.args, **bound.kwargs).compile()
-                out = compiled(*pos, **kw)
-        else:
-            out = compiled(*pos, **kw)
+        try:
+            bound = self._sig.bind(*args, **kwargs)
+            key = self._key(bound)
+        except (_Plain, TypeError):  # spread over devices, a static argument without a fingerprint
+            self._memo[memo_key] = _NO_KEY
+            _stats["plain"] += 1
+            return self._jit(*args, **kwargs)
+        compiled, out = self._first_call(store_dir() / f"{key}.bin", bound, pos, kw)
         self._memo[memo_key] = compiled
         return out
 
     def _key(self, bound) -> str:
         """The stored entry's name: a hash of everything the executable depends on."""
         static = [(n, fingerprint(v)) for n, v in bound.arguments.items() if n in self._static]
-        pos = tuple(v for n, v in zip(self._sig.parameters, bound.args) if n not in self._static)
+        pos = tuple(v for i, v in enumerate(bound.args) if i not in self._static_pos)
         kw = {n: v for n, v in bound.kwargs.items() if n not in self._static}
         leaves, tree = jax.tree.flatten((pos, kw))
         avals = [(s, str(d), w, dev) for s, d, w, dev in map(_aval, leaves)]
         parts = (environment(), self._name, static, str(tree), avals)
         return hashlib.sha256(repr(parts).encode()).hexdigest()
 
-    def _load_or_compile(self, bound):
-        folder = store_dir()
-        if folder is None:
-            return None, None
+    def _first_call(self, path: pathlib.Path, bound, pos, kw):
+        """``(executable, its output)`` for a key new to this process: the stored entry at
+        ``path``, else a fresh compilation, stored only once its serialized form has been
+        loaded back and has run this call (so a stored entry is always a whole one)."""
         from jax.experimental import serialize_executable as se
 
-        path = folder / f"{self._key(bound)}.bin"
         if path.is_file():
             try:
                 with open(path, "rb") as f:
                     name, blob, in_tree, out_tree = pickle.load(f)
                 if name == self._name:
                     compiled = se.deserialize_and_load(blob, in_tree, out_tree)
+                    out = compiled(*pos, **kw)
                     _stats["loaded"] += 1
-                    return compiled, path
-            except Exception:  # a torn or foreign entry: compile and replace it
+                    return compiled, out
+            except Exception:  # a torn or foreign entry: compiled again and replaced below
                 pass
         compiled = _fresh_compile(self._jit.lower(*bound.args, **bound.kwargs))
         try:
             blob, in_tree, out_tree = se.serialize(compiled)
-            data = pickle.dumps((self._name, blob, in_tree, out_tree))
-        except Exception:  # not serializable (constants closed over): kept in this process only
-            return compiled, None
+            loaded = se.deserialize_and_load(blob, in_tree, out_tree)
+            out = loaded(*pos, **kw)
+        except Exception:  # not serializable, or its reload does not run: this process only
+            return compiled, compiled(*pos, **kw)
         try:
-            folder.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp_")
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp_")
             with os.fdopen(fd, "wb") as f:
-                f.write(data)
+                pickle.dump((self._name, blob, in_tree, out_tree), f)
             os.replace(tmp, path)  # atomic: a concurrent reader sees the whole entry or none
             _stats["stored"] += 1
         except OSError:
             pass
-        return compiled, None
+        return loaded, out
 
 
 def _fresh_compile(lowered):

@@ -66,6 +66,7 @@ AXIS = "problems"
 
 # ----------------------------------------------------------------------------- stacking
 
+@functools.partial(_aot.jit, static_argnames=("n", "n_pieces"))  # one kernel, not an eager op per array
 def pad_problem(prob: ProblemArrays, eps: EntryPoints, n: int, n_pieces: int):
     """``(prob, eps)`` padded to ``n`` tasks and ``n_pieces`` spline pieces per task.
 
@@ -99,7 +100,12 @@ def stack_problems(probs: Sequence[ProblemArrays], eps: Sequence[EntryPoints], m
         padded = [(p._replace(collision=p.collision._replace(env=pad_env(p.collision.env, *slots))), e)
                   for p, e in padded]
     padded += [padded[0]] * (-len(padded) % multiple)
-    return jax.tree.map(lambda *xs: jnp.stack(xs), *padded)
+    return _stack(*padded)
+
+
+@_aot.jit
+def _stack(*trees):
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
 
 
 def unstack(tree, p: int, n: int):

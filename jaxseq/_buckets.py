@@ -23,8 +23,12 @@ warm cache covers 6-64 contours of up to 128 points with a handful of executable
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
+
+from . import _aot
 
 TASK_BUCKETS = (8, 16, 24, 32, 48, 64)
 PIECE_BUCKETS = (31, 63, 127)  # 2^j - 1: the segment search runs ceil(log2(P + 1)) steps
@@ -49,9 +53,15 @@ def repeat_last(x: jax.Array, n: int, axis: int = 0) -> jax.Array:
     return jnp.concatenate([x, jnp.repeat(last, extra, axis=axis)], axis=axis)
 
 
+@functools.partial(_aot.jit, static_argnames=("n",))  # one kernel, not an eager op per array
 def pad_rows(tree, n: int):
     """Every array of ``tree`` padded along axis 0 to ``n`` rows by repeating its last row."""
     return jax.tree.map(lambda x: repeat_last(x, n), tree)
+
+
+@functools.partial(_aot.jit, static_argnames=("n",))
+def _first_rows(tree, n: int):
+    return jax.tree.map(lambda x: x[:n], tree)
 
 
 def on_task_rows(f, n: int, *trees):
@@ -63,4 +73,4 @@ def on_task_rows(f, n: int, *trees):
     if nb == n:
         return f(*trees)
     out = f(*(pad_rows(t, nb) for t in trees))
-    return jax.tree.map(lambda x: x[:n], out)
+    return _first_rows(out, n)

@@ -4,7 +4,9 @@
 Every executable is cached, however small or quick to compile: a fresh process otherwise
 recompiles the dozens of one-op kernels that eager NumPy-style code on jax arrays
 (validation, reports) dispatches, and each costs a compile of tens of ms.  With
-:mod:`jaxseq._buckets` the cache serves instances of sizes it has not seen.
+:mod:`jaxseq._buckets` the cache serves instances of sizes it has not seen.  Its ``aot/``
+folder is the store of whole executables of :mod:`jaxseq._aot` (the jitted kernels,
+loaded without tracing).
 """
 
 from __future__ import annotations

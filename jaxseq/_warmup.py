@@ -5,10 +5,11 @@ contours), pipeline and collision setting, one short run (one sweep of the rubbe
 of a seeded random instance whose contours fall in the first point bucket
 (:data:`jaxseq._buckets.PIECE_BUCKETS`) compiles every kernel a run of that shape needs:
 the initial solution's IK batches, the rubber band's Stage-1 step, its metrics and the
-validation.  A later ``jaxseq run`` on an instance in those buckets then loads its
-executables from the cache (it still traces them: tracing is per process).  The grid DP
-and the polish of the jaxseq pipeline are compiled for the exact bucket sizes only, so an
-instance of another size recompiles those.
+validation.  Every kernel's executable also goes to the store of :mod:`jaxseq._aot`, so
+a later ``jaxseq run`` on an instance in those buckets loads them without tracing or
+compiling.  The initial solution's layered DP, the grid DP and the polish of the jaxseq
+pipeline are shaped by the exact task count, so an instance of another size traces and
+compiles those.
 """
 
 from __future__ import annotations

@@ -93,9 +93,9 @@ def test_stored_executable_runs_untraced_and_bit_identical(robot, tmp_path, monk
 
     monkeypatch.setattr(_aot, "_STORE", [tmp_path])
     monkeypatch.setattr(fk, "_memo", {})
-    q = jnp.linspace(-1.0, 1.0, 12).reshape(2, 6)
-    plain = fk._jit(robot, q)
+    q = jnp.linspace(-1.0, 1.0, 18).reshape(3, 6)  # a shape no other test compiles
     first = fk(robot, q)
+    plain = fk._jit(robot, q)
     entries = sorted(tmp_path.glob("*.bin"))
     assert len(entries) == 1
     fk._memo.clear()
@@ -104,7 +104,7 @@ def test_stored_executable_runs_untraced_and_bit_identical(robot, tmp_path, monk
     for a, b, c in zip(jax.tree.leaves(plain), jax.tree.leaves(first), jax.tree.leaves(loaded)):
         np.testing.assert_array_equal(a, b)  # the same executable: exact
         np.testing.assert_array_equal(a, c)
-    fk(robot, q[:1])  # another shape
+    fk(robot, q[:2])  # another shape
     fk(robot, q.astype(jnp.float32))  # another dtype
     fk(robot.with_limits(v_max=robot.v_max * 2), q)  # another static value
     assert len(list(tmp_path.glob("*.bin"))) == 4
