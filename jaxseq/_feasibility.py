@@ -1,4 +1,4 @@
-"""Is every task feasible anywhere in its window, and where (issue 14)?  The one reachability check.
+"""Is every task feasible anywhere in its window, and where?  The one reachability check.
 
 A joint vector is *feasible* for a goal when it reaches it (IK within the tolerances of
 :class:`jaxseq._ik.IKConfig`), lies inside the joint ranges, and, with the run's collision
@@ -39,9 +39,10 @@ from . import _aot, _ik
 from ._buckets import on_task_rows
 from ._collision import CollisionArrays, robot_collision_free
 from ._configuration import base_config
-from ._contour import window_middle
+from ._contour import Tasks, take_tasks, window_middle
 from ._global import GridSettings, _grid, _grid_goals, _solve_all
-from ._problem import Problem, ProblemError, middle_goals
+from ._goal import entry_goal
+from ._problem import Problem, ProblemError
 
 # the orientation grid of a task whose window middle is feasible nowhere: 20 deg steps of a
 # over the paper's [30, 150], b at both ends and the middle, c at both ends (the middle added)
@@ -70,8 +71,25 @@ class Feasibility(NamedTuple):
     middle_free: np.ndarray
 
 
+def middle_goals(problem: Problem, n_k: int = 64):
+    """Flange goals at ``n_k`` evenly spaced k of every task, window-middle orientation.
+
+    Returns ``(p_world_flange (n_tasks, n_k, 3), R_world_flange (n_tasks, n_k, 3, 3))``.
+    """
+    return _middle_goals(problem.tasks, problem.tool_length, n_k)
+
+
+@functools.partial(_aot.jit, static_argnames=("n_k",))
+def _middle_goals(tasks: Tasks, tool_length, n_k: int):
+    k = jnp.arange(n_k, dtype=tasks.coeffs.dtype) / n_k
+    ti = jnp.arange(tasks.n_tasks)[:, None]
+    abc = window_middle(tasks)[:, None, :]  # (n_tasks, 1, 3)
+    return entry_goal(tasks, ti, k[None, :], abc[..., 0], abc[..., 1], abc[..., 2], tool_length)
+
+
 @functools.partial(_aot.jit, static_argnames=("robot",))
-def _free(robot, q, coll):
+def free_of_collision(robot, q, coll):
+    """``(*b)`` bool: ``q (*b, 6)`` rad keeps the margin of ``coll`` (the Stage-3 rule), jitted."""
     return robot_collision_free(robot, q, coll)
 
 
@@ -98,7 +116,7 @@ def why_infeasible(robot, problem: Problem, collision, p, R, q, valid) -> str:
     """Why no joint vector is feasible at goals ``p (m, 3)`` m, ``R (m, 3, 3)`` whose IK
     solutions are ``q (m, K, 6)`` rad with ``valid (m, K)`` (reached, in range): one phrase.
 
-    ``collision``: the run's :class:`~jaxseq._config.CollisionSettings` (None: no check).
+    ``collision``: the run's :class:`~jaxseq.CollisionSettings` (None: no check).
     """
     q, valid = np.asarray(q, np.float64), np.asarray(valid, bool)
     if valid.any():
@@ -126,15 +144,52 @@ def why_infeasible(robot, problem: Problem, collision, p, R, q, valid) -> str:
             f"deg, range [{math.degrees(robot.q_lower[j]):g}, {math.degrees(robot.q_upper[j]):g}] deg)")
 
 
+def _window_search(robot, problem: Problem, ik_config, collision, coll_arrays, todo: np.ndarray, mid: np.ndarray,
+                   n_k: int, ik_chunk: int) -> list:
+    """For each task of ``todo`` (its window middle feasible at no k): ``(task, feasible (n_k,),
+    abc (n_k, 3) rad)``, the orientation of its window grid nearest to the middle ``mid[task]``
+    at each k (NaN where none is feasible); a one-line :class:`ProblemError` for a task
+    feasible nowhere."""
+    if not todo.size:
+        return []
+    dtype = problem.tasks.coeffs.dtype
+    windows = np.asarray(problem.tasks.window, np.float64)[todo]
+    grid = WINDOW_GRID._replace(n_k=n_k, ik_chunk=ik_chunk)
+    kg, ag, ok = _grid(windows, grid, np.zeros(todo.size), mid[todo], 0)
+    pg, Rg = _grid_goals(take_tasks(problem.tasks, todo), jnp.asarray(problem.tool_length, dtype),
+                         jnp.asarray(kg, dtype), jnp.asarray(ag, dtype))
+    pg, Rg = np.asarray(pg).reshape(-1, 3), np.asarray(Rg).reshape(-1, 3, 3)
+    base_q, base_valid, _, cand_valid = _solve_all(robot, ik_config, pg, Rg, ik_chunk, coll_arrays)
+    m, G = kg.shape
+    good_all = cand_valid.reshape(m, G, -1).any(-1) & ok
+    out = []
+    for j, t in enumerate(todo):
+        # task j's real goals come first, k-major (every orientation at k[0], then at k[1], ...)
+        # at the k of the middle stage
+        O = int(ok[j].sum()) // n_k
+        good, aj = good_all[j, : n_k * O].reshape(n_k, O), ag[j, : n_k * O].reshape(n_k, O, 3)
+        if not good.any():
+            why = why_infeasible(robot, problem, collision, pg.reshape(m, G, 3)[j], Rg.reshape(m, G, 3, 3)[j],
+                                 base_q.reshape(m, G, -1, 6)[j], base_valid.reshape(m, G, -1)[j])
+            raise ProblemError(
+                f"{problem.path}: tasks[{t}] ({problem.task_names[t]!r}): no feasible configuration anywhere "
+                f"in its window ({n_k} evenly spaced k x {O} orientations): {why}")
+        dist = np.linalg.norm(np.degrees(aj - mid[t]), axis=-1)
+        best = np.argmin(np.where(good, dist, np.inf), axis=-1)  # (n_k,)
+        feasible_t = good.any(-1)
+        out.append((t, feasible_t, np.where(feasible_t[:, None], aj[np.arange(n_k), best], np.nan)))
+    return out
+
+
 def task_feasibility(robot, problem: Problem, ik_config: Optional[_ik.IKConfig] = None, collision=None,
                      coll_arrays: Optional[CollisionArrays] = None, n_k: int = 64,
                      ik_chunk: int = GridSettings().ik_chunk) -> Feasibility:
     """Feasibility of every task at ``n_k`` evenly spaced k (module docstring); raises a
     one-line :class:`ProblemError` for a task feasible nowhere.
 
-    ``collision``: the run's :class:`~jaxseq._config.CollisionSettings` (None or disabled:
+    ``collision``: the run's :class:`~jaxseq.CollisionSettings` (None or disabled:
     no collision check), ``coll_arrays`` its traced arrays when the caller has built them
-    (:func:`jaxseq._optimize.collision_arrays`).  ``ik_config``: the run's IK settings (the
+    (:func:`jaxseq.collision_arrays`).  ``ik_config``: the run's IK settings (the
     window grid shares the grid start's compiled IK, chunks of ``ik_chunk`` poses).
     """
     if ik_config is None:
@@ -143,7 +198,7 @@ def task_feasibility(robot, problem: Problem, ik_config: Optional[_ik.IKConfig] 
         collision = None
     dtype = problem.tasks.coeffs.dtype
     if collision is not None and coll_arrays is None:
-        from ._optimize import collision_arrays
+        from ._arrays import collision_arrays
 
         coll_arrays = collision_arrays(problem, collision, dtype)
     k = np.arange(n_k) / n_k
@@ -154,38 +209,14 @@ def task_feasibility(robot, problem: Problem, ik_config: Optional[_ik.IKConfig] 
     sols = on_task_rows(lambda p, R: _ik.ik_solve(robot, p, R, base_config(ik_config)), n, p, R)
     valid = np.asarray(sols.valid)
     free = valid if collision is None else valid & np.asarray(on_task_rows(
-        lambda q: _free(robot, q, coll_arrays), n, sols.q))
+        lambda q: free_of_collision(robot, q, coll_arrays), n, sols.q))
     middle = free.any(-1)
     mid = np.asarray(window_middle(problem.tasks), np.float64)
     abc = np.where(middle[..., None], mid[:, None, :], np.nan)
     feasible = middle.copy()
-    todo = np.flatnonzero(~middle.any(1))
-    if todo.size:
-        windows = np.asarray(problem.tasks.window, np.float64)[todo]
-        grid = WINDOW_GRID._replace(n_k=n_k, ik_chunk=ik_chunk)
-        kg, ag, ok = _grid(windows, grid, np.zeros(todo.size), mid[todo], 0)
-        sub = jax.tree.map(lambda x: x[todo], problem.tasks)
-        pg, Rg = _grid_goals(sub, jnp.asarray(problem.tool_length, dtype), jnp.asarray(kg, dtype),
-                             jnp.asarray(ag, dtype))
-        pg, Rg = np.asarray(pg).reshape(-1, 3), np.asarray(Rg).reshape(-1, 3, 3)
-        base_q, base_valid, _, cand_valid = _solve_all(robot, ik_config, pg, Rg, ik_chunk, coll_arrays)
-        m, G = kg.shape
-        good_all = cand_valid.reshape(m, G, -1).any(-1) & ok
-        for j, t in enumerate(todo):
-            # task j's real goals come first, k-major (every orientation at k[0], then at k[1], ...)
-            # at the k of the middle stage
-            O = int(ok[j].sum()) // n_k
-            good, aj = good_all[j, : n_k * O].reshape(n_k, O), ag[j, : n_k * O].reshape(n_k, O, 3)
-            if not good.any():
-                why = why_infeasible(robot, problem, collision, pg.reshape(m, G, 3)[j], Rg.reshape(m, G, 3, 3)[j],
-                                     base_q.reshape(m, G, -1, 6)[j], base_valid.reshape(m, G, -1)[j])
-                raise ProblemError(
-                    f"{problem.path}: tasks[{t}] ({problem.task_names[t]!r}): no feasible configuration anywhere "
-                    f"in its window ({n_k} evenly spaced k x {O} orientations): {why}")
-            dist = np.linalg.norm(np.degrees(aj - mid[t]), axis=-1)
-            best = np.argmin(np.where(good, dist, np.inf), axis=-1)  # (n_k,)
-            feasible[t] = good.any(-1)
-            abc[t] = np.where(feasible[t][:, None], aj[np.arange(n_k), best], np.nan)
+    for t, feasible_t, abc_t in _window_search(robot, problem, ik_config, collision, coll_arrays,
+                                               np.flatnonzero(~middle.any(1)), mid, n_k, ik_chunk):
+        feasible[t], abc[t] = feasible_t, abc_t
     return Feasibility(k, middle, feasible, abc, np.asarray(sols.q), valid, free)
 
 
@@ -213,10 +244,10 @@ def check_home(robot, problem: Problem, collision=None, coll_arrays: Optional[Co
     if collision is None or not collision.enabled:
         return
     if coll_arrays is None:
-        from ._optimize import collision_arrays
+        from ._arrays import collision_arrays
 
         coll_arrays = collision_arrays(problem, collision, problem.tasks.coeffs.dtype)
-    if not bool(_free(robot, jnp.asarray(home[None], problem.tasks.coeffs.dtype), coll_arrays)[0]):
+    if not bool(free_of_collision(robot, jnp.asarray(home[None], problem.tasks.coeffs.dtype), coll_arrays)[0]):
         from ._scene import closest_pair
 
         dist, g1, g2 = closest_pair(robot, problem.environment, home, collision.self_check)

@@ -1,4 +1,4 @@
-"""Joint gradient polish of every entry point at once (issue 8, item 3), with optax.
+"""Joint gradient polish of every entry point at once (the ``jaxseq`` pipeline), with optax.
 
 The rubber band moves one entry point at a time along a pattern; this moves all tasks'
 ``(k, a, b, c)`` together along the gradient of a smooth tour cost.
@@ -51,7 +51,8 @@ from ._contour import frame_terms, gather_pieces
 from ._entry_points import EntryPoints, ProblemArrays, tour_cost
 from ._goal import goal_terms
 from ._kinematics import fk, fk_jacobian
-from ._objective import Objective
+from ._objective import Objective, tour_objective
+from ._phases import compilations, compile_excess
 
 
 class PolishSettings(NamedTuple):
@@ -270,11 +271,6 @@ def _starts(settings: PolishSettings, window, z0, q0):
     return z, jnp.broadcast_to(q0, (R,) + q0.shape)
 
 
-@functools.partial(_aot.jit, static_argnames=("objective",))
-def _exact_cost(objective, prob, eps):
-    return tour_cost(prob, eps, objective.pair_cost(prob))
-
-
 @functools.partial(_aot.jit, static_argnames=("robot", "ik_config"))
 def _finish(robot, ik_config, prob, eps, k, abc, q):
     """The polished tour as :class:`EntryPoints`: goals from the fused kernel (what the
@@ -313,7 +309,7 @@ def polish(robot, prob: ProblemArrays, eps: EntryPoints, objective: Objective, i
     exact = objective.exact()
     smooth = objective.smooth(settings.temperature)
     window = prob.tasks.window
-    cost_in = float(_exact_cost(exact, prob, eps))
+    cost_in = float(tour_objective(exact, prob, eps))
     z, q = _starts(settings, window, to_z(window, eps.k, eps.abc), eps.q)
     opt = _optimizer(settings)
     Rn = settings.restarts
@@ -325,11 +321,13 @@ def polish(robot, prob: ProblemArrays, eps: EntryPoints, objective: Objective, i
     # only these fields shape the compiled chunk: one compilation serves every other setting
     chunk_key = PolishSettings(settings.temperature, settings.learning_rate, settings.steps_per_check)
     chunk_s = []  # wall of every chunk: the first one's excess over the second is compilation
-    n_compiled = _polish_chunk._cache_size()
+    n_compiled = compilations()
     while steps < settings.max_steps:
         tc = time.perf_counter()
         carry = jax.block_until_ready(_polish_chunk(robot, ik_config, smooth, exact, chunk_key, prob, eps, carry))
         chunk_s.append(time.perf_counter() - tc)
+        if len(chunk_s) == 1:
+            compiled = compilations() > n_compiled  # the first chunk compiled (or loaded) its kernel
         steps += settings.steps_per_check
         best = float(jnp.min(carry.best_cost))
         if np.isfinite(best_prev) and best_prev - best <= settings.stall_rtol * abs(best_prev):
@@ -344,12 +342,10 @@ def polish(robot, prob: ProblemArrays, eps: EntryPoints, objective: Objective, i
         # z times the window's width can land one float32 step past a bound: put it back on the bound
         abc = jnp.clip(abc, window[..., 0], window[..., 1])
         cand, ok = _finish(robot, ik_config, prob, eps, k, abc, carry.best_q[r])
-        cost = float(_exact_cost(exact, prob, cand))
+        cost = float(tour_objective(exact, prob, cand))
         if bool(ok) and cost < cost_in:  # the fused kernel's goal agrees: accept
             out, info = cand, PolishInfo(True, cost_in, cost, int(r), steps, 0.0)
             break
-    compile_s = 0.0
-    if _polish_chunk._cache_size() > n_compiled:
-        compile_s = max(0.0, chunk_s[0] - (chunk_s[1] if len(chunk_s) > 1 else 0.0))
+    compile_s = compile_excess(chunk_s[0], chunk_s[1] if len(chunk_s) > 1 else 0.0, compiled)
     info = info._replace(wall_s=time.perf_counter() - t0 - compile_s, compile_s=compile_s)
     return (out, info) if return_info else out

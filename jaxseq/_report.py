@@ -25,7 +25,7 @@ import numpy as np
 from ._outdir import write_outputs  # noqa: F401  (the home of output writing)
 from ._phases import merged
 
-GOAL_TOL_POS = 1e-5  # m: the acceptance of IK (issue 3), re-checked in float64
+GOAL_TOL_POS = 1e-5  # m: the acceptance of IK, re-checked in float64
 GOAL_TOL_ROT = 1e-4  # rad
 # rad: an angle this far past its window's bound is the float32 rounding of an accepted
 # probe (ulp 2.4e-7 rad at 150 deg, the bound itself rounded by half of one, the probe's
@@ -196,7 +196,7 @@ def table_compare(title: str, initial: dict, paper, jaxseq, timing: str) -> str:
     """Table I for two runs of the same experiment: rows T-space / Time / C-space; columns
     initial (the paper's initial solution, the reference of every %), paper final and %,
     jaxseq grid-DP start and %, jaxseq final and %.  ``paper``, ``jaxseq``: :class:`Result`
-    (their :attr:`~jaxseq._optimize.Result.phases` give each run's time); ``timing``: the
+    (their :attr:`~jaxseq.Result.phases` give each run's time); ``timing``: the
     command's breakdown (:meth:`jaxseq._phases.Phases.line`)."""
     start = jaxseq.initial
     head = (f"{'Metric':<18}{'initial':>10}{'paper final':>14}{'%':>8}{'jaxseq grid DP':>16}{'%':>8}"
@@ -267,33 +267,12 @@ def _label_offsets(pts: np.ndarray, scale: float) -> np.ndarray:
     return out
 
 
-def tour_png(contours: Sequence[np.ndarray], records: list, title: str, robot=None, environment=()) -> bytes:
-    """The tour like the paper's Fig. 3, beside a top view of the cell.
-
-    Left (3-D): contours, entry points, the tool of each entry point (entry point to
-    flange), the closed flange path with its order numbers.  Right (top view, x-y):
-    the robot's base and its arm at entry point 1 (``robot``), the environment's
-    footprints, contours and the tour.  ``contours``: ``[(m_i, 3)]`` m in tour order;
-    ``records``: :func:`entry_point_records`."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig = plt.figure(figsize=(13, 6.2))
-    ax = fig.add_subplot(1, 2, 1, projection="3d")
-    top = fig.add_subplot(1, 2, 2)
-    ep = np.array([r["node_frame"] for r in records])[:, :3, 3]
-    fl = np.array([r["goal"] for r in records])[:, :3, 3]
+def _tour_3d(ax, ep: np.ndarray, fl: np.ndarray, path: np.ndarray) -> None:
+    """The left panel: entry points ``ep (n, 3)``, tools to the flanges ``fl (n, 3)``, the flange path, order numbers."""
     lo, hi = np.minimum(ep.min(0), fl.min(0)), np.maximum(ep.max(0), fl.max(0))
     mid, half = 0.5 * (lo + hi), 0.5 * max(float(np.max(hi - lo)), 1e-3)
-    path = np.vstack([fl, fl[:1]])
     labels = _label_offsets(fl, 0.12 * half)
     box = dict(boxstyle="round,pad=0.15", fc="white", ec="tab:blue", lw=0.5, alpha=0.85)
-    for j, pts in enumerate(contours):
-        c = np.vstack([pts, pts[:1]])
-        ax.plot(c[:, 0], c[:, 1], c[:, 2], color="0.35", lw=1.0, label="contours (tasks)" if j == 0 else None)
-        top.plot(c[:, 0], c[:, 1], color="0.35", lw=1.0)
     ax.scatter(ep[:, 0], ep[:, 1], ep[:, 2], color="tab:red", s=18, label="entry points", depthshade=False)
     for j, (a, b) in enumerate(zip(ep, fl)):
         ax.plot([a[0], b[0]], [a[1], b[1]], [a[2], b[2]], color="tab:orange", lw=1.2,
@@ -310,6 +289,11 @@ def tour_png(contours: Sequence[np.ndarray], records: list, title: str, robot=No
     ax.set_zlabel("z (m)")
     ax.set_title("tour (robot frame)", fontsize=9)
     ax.legend(loc="upper left", fontsize=7)
+
+
+def _cell_top(top, ep: np.ndarray, fl: np.ndarray, path: np.ndarray, records: list, robot, environment) -> None:
+    """The right panel: the cell from above, environment footprints, the robot's base and arm, the tour."""
+    import matplotlib
 
     for j, (name, xy) in enumerate(_footprints(environment)):  # a floor or table is drawn under the rest
         top.fill(xy[:, 0], xy[:, 1], fc="0.88", ec="0.55", lw=0.8, alpha=0.6, zorder=0,
@@ -336,6 +320,33 @@ def tour_png(contours: Sequence[np.ndarray], records: list, title: str, robot=No
     top.grid(alpha=0.3)
     top.set_title("cell, top view", fontsize=9)
     top.legend(loc="best", fontsize=7)
+
+
+def tour_png(contours: Sequence[np.ndarray], records: list, title: str, robot=None, environment=()) -> bytes:
+    """The tour like the paper's Fig. 3, beside a top view of the cell.
+
+    Left (3-D): contours, entry points, the tool of each entry point (entry point to
+    flange), the closed flange path with its order numbers.  Right (top view, x-y):
+    the robot's base and its arm at entry point 1 (``robot``), the environment's
+    footprints, contours and the tour.  ``contours``: ``[(m_i, 3)]`` m in tour order;
+    ``records``: :func:`entry_point_records`."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig = plt.figure(figsize=(13, 6.2))
+    ax = fig.add_subplot(1, 2, 1, projection="3d")
+    top = fig.add_subplot(1, 2, 2)
+    ep = np.array([r["node_frame"] for r in records])[:, :3, 3]
+    fl = np.array([r["goal"] for r in records])[:, :3, 3]
+    path = np.vstack([fl, fl[:1]])
+    for j, pts in enumerate(contours):
+        c = np.vstack([pts, pts[:1]])
+        ax.plot(c[:, 0], c[:, 1], c[:, 2], color="0.35", lw=1.0, label="contours (tasks)" if j == 0 else None)
+        top.plot(c[:, 0], c[:, 1], color="0.35", lw=1.0)
+    _tour_3d(ax, ep, fl, path)
+    _cell_top(top, ep, fl, path, records, robot, environment)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     return _png(fig)
@@ -462,7 +473,7 @@ def reported_entry_points(robot, problem, order, task_names, eps) -> list:
 
 
 def result_summary(result, robot, extra: dict | None = None):
-    """Validated ``(summary dict, entry-point records)`` of a :class:`jaxseq._optimize.Result`."""
+    """Validated ``(summary dict, entry-point records)`` of a :class:`jaxseq.Result`."""
     names = result.task_names
     records = reported_entry_points(robot, result.problem, result.order, names, result.final_eps)
     check_clearance(robot, result.problem, result.collision, names, np.asarray(result.final_eps.q), records)
@@ -502,7 +513,7 @@ def result_summary(result, robot, extra: dict | None = None):
                        removed_initial=result.removed_initial, removed_stage3=result.removed_stage3),
         environment=environment_record(result.problem),
         # tasks whose paper start (CIH + window middles) took another orientation: the middle is
-        # infeasible there (issue 14, a deviation from the paper; README)
+        # infeasible there (a deviation from the paper; README)
         start_deviations=[d._asdict() for d in result.start_deviations],
         history=[r._asdict() for r in result.history],
         entry_points=records,
@@ -526,13 +537,17 @@ def result_files(result, robot, title: str, extra: dict | None = None) -> dict:
     return {name: data for name, data in files.items() if data is not None}
 
 
-def write_run(result, out_dir, robot=None, title: str | None = None) -> list:
-    """Write a :class:`~jaxseq._optimize.Result` as ``jaxseq run`` does: ``summary.json``,
+def write_run(result, out_dir, robot=None, title: str | None = None, *, summary_extra: dict | None = None,
+              extra_files: dict | None = None, on_removed=None) -> list:
+    """Write a :class:`~jaxseq.Result` as ``jaxseq run`` does: ``summary.json``,
     ``history.csv``, ``tour.png`` and ``convergence.png`` (when something iterated) into
     ``out_dir``, validated first (:func:`result_summary`; :class:`ResultError`, nothing
     written, when a check fails) and swapped in whole (:func:`jaxseq._outdir.write_outputs`;
     files of an earlier run there are replaced).  ``robot``: the model the result was
-    optimised with (default: :func:`jaxseq.load_robot`'s).  Returns the paths written;
+    optimised with (default: :func:`jaxseq.load_robot`'s).  ``summary_extra``: keys added
+    to ``summary.json``; ``extra_files``: ``{name: str | bytes | callable}`` written beside
+    (a callable is called after the run's files are rendered); ``on_removed(names)``:
+    told the files of an earlier run the swap removed.  Returns the paths written;
     ``jaxseq export`` / ``jaxseq render`` take ``out_dir`` as their RUN_DIR."""
     import pathlib
 
@@ -542,6 +557,10 @@ def write_run(result, out_dir, robot=None, title: str | None = None) -> list:
     out_dir = pathlib.Path(out_dir)
     if title is None:
         title = f"{result.problem.name}: min {result.objective.describe()} ({result.pipeline} pipeline)"
-    files = result_files(result, robot, title)
-    write_outputs(out_dir, files, keep=())
+    files = result_files(result, robot, title, extra=summary_extra)
+    for name, data in (extra_files or {}).items():
+        files[name] = data() if callable(data) else data
+    removed = write_outputs(out_dir, files, keep=())
+    if on_removed is not None:
+        on_removed(removed)
     return [out_dir / name for name in files]
