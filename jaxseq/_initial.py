@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _ik
+from . import _aot, _ik
 from ._arrays import collision_arrays, problem_arrays
 from ._buckets import on_task_rows
 from ._cih import CIHResult, cih_tour
@@ -88,7 +88,7 @@ def initial_configurations(
     return res.choice, res.cost
 
 
-_positions = jax.jit(positions)  # contour points (n, S, 3) m of tasks (n, 1) at k (1, S)
+_positions = _aot.jit(positions)  # contour points (n, S, 3) m of tasks (n, 1) at k (1, S)
 
 
 class StartDeviation(NamedTuple):
@@ -156,7 +156,7 @@ def initial_solution(robot, problem: Problem, rba, samples: int = 64,
     return InitialSolution(order, prob, eps, removed, deviations)
 
 
-@jax.jit
+@_aot.jit
 def entry_goals(prob: ProblemArrays, k, abc):
     """Flange goals ``(p (n, 3) m, R (n, 3, 3))`` of entry points ``k (n,)``, ``abc (n, 3)`` rad
     of the tour's tasks, from the fused kernel the stages evaluate."""
