@@ -73,7 +73,7 @@ def test_cell_ends_where_it_ends_alone(tmp_path):
                           capture_output=True, text=True, timeout=3000)
     assert proc.returncode == 0, proc.stderr[-3000:]
     cases = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert [(c["metric"], c["collision"]) for c in cases] == [list(x) for x in SETTINGS]
+    assert [[c["metric"], c["collision"]] for c in cases] == [list(x) for x in SETTINGS]
     for c in cases:
         alone = np.array(c["alone"])
         assert c["status"] == "max_iterations" and alone.shape == (N_ITER + 1, 4), c
