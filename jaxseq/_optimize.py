@@ -39,7 +39,7 @@ from ._entry_points import EntryPoints, ProblemArrays
 from ._feasibility import _free
 from ._initial import initial_configurations
 from ._kinematics import fk
-from ._objective import Objective, tour_metrics
+from ._objective import Objective, improves, tour_metrics
 from ._orientation import OrientationSettings
 from ._phases import Phases
 from ._position import PositionSettings
@@ -490,7 +490,7 @@ def optimize(problem: Problem, config: Optional[Config] = None, *, robot=None, r
             iterations += sw.iteration
             evaluations += sw.evaluations
             removed_stage3 += sw.removed
-            gained = sw.cost < sw.history[0].objective
+            gained = bool(improves(sw.cost, sw.history[0].objective))
             eps = real(sw.eps)
             if sw.status in (Status.INTERRUPTED, Status.TIME_LIMIT):
                 status = sw.status

@@ -12,7 +12,8 @@ after ``max_iters`` iterations.
 One deviation, forced by evaluating the six probes together: in the paper's sequential
 pseudo-code a step halved by an out-of-window ``-Delta`` probe is already halved for
 the ``+Delta`` probe of the same iteration; here both use the step the iteration began
-with.  The window itself is closed: a probe on its bound is inside.
+with.  The window itself is closed: a probe on its bound is inside, and a probe within
+:data:`WINDOW_ATOL` of a bound counts as on it (it is clipped onto the bound).
 """
 
 from __future__ import annotations
@@ -29,6 +30,15 @@ from ._objective import best_index, improves
 # The six probe directions (a-, a+, b-, b+, c-, c+) as signs per axis.
 _MOVES = np.array([[-1, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0], [0, 0, -1], [0, 0, 1]], np.float64)
 _AXIS = np.array([0, 0, 1, 1, 2, 2])
+
+# A probe this close (rad) outside its window is on the bound: it is clipped onto it and
+# evaluated.  Why: the first probes (middle +- half the width) and many later ones lie on a
+# bound in exact arithmetic, and whether their rounded sum lands an ulp inside or outside
+# decides whether the probe is evaluated or halves its step; that coin flip differs between
+# float32 and float64 and parted the two on generated instances.  1e-5 rad is ~40 float32
+# ulp at pi, and far below the spacing of the probe grid (the least probed step exceeds
+# ``tol_deg``, 0.5 deg = 8.7e-3 rad by default), so no genuinely outside probe is taken in.
+WINDOW_ATOL = 1e-5
 
 
 class OrientationSettings(NamedTuple):
@@ -114,7 +124,8 @@ def orientation_step(evaluate: Callable, s: OrientationState, window, settings: 
     delta = s.steps[axis]  # (6,)
     cand = s.abc[None, :] + moves * delta[:, None]
     ax_val = cand[jnp.arange(6), axis]
-    inside = (ax_val >= window[axis, 0]) & (ax_val <= window[axis, 1])
+    inside = (ax_val >= window[axis, 0] - WINDOW_ATOL) & (ax_val <= window[axis, 1] + WINDOW_ATOL)
+    cand = jnp.clip(cand, window[:, 0], window[:, 1])  # moves only a probe within WINDOW_ATOL of a bound
     active = inside & (delta > tol)
     probes = evaluate(cand, (s.choice.branches, s.choice.branch_valid))
     if settings.check_warm:  # a finished state runs the body too (batched while_loop): not counted

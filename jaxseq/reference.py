@@ -30,7 +30,9 @@ says why):
 * Stage 2 (Alg. 3): from the window middle, six probes ``+-Delta`` around the same
   centre per iteration, scanned in the order a-, a+, b-, b+, c-, c+: a probe replaces
   the best so far only if it improves on it; move to the best if it improves on the
-  centre; closed window; a probe outside the window halves its axis' step; no
+  centre; closed window, a probe within ``WINDOW_ATOL = 1e-5`` rad outside a bound
+  being on it (clipped onto it: whether a sum that is on the bound in exact arithmetic
+  rounds an ulp out must not decide); a probe outside the window halves its axis' step; no
   improvement halves all; steps below ``tol_deg`` are not probed; stop when every
   step is below ``tol_deg`` or after ``max_iters`` iterations.
 * Stage 3 (Alg. 4): goal pose, every in-limit IK solution (2pi variants of the joints
@@ -82,6 +84,7 @@ _GEOM_TOL = 1e-9  # model axes this close to perpendicular / parallel / intersec
 _REACH_EPS = 1e-12  # |cos| this far past 1 is rounding of a stretched (or folded) arm, not unreachability
 _DUP_TOL = 1e-9  # rad: closed-form copies of one configuration (double roots) agree to rounding
 IMPROVE_RTOL = 1e-5  # a gain must exceed this fraction of the cost (jaxseq/_objective.py: float32 rounding)
+WINDOW_ATOL = 1e-5  # rad: a Stage-2 probe this close outside its window is on the bound (jaxseq/_orientation.py)
 
 
 def _improves(new: float, old: float) -> bool:
@@ -513,9 +516,10 @@ def _stage2(ctx: _Ctx, nb: _Neighbours, i: int, k: float, abc0, counter: list):
             delta = steps[ax]
             cand = abc.copy()
             cand[ax] += _SIGN[j] * delta
-            if not (window[ax, 0] <= cand[ax] <= window[ax, 1]):
+            if not (window[ax, 0] - WINDOW_ATOL <= cand[ax] <= window[ax, 1] + WINDOW_ATOL):
                 n_out[ax] += 1
                 continue
+            cand[ax] = min(max(cand[ax], window[ax, 0]), window[ax, 1])  # on the bound within WINDOW_ATOL
             if not delta > tol:
                 continue
             probe = _stage3(ctx, nb, i, k, cand)
