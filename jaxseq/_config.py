@@ -164,6 +164,7 @@ IK_SPECS = {
     "refine_iters": Spec("integer", lo=1),  # full 6-DOF DLS steps polishing discovery
     "warm_iters": Spec("integer", lo=1),  # the warm start's only DLS steps
     "warm_outside": Spec("boolean"),
+    "warm_early_stop": Spec("boolean"),
     "tol_pos": Spec("number", lo=0.0, lo_open=True),
     "tol_rot": Spec("number", lo=0.0, lo_open=True),
     "max_branches": Spec("integer", lo=1),

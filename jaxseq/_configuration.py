@@ -66,7 +66,8 @@ def optimize_configuration(robot, ik_config, pair_cost, prob: ProblemArrays, nbr
         base = _ik.ik_solve(robot, p_goal, R_goal, base_cfg, outside=outside)
     else:
         base = _ik.ik_refine(robot, p_goal, R_goal, warm[0], warm[1],
-                             base_cfg._replace(refine_iters=ik_config.warm_iters), outside=outside)
+                             base_cfg._replace(refine_iters=ik_config.warm_iters), outside=outside,
+                             early_stop=ik_config.warm_early_stop)
     # the tracked set may hold branches outside the limits (IKConfig.warm_outside): they stay in
     # the warm start, the choice is among the usable ones
     usable = base.valid & _ik.in_limits(robot, base.q) if outside else base.valid

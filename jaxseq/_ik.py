@@ -91,6 +91,10 @@ class IKConfig(NamedTuple):
     # in limits 21 %, outside 18 %; 10 outside 0.2 %.
     warm_iters: int = 10
     warm_outside: bool = True
+    # the warm start stops early once every tracked branch of the probe has converged (per probe,
+    # _iterate_until_converged): small Stage-2 steps take 2-4 of the warm_iters, the large first
+    # ones all of them
+    warm_early_stop: bool = True
 
 
 class IKSolutions(NamedTuple):
@@ -430,14 +434,19 @@ def _wrist_residual(st: _Static, cols):
     return _rot_angle_terms(R, G)
 
 
-def _full_step(chain: Chain, lower, upper, cols):
+def _full_step(chain: Chain, lower, upper, cols, with_error: bool = False):
+    """One 6-DOF DLS step; ``with_error``: also the squared position (m^2) and Gibbs-vector
+    rotation (rad^2) errors of the q it started from."""
     q, p_goal, G = cols[0:6], cols[6:9], _mat(cols[9:18])
     t = _fk_jac_terms(chain, q)
     p, R, Jf = t[0:3], _mat(t[3:12]), t[12:48]
     e_rot = _rot_err_vec(R, G)
-    e = [g - pi for g, pi in zip(p_goal, p)] + e_rot
+    e_pos = [g - pi for g, pi in zip(p_goal, p)]
     J = [Jf[6 * r : 6 * r + 6] for r in range(6)]
-    return _dls_update(q, J, e, [float(x) for x in lower], [float(x) for x in upper])
+    q_new = _dls_update(q, J, e_pos + e_rot, [float(x) for x in lower], [float(x) for x in upper])
+    if not with_error:
+        return q_new
+    return q_new + [_sum(*(x * x for x in e_pos)), _sum(*(x * x for x in e_rot))]
 
 
 def _full_residual(chain: Chain, cols):
@@ -457,6 +466,32 @@ def _iterate(step, n_iter: int, q_cols, fixed_cols):
         return fused_outputs(step, [qs[i] for i in range(n)] + list(fixed_cols))
 
     return jax.lax.fori_loop(0, n_iter, body, q0)
+
+
+# The warm start stops iterating once every tracked branch of a pose is this fraction of the
+# acceptance tolerances from its goal (position and rotation): the remaining steps would move
+# q by less than the acceptance allows, and the step it stops after lowers the error further.
+# A quarter keeps float32's noise floor (~2e-7 m, ~1e-7 rad) 10x below the test.
+_WARM_STOP = 0.25
+
+
+def _iterate_until_converged(chain, st: _Static, n_iter: int, q_cols, goal_cols, active, config: IKConfig):
+    """Like :func:`_iterate` with :func:`_full_step`, for at most ``n_iter`` steps, stopping
+    after the step at whose start every ``active (B,)`` row (the tracked branches of ONE pose:
+    the caller maps poses with ``vmap``, whose batched loop keeps each pose's own count) was
+    within :data:`_WARM_STOP` of the tolerances.  Returns the final ``(6, B)``."""
+    step = functools.partial(_full_step, chain, st.lower, st.upper, with_error=True)
+    tol_p = jnp.asarray((_WARM_STOP * config.tol_pos) ** 2, q_cols[0].dtype)
+    tol_r = jnp.asarray((_WARM_STOP * config.tol_rot) ** 2, q_cols[0].dtype)
+
+    def body(c):
+        it, qs, _ = c
+        out = fused_outputs(step, [qs[i] for i in range(6)] + list(goal_cols))
+        near = (out[6] <= tol_p) & (out[7] <= tol_r)
+        return it + 1, out[:6], jnp.all(near | ~active)
+
+    c0 = (jnp.zeros((), jnp.int32), jnp.stack(q_cols), jnp.zeros((), bool))
+    return jax.lax.while_loop(lambda c: (c[0] < n_iter) & ~c[2], body, c0)[1]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -530,15 +565,23 @@ def _check_config(config: IKConfig):
         raise ValueError("IKConfig.tol_pos / tol_rot: expected > 0")
 
 
-def _polish_and_check(robot: Robot, st: _Static, q, valid, p_goal, R_goal, n_iter: int, config: IKConfig):
-    """``n_iter`` 6-DOF DLS steps on ``q (B, M, 6)`` then the FK / limit re-check."""
+def _polish_and_check(robot: Robot, st: _Static, q, valid, p_goal, R_goal, n_iter: int, config: IKConfig,
+                      until_converged: bool = False):
+    """``n_iter`` 6-DOF DLS steps on ``q (B, M, 6)`` then the FK / limit re-check;
+    ``until_converged`` (one pose, ``B = 1``): fewer once the valid rows have converged
+    (:func:`_iterate_until_converged`)."""
     B, M = q.shape[:2]
     qf = q.reshape(B * M, 6)
     goal = jnp.concatenate([p_goal, R_goal.reshape(B, 9)], axis=-1)  # (B, 12)
     goal_cols = [jnp.repeat(goal[:, i], M) for i in range(12)]
     q_cols = [qf[:, i] for i in range(6)]
     step = functools.partial(_full_step, robot.chain, st.lower, st.upper)
-    qs = _iterate(step, n_iter, q_cols, goal_cols) if n_iter > 0 else jnp.stack(q_cols)
+    if n_iter <= 0:
+        qs = jnp.stack(q_cols)
+    elif until_converged:
+        qs = _iterate_until_converged(robot.chain, st, n_iter, q_cols, goal_cols, valid.reshape(B * M), config)
+    else:
+        qs = _iterate(step, n_iter, q_cols, goal_cols)
     res = fused_outputs(functools.partial(_full_residual, robot.chain), [qs[i] for i in range(6)] + goal_cols)
     q_out = qs.T.reshape(B, M, 6)
     pos_err = jnp.sqrt(res[0]).reshape(B, M)
@@ -718,15 +761,17 @@ def ik_solve(robot: Robot, p_goal, R_goal, config: IKConfig = IKConfig(), key: O
     return IKSolutions(*(x.reshape(*batch, K, *x.shape[2:]) for x in sols))
 
 
-@functools.partial(jax.jit, static_argnames=("robot", "config", "outside"))
+@functools.partial(jax.jit, static_argnames=("robot", "config", "outside", "early_stop"))
 def ik_refine(robot: Robot, p_goal, R_goal, q_init, valid_init, config: IKConfig = IKConfig(),
-              outside: bool = False) -> IKSolutions:
+              outside: bool = False, early_stop: bool = False) -> IKSolutions:
     """Warm start: ``refine_iters`` 6-DOF DLS steps from each known solution ``q_init (*batch, M, 6)``.
 
     Keeps the ``M`` slots in order (no de-duplication, no wrapping: a 2 pi variant stays that
     variant); ``valid = converged & in limits & valid_init``.  ``outside=True``: the box is
     :func:`_tracking_static`'s, so a branch may leave the limits and come back (``valid`` =
-    converged and tracked; :func:`in_limits` tells which are usable).
+    converged and tracked; :func:`in_limits` tells which are usable).  ``early_stop``: each
+    pose stops once its valid slots have converged (:func:`_iterate_until_converged`), at most
+    ``refine_iters`` steps; a pose's result does not depend on the others in the batch.
     """
     _check_config(config)
     p_goal, R_goal = _check_goal(p_goal, R_goal)
@@ -742,8 +787,13 @@ def ik_refine(robot: Robot, p_goal, R_goal, q_init, valid_init, config: IKConfig
     q0 = jnp.where(valid[..., None], q_init.reshape(-1, M, 6), _filler(st, p_goal.dtype))
     q0 = jnp.where(jnp.isfinite(q0), q0, _filler(st, p_goal.dtype))
     q0 = jnp.clip(q0, st.lower, st.upper)
-    q, ok, pe, re = _polish_and_check(
-        robot, st, q0, valid, p_goal.reshape(-1, 3), R_goal.reshape(-1, 3, 3), config.refine_iters, config
-    )
+    if early_stop:  # one pose per lane: the vmapped while_loop keeps each pose's own step count
+        q, ok, pe, re = jax.vmap(lambda q1, v1, p1, R1: tuple(x[0] for x in _polish_and_check(
+            robot, st, q1[None], v1[None], p1[None], R1[None], config.refine_iters, config, until_converged=True)))(
+            q0, valid, p_goal.reshape(-1, 3), R_goal.reshape(-1, 3, 3))
+    else:
+        q, ok, pe, re = _polish_and_check(
+            robot, st, q0, valid, p_goal.reshape(-1, 3), R_goal.reshape(-1, 3, 3), config.refine_iters, config
+        )
     out = _finish(st, q, ok, pe, re)
     return IKSolutions(*(x.reshape(*batch, M, *x.shape[2:]) for x in out))

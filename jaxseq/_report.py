@@ -461,6 +461,19 @@ def reported_entry_points(robot, problem, order, task_names, eps) -> list:
     return entry_point_records(robot, task_names, eps, frames, goals, windows_deg)
 
 
+def final_branch_check(result, robot, include_2pi: bool) -> dict:
+    """:func:`jaxseq.reference.branch_check` of the final tour: the run's objective, its
+    collision rule (MuJoCo C distances), ``include_2pi`` as the run's ``IKConfig``.  Cheap
+    (one closed-form IK per task), so every ``jaxseq run`` reports it."""
+    from . import reference
+
+    c = result.collision
+    valid = (reference.ClearanceRule(robot, result.problem.environment, c.margin_m, c.self_check)
+             if c.enabled else None)
+    return reference.branch_check(robot, result.problem, result.order, result.final_eps, result.objective.metric,
+                                  cspace_weight=result.objective.cspace_weight, include_2pi=include_2pi, valid=valid)
+
+
 def result_summary(result, robot, extra: dict | None = None):
     """Validated ``(summary dict, entry-point records)`` of a :class:`jaxseq._optimize.Result`."""
     names = result.task_names

@@ -102,7 +102,7 @@ def _run_one(cfg, robot, problem, settings, out, phases, engine="jax"):
     _print_deviations(res)
     title = f"{problem.name}: min {res.objective.describe()} ({settings.pipeline} pipeline" + (
         ", jaxseq.reference)" if engine == "reference" else ")")
-    _write(res, robot, out, title, phases)
+    _write(res, robot, out, title, phases, include_2pi=rba.ik.include_2pi)
     return res
 
 
@@ -112,10 +112,12 @@ def _print_deviations(res) -> None:
         print(f"{res.pipeline} pipeline, paper start off the window middle: {d.describe()}")
 
 
-def _write(res, robot, out, title, phases, extra=None):
-    from jaxseq._report import result_files, write_outputs
+def _write(res, robot, out, title, phases, extra=None, include_2pi=None):
+    from jaxseq._report import final_branch_check, result_files, write_outputs
 
     with phases("validation and outputs", f"(FK, limits, clearance by MuJoCo; summary, plots -> {out})"):
+        if include_2pi is not None:  # the final tour's branches against the closed form (README)
+            extra = {**(extra or {}), "branch_check": final_branch_check(res, robot, include_2pi)}
         files = result_files(res, robot, title, extra=extra)
         if phases.profile is not None:  # --profile: the breakdown up to here, beside the results
             files["profile.json"] = phases.profile.json()

@@ -64,6 +64,7 @@ Public interface::
     tour_metrics(q (n, 6), p (n, 3), v_max, a_max, home_q=None, home_p=None) -> {tspace, cspace, time}
     reference_optimize(robot, problem, order, eps0, metric, max_iterations, ...) -> (eps, history, wall_s)
     reference_run(...) -> RefRun (eps, history, wall_s, status, evaluations, checked, rejected)
+    branch_check(robot, problem, order, eps, metric, ...) -> {tasks, better_branch, excess}
     ClearanceRule(robot, environment, margin_m, self_check)(q (6,)) -> bool
 """
 
@@ -684,6 +685,27 @@ def reference_run(robot, problem, order, eps0, metric: str = "time", max_iterati
         status = "interrupted"
     return RefRun(eps, tuple(history), time.perf_counter() - t0, status,
                   sum(r.evaluations for r in history), ctx.tally[0], ctx.tally[1])
+
+
+def branch_check(robot, problem, order, eps, metric: str = "time", *, cspace_weight: float = 0.0,
+                 include_2pi: bool = True, valid: Optional[Callable[[np.ndarray], bool]] = None) -> dict:
+    """The IK branches of a finished tour against the closed form (``summary.json``'s
+    ``branch_check``): at every entry point of ``eps`` (tour ``order``; ``k``, ``abc`` rad,
+    ``q`` rad, e.g. ``Result.final_eps``), this module's Stage 3 (every closed-form solution,
+    the validity rule ``valid``) with the tour's own neighbours.  Returns ``{tasks,
+    better_branch, excess}``: entry points where a solution improves (``IMPROVE_RTOL``) on the
+    tour's objective, and the sum of those gains (objective units).  A branch the warm start
+    lost or mis-chose shows here; so does one the search would still switch (its neighbours
+    moved after it was chosen), which full discovery leaves too."""
+    ctx = _context(robot, problem, order, ReferenceSettings(metric, cspace_weight, include_2pi), valid)
+    e = _as_entry_points(ctx, eps)
+    cost = _objective(ctx, e)
+    better, excess = 0, 0.0
+    for i in range(len(e.k)):
+        probe = _stage3(ctx, _neighbours(ctx, e, i), i, e.k[i], e.abc[i])
+        if _improves(probe.cost, cost):
+            better, excess = better + 1, excess + (cost - probe.cost)
+    return dict(tasks=len(e.k), better_branch=better, excess=excess)
 
 
 class ClearanceRule:

@@ -8,7 +8,7 @@ compile times.  Then the warm start on Stage-2-like probes of generated instance
 half window width, warm-started from the middle's branches): the fraction of probes whose
 in-limit solution set misses a closed-form solution, for the warm start before issue 13 (3
 iterations inside the limits) and now (``IKConfig.warm_iters`` outside the limits).
-Usage: ``python scripts/bench_ik.py [--reps 3] [--float32] [--probes-only]``.
+Usage: ``python scripts/bench_ik.py [--reps 3] [--float32] [--probes-only] [--warm-iters 4,6]``.
 """
 
 from __future__ import annotations
@@ -69,7 +69,8 @@ def _coverage(sols, P, R, include_2pi):
 
 
 def _stage2_probes(robot, n_instances=4, n_tasks=12, n_k=6, seed=0):
-    """``(P0, R0, P1, R1, frac)``: entry poses at the window middle and their Stage-2 probes."""
+    """``(P0, R0, P1, R1, frac, step)``: entry poses at the window middle and their Stage-2 probes
+    (``step`` rad: the probe's angle offset, ``frac`` of its half window)."""
     import json
     import tempfile
 
@@ -95,15 +96,17 @@ def _stage2_probes(robot, n_instances=4, n_tasks=12, n_k=6, seed=0):
                             for sign in (-1, 1):
                                 abc = mid.copy()
                                 abc[ax] += sign * frac * half[ax]
-                                rows.append((p0, r0, *reference.goal_pose(p_n, R_n, *abc, pr.tool_length), frac))
-    return tuple(np.array([r[j] for r in rows]) for j in range(5))
+                                rows.append((p0, r0, *reference.goal_pose(p_n, R_n, *abc, pr.tool_length), frac,
+                                             frac * half[ax]))
+    return tuple(np.array([r[j] for r in rows]) for j in range(6))
 
 
-def warm_start_loss(robot, dtype, reps):
+def warm_start_loss(robot, dtype, reps, outside_iters=()):
     """Print the warm start's branch loss on Stage-2 probes, before / now, against the closed form."""
     from jaxseq import reference
 
-    P0, R0, P1, R1, frac = _stage2_probes(robot)
+    P0, R0, P1, R1, frac, step = _stage2_probes(robot)
+    step_deg = np.degrees(step)
     cf_ik = reference.ClosedFormIK.from_robot(robot)
     oracle = [cf_ik.solutions(p, r, include_2pi=False) for p, r in zip(P1, R1)]
     cast = lambda x: jax.numpy.asarray(x, dtype)  # noqa: E731
@@ -121,15 +124,23 @@ def warm_start_loss(robot, dtype, reps):
         return out
 
     print(f"warm start on {len(P1)} Stage-2 probes of 4 generated instances ({jax.numpy.dtype(dtype).name}):")
-    for name, outside, iters in (("before: in limits, 3 iterations", False, 3),
-                                 (f"now: outside the limits, {now.warm_iters} iterations", True, now.warm_iters)):
+    stop = " (early stop)" if now.warm_early_stop else ""
+    runs = [("before: in limits, 3 iterations", False, 3, False),
+            (f"now: outside the limits, {now.warm_iters} iterations{stop}", True, now.warm_iters, now.warm_early_stop)]
+    runs += [(f"outside the limits, {n} iterations{e}", True, n, bool(e)) for n in outside_iters
+             for e in ("", " (early stop)") if (n, bool(e)) != (now.warm_iters, now.warm_early_stop)]
+    for name, outside, iters, early in runs:
         start = ik_solve(robot, cast(P0), cast(R0), IKConfig(), outside=outside)
         cfg = IKConfig(refine_iters=iters)
         out, t_comp, t_run = _timed(lambda: ik_refine(robot, cast(P1), cast(R1), start.q, start.valid, cfg,
-                                                      outside=outside), reps)
+                                                      outside=outside, early_stop=early), reps)
         usable = out.valid & in_limits(robot, out.q) if outside else out.valid
         lo = lost(out.q, usable)
         by = ", ".join(f"{f:g}: {100 * lo[frac == f].mean():.2f} %" for f in (1.0, 0.5, 0.25, 0.125))
+        bins = (0, 4, 8, 16, 32, 90)
+        by += "; by step in deg " + ", ".join(
+            f"{a}-{b}: {100 * lo[(step_deg > a) & (step_deg <= b)].mean():.2f} % of {np.sum((step_deg > a) & (step_deg <= b))}"
+            for a, b in zip(bins[:-1], bins[1:]))
         print(f"  {name:<42} probes missing a closed-form branch {100 * lo.mean():6.2f} % (by step / half width "
               f"{by}), {1e6 * t_run / len(P1):6.2f} us/probe")
     sols, _, t_run = _timed(lambda: ik_solve(robot, cast(P1), cast(R1), IKConfig()), reps)
@@ -145,12 +156,14 @@ def main():
     ap.add_argument("--reps", type=int, default=3, help="timed repetitions (best is reported)")
     ap.add_argument("--float32", action="store_true", help="run in float32 (the optimiser's default)")
     ap.add_argument("--probes-only", action="store_true", help="only the warm start on Stage-2 probes")
+    ap.add_argument("--warm-iters", default="", help="also the warm start outside the limits with these "
+                    "iteration counts, e.g. 4,6")
     args = ap.parse_args()
     robot = jaxseq.load_robot()
     dtype = np.float32 if args.float32 else np.float64
     print(f"jax {jax.__version__}, {jax.devices()[0].platform}, {np.dtype(dtype).name}; {IKConfig()}")
     if args.probes_only:
-        warm_start_loss(robot, dtype, args.reps)
+        warm_start_loss(robot, dtype, args.reps, [int(x) for x in args.warm_iters.split(",") if x])
         return
 
     # closed-form baselines: a plain NumPy loop, one pose at a time, without / with 2pi variants

@@ -6,10 +6,14 @@ step's compile time, and the initial solution's time.  Each run is done twice in
 same process; the second, warm run is the one whose wall time counts.
 
     python scripts/bench_rba.py [--json out.json] [--cases A:time,B:cspace,...] [--collision on|off|both]
+                                [--warm before,fixed,now]
 
 ``--collision`` (default ``on``, the config default): the collision check of issue 7
 (``[collision]`` defaults: margin 0.01 m, self-collision on, the instance's environment);
-``both`` runs every case without and with it, for the slowdown.
+``both`` runs every case without and with it, for the slowdown.  ``--warm``: Stage 3's warm
+start (:data:`WARM_STARTS`: ``before`` = 3 DLS steps inside the limits, ``fixed`` = 10 steps
+tracking branches outside them, ``now`` = the shipped ``IKConfig``), several in one run for a
+side-by-side comparison under the same load.
 """
 
 from __future__ import annotations
@@ -24,7 +28,15 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 CASES = {"A": ("test_a.toml", 30), "B": ("test_b.toml", 100)}
 
 
-def run_case(test: str, metric: str, collision: bool = True) -> dict:
+# --warm: the Stage-3 warm start (jaxseq.IKConfig keys), compared in one process
+WARM_STARTS = {
+    "before": dict(warm_iters=3, warm_outside=False, warm_early_stop=False),  # in limits, 3 DLS steps
+    "fixed": dict(warm_iters=10, warm_outside=True, warm_early_stop=False),  # outside, 10 steps always
+    "now": {},  # the shipped defaults
+}
+
+
+def run_case(test: str, metric: str, collision: bool = True, warm: str = "now") -> dict:
     """One Table-I case (shipped config of test ``A``/``B``, ``metric``), run cold then warm,
     with the config's collision check or (``collision=False``) none.
 
@@ -38,7 +50,7 @@ def run_case(test: str, metric: str, collision: bool = True) -> dict:
     robot = cfg.load_robot()
     problem = cfg.load_problem()
     settings = OptimizerSettings.from_table(cfg.optimizer, str(cfg.path))
-    rba = settings.rubber_band(metric, cfg.ik_config(), cfg.stop)
+    rba = settings.rubber_band(metric, cfg.ik_config()._replace(**WARM_STARTS[warm]), cfg.stop)
     rba = dataclasses.replace(rba, max_iterations=iters, max_time_s=float("inf"), rel_tol=0.0)
     coll = dataclasses.replace(cfg.collision, enabled=collision and cfg.collision.enabled)
     cold = jaxseq.optimize(problem, robot=robot, rba=rba, settings=settings, collision=coll)
@@ -53,6 +65,8 @@ def main() -> None:
     ap.add_argument("--json")
     ap.add_argument("--cases", default="A:cspace,A:time,B:cspace,B:time")
     ap.add_argument("--collision", choices=("on", "off", "both"), default="on")
+    ap.add_argument("--warm", default="now", help=f"comma-separated Stage-3 warm starts of {sorted(WARM_STARTS)} "
+                    "(each case is run with each, in this process)")
     args = ap.parse_args()
     modes = {"on": [True], "off": [False], "both": [False, True]}[args.collision]
     import jax
@@ -62,10 +76,13 @@ def main() -> None:
           f"jax {jax.__version__}, x64={jax.config.jax_enable_x64}")
     head = (f"{'test':<5}{'metric':<8}{'coll':>5}{'iter':>5}{'init T':>9}{'final T':>9}{'init C':>9}{'final C':>9}"
             f"{'impr %':>8}{'compile s':>10}{'init s':>8}{'wall s':>8}{'ms/iter':>9}{'removed':>14}")
+    warms = args.warm.split(",")
+    if len(warms) > 1:
+        head += f"{'warm':>8}"
     print(head)
-    for case, coll in [(c, m) for c in args.cases.split(",") for m in modes]:
+    for case, coll, ws in [(c, m, w) for c in args.cases.split(",") for m in modes for w in warms]:
         test, metric = case.split(":")
-        run = run_case(test, metric, coll)
+        run = run_case(test, metric, coll, ws)
         cold, warm = run["cold"], run["warm"]
         key = metric
         impr = 100.0 * (1 - warm.final[key] / warm.initial[key])
@@ -73,13 +90,13 @@ def main() -> None:
                    improvement_pct=impr, compile_s=cold.compile_time_s, init_cold_s=cold.init_time_s,
                    init_warm_s=warm.init_time_s, wall_warm_s=warm.wall_time_s, wall_cold_s=cold.wall_time_s,
                    evaluations=warm.evaluations, collision=coll, removed_initial=warm.removed_initial,
-                   removed_stage3=warm.removed_stage3)
+                   removed_stage3=warm.removed_stage3, warm_start=ws)
         rows.append(row)
         removed = f"{warm.removed_initial}+{warm.removed_stage3}" if coll else "-"
         print(f"{test:<5}{metric:<8}{'on' if coll else 'off':>5}{warm.iterations:>5}{warm.initial['time']:>9.3f}{warm.final['time']:>9.3f}"
               f"{warm.initial['cspace']:>9.3f}{warm.final['cspace']:>9.3f}{impr:>8.1f}{cold.compile_time_s:>10.1f}"
-              f"{warm.init_time_s:>8.2f}{warm.wall_time_s:>8.2f}{1e3 * warm.wall_time_s / warm.iterations:>9.1f}{removed:>14}",
-              flush=True)
+              f"{warm.init_time_s:>8.2f}{warm.wall_time_s:>8.2f}{1e3 * warm.wall_time_s / warm.iterations:>9.1f}{removed:>14}"
+              + (f"{ws:>8}" if len(warms) > 1 else ""), flush=True)
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(rows, indent=1))
 
