@@ -2,7 +2,7 @@
 
 For a probe ``(k, a, b, c)`` of entry point ``i``: its goal pose, every IK solution of
 it (warm-started from known branches, or full discovery), and the solution with the
-least cost to the two neighbouring configurations.  With ``IKConfig.warm_outside`` (the
+least cost to the two neighbouring configurations (near-ties by :func:`choose_solution`).  With ``IKConfig.warm_outside`` (the
 default) the known branches include those outside the joint limits, tracked through a
 wider box (``_ik._tracking_static``): a branch out of limits at the best probe so far comes
 back at a probe where it is in them, as the closed form's would (issue 13: without it, and
@@ -23,10 +23,11 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from . import _ik
+from . import _ik, _metrics
 from ._collision import robot_collision_free
 from ._entry_points import Neighbours, ProblemArrays
 from ._goal import entry_goal
+from ._objective import improves
 
 
 class Choice(NamedTuple):
@@ -74,7 +75,7 @@ def optimize_configuration(robot, ik_config, pair_cost, prob: ProblemArrays, nbr
     q_all, valid, n_removed = candidate_set(robot, ik_config, prob.collision, base.q, usable)
     edge = pair_cost(nbrs.q_prev, q_all, nbrs.p_prev, p_goal) + pair_cost(q_all, nbrs.q_next, p_goal, nbrs.p_next)
     edge = jnp.where(valid, edge, jnp.inf)
-    j = jnp.argmin(edge)
+    j = choose_solution(nbrs.others + edge, q_all, nbrs.q_prev, nbrs.q_next)
     return Choice(
         cost=nbrs.others + edge[j],
         q=q_all[j],
@@ -84,6 +85,22 @@ def optimize_configuration(robot, ik_config, pair_cost, prob: ProblemArrays, nbr
         n_solutions=jnp.sum(valid),
         n_removed=n_removed,
     )
+
+
+def choose_solution(cost, q, q_prev, q_next):
+    """Index of Stage 3's choice among ``M`` joint vectors ``q (M, 6)`` rad with whole-tour
+    costs ``cost (M,)`` (``inf``: invalid): among those within :data:`IMPROVE_RTOL` of the least
+    (the best does not :func:`improves` on them), the least C-space detour ``|q - q_prev| +
+    |q_next - q|``, then the first.  Why: with the time metric whole sets of branches tie (a move
+    lasts as long as its slowest joint; T-space ties every branch of a pose), and a plain argmin
+    would give the tie to the IK solver's slot order, which differs between solvers (the closed
+    form of :mod:`jaxseq.reference`) and which float32 rounding reorders.  For the pure C-space
+    metric the rule is the argmin.  Traceable."""
+    best = jnp.min(cost)
+    near = jnp.isfinite(cost) & ~improves(best, cost)
+    cspace = lambda a, b: _metrics.pair_cost("cspace", a, b, None, None, None, None)  # noqa: E731
+    detour = cspace(q_prev, q) + cspace(q, q_next)
+    return jnp.argmin(jnp.where(near, detour, jnp.inf))
 
 
 def candidate_set(robot, ik_config, collision, q_base, valid_base):

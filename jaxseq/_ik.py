@@ -469,10 +469,12 @@ def _iterate(step, n_iter: int, q_cols, fixed_cols):
 
 
 # The warm start stops iterating once every tracked branch of a pose is this fraction of the
-# acceptance tolerances from its goal (position and rotation): the remaining steps would move
-# q by less than the acceptance allows, and the step it stops after lowers the error further.
-# A quarter keeps float32's noise floor (~2e-7 m, ~1e-7 rad) 10x below the test.
-_WARM_STOP = 0.25
+# acceptance tolerances from its goal (position and rotation), and the step it stops after
+# lowers the error further.  float32: a quarter, which keeps its noise floor (~2e-7 m, ~1e-7
+# rad) below the test; float64: 1e-4 of them, so q is as converged as after every step
+# (DLS converges quadratically there: one or two steps more) and the costs Stage 3 compares
+# stay far inside IMPROVE_RTOL of the fully iterated ones.
+_WARM_STOP = {"float32": 0.25, "float64": 1e-4}
 
 
 def _iterate_until_converged(chain, st: _Static, n_iter: int, q_cols, goal_cols, active, config: IKConfig):
@@ -481,8 +483,10 @@ def _iterate_until_converged(chain, st: _Static, n_iter: int, q_cols, goal_cols,
     the caller maps poses with ``vmap``, whose batched loop keeps each pose's own count) was
     within :data:`_WARM_STOP` of the tolerances.  Returns the final ``(6, B)``."""
     step = functools.partial(_full_step, chain, st.lower, st.upper, with_error=True)
-    tol_p = jnp.asarray((_WARM_STOP * config.tol_pos) ** 2, q_cols[0].dtype)
-    tol_r = jnp.asarray((_WARM_STOP * config.tol_rot) ** 2, q_cols[0].dtype)
+    dtype = q_cols[0].dtype
+    frac = _WARM_STOP[jnp.dtype(dtype).name]
+    tol_p = jnp.asarray((frac * config.tol_pos) ** 2, dtype)
+    tol_r = jnp.asarray((frac * config.tol_rot) ** 2, dtype)
 
     def body(c):
         it, qs, _ = c

@@ -12,8 +12,8 @@ It follows jaxseq's algorithmic choices, written again on purpose (nothing of ja
 driver, :class:`jaxseq._batch.Driver`, is used), so the two differ only in float
 precision, in how the IK set is found (closed form here, damped least squares there), in
 the clearance code (MuJoCo's C distances here, the JAX kernel there; verdicts agree away
-from the margin by ~1e-6 m) and in the order of equal-cost IK solutions (a tie goes to
-the first).  The rules it must mirror (jaxseq/_batch.py ``Driver``, _position.py
+from the margin by ~1e-6 m) and in the slot order of IK solutions, which decides only
+between solutions equal in cost and in C-space detour.  The rules it must mirror (jaxseq/_batch.py ``Driver``, _position.py
 ``decide``, _orientation.py ``orientation_step``, _rubber_band.py ``RubberBand.advance``),
 where "c improves on c0" always means ``c < c0 * (1 - IMPROVE_RTOL)``, ``IMPROVE_RTOL =
 1e-5`` (a gain within float32 rounding of the tour sum is no gain; jaxseq/_objective.py
@@ -37,10 +37,13 @@ says why):
   step is below ``tol_deg`` or after ``max_iters`` iterations.
 * Stage 3 (Alg. 4): goal pose, every in-limit IK solution (2pi variants of the joints
   spanning more than a turn included when enabled), the one with least cost to both
-  neighbours' configurations; unreachable costs ``inf``.  With a validity rule
-  (:class:`ClearanceRule`, jaxseq's collision check) the least-cost VALID solution: the
-  candidates are checked in cost order up to the first valid one (the same choice as an
-  argmin over the valid set, ties to the first), and a probe without one costs ``inf``.
+  neighbours' configurations; unreachable costs ``inf``.  Near-ties (jaxseq/_configuration.py
+  ``choose_solution``): among the solutions whose whole-tour cost the least one does not
+  improve on, the least C-space detour ``|q - q_prev| + |q_next - q|``, then the first (the
+  time metric ties whole sets of branches, T-space all of a pose's; the solver's slot order
+  must not decide).  With a validity rule (:class:`ClearanceRule`, jaxseq's collision
+  check) the same among the VALID solutions: the candidates are checked in cost order up to
+  the last near-tie of the first valid one, and a probe without one costs ``inf``.
 * Validity (jaxseq/_collision.py, _configuration.py): a joint vector is invalid when a
   checked pair is closer than the margin; the pairs are the collision model's
   (:func:`jaxseq._collision.robot_collision_model`: self pairs when self-collision is on,
@@ -484,16 +487,26 @@ def _stage3(ctx: _Ctx, nb: _Neighbours, i: int, k: float, abc) -> _Probe:
     if len(sols) == 0:
         return _Probe(math.inf, None, p_goal)
     edge = _pair(ctx, nb.q_prev, sols, nb.p_prev, p_goal) + _pair(ctx, sols, nb.q_next, p_goal, nb.p_next)
-    if ctx.valid is None:
-        j = int(np.argmin(edge))
-        return _Probe(nb.others + float(edge[j]), sols[j], p_goal)
-    # the least-cost valid solution: checking in cost order stops at the first valid one
-    for j in np.argsort(edge, kind="stable"):
-        ctx.tally[0] += 1
-        if ctx.valid(sols[j]):
-            return _Probe(nb.others + float(edge[j]), sols[j], p_goal)
-        ctx.tally[1] += 1
-    return _Probe(math.inf, None, p_goal)
+    cost = nb.others + edge
+    # in cost order: the least-cost valid solution, then every valid one within IMPROVE_RTOL of
+    # it (validity is checked only that far); of those the least C-space detour, then the first
+    near = []
+    for j in np.argsort(cost, kind="stable"):
+        if near and _improves(cost[near[0]], cost[j]):
+            break
+        if ctx.valid is not None:
+            ctx.tally[0] += 1
+            if not ctx.valid(sols[j]):
+                ctx.tally[1] += 1
+                continue
+        near.append(j)
+    if not near:
+        return _Probe(math.inf, None, p_goal)
+    near = sorted(near)  # "the first" = the closed form's solution order
+    detour = [float(pair_cost("cspace", nb.q_prev, sols[j], None, None, None, None)
+                    + pair_cost("cspace", sols[j], nb.q_next, None, None, None, None)) for j in near]
+    j = near[int(np.argmin(detour))]
+    return _Probe(float(cost[j]), sols[j], p_goal)
 
 
 _SIGN = (-1.0, 1.0, -1.0, 1.0, -1.0, 1.0)  # probes a-, a+, b-, b+, c-, c+
