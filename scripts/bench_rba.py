@@ -13,7 +13,8 @@ same process; the second, warm run is the one whose wall time counts.
 ``both`` runs every case without and with it, for the slowdown.  ``--warm``: Stage 3's warm
 start (:data:`WARM_STARTS`: ``before`` = 3 DLS steps inside the limits, ``fixed`` = 10 steps
 tracking branches outside them, ``now`` = the shipped ``IKConfig``), several in one run for a
-side-by-side comparison under the same load.
+side-by-side comparison under the same load.  ``cpu s``: the process CPU time of the whole
+warm ``optimize`` call (initial solution included; less sensitive to other jobs than the wall).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import dataclasses
 import json
 import pathlib
 import platform
+import time
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 CASES = {"A": ("test_a.toml", 30), "B": ("test_b.toml", 100)}
@@ -54,10 +56,12 @@ def run_case(test: str, metric: str, collision: bool = True, warm: str = "now") 
     rba = dataclasses.replace(rba, max_iterations=iters, max_time_s=float("inf"), rel_tol=0.0)
     coll = dataclasses.replace(cfg.collision, enabled=collision and cfg.collision.enabled)
     cold = jaxseq.optimize(problem, robot=robot, rba=rba, settings=settings, collision=coll)
+    cpu0 = time.process_time()
     warm = jaxseq.optimize(problem, robot=robot, rba=rba, settings=settings, collision=coll)
+    cpu_s = time.process_time() - cpu0
     assert warm.final == cold.final, "the optimiser must be deterministic"
     return dict(cfg=cfg, robot=robot, problem=problem, settings=settings, rba=rba, iterations=iters,
-                cold=cold, warm=warm)
+                cold=cold, warm=warm, cpu_s=cpu_s)
 
 
 def main() -> None:
@@ -75,7 +79,7 @@ def main() -> None:
     print(f"jaxseq RBA benchmark: {platform.machine()}, {jax.device_count()} x {jax.devices()[0].platform}, "
           f"jax {jax.__version__}, x64={jax.config.jax_enable_x64}")
     head = (f"{'test':<5}{'metric':<8}{'coll':>5}{'iter':>5}{'init T':>9}{'final T':>9}{'init C':>9}{'final C':>9}"
-            f"{'impr %':>8}{'compile s':>10}{'init s':>8}{'wall s':>8}{'ms/iter':>9}{'removed':>14}")
+            f"{'impr %':>8}{'compile s':>10}{'init s':>8}{'wall s':>8}{'ms/iter':>9}{'cpu s':>7}{'removed':>14}")
     warms = args.warm.split(",")
     if len(warms) > 1:
         head += f"{'warm':>8}"
@@ -90,12 +94,12 @@ def main() -> None:
                    improvement_pct=impr, compile_s=cold.compile_time_s, init_cold_s=cold.init_time_s,
                    init_warm_s=warm.init_time_s, wall_warm_s=warm.wall_time_s, wall_cold_s=cold.wall_time_s,
                    evaluations=warm.evaluations, collision=coll, removed_initial=warm.removed_initial,
-                   removed_stage3=warm.removed_stage3, warm_start=ws)
+                   removed_stage3=warm.removed_stage3, warm_start=ws, cpu_s=run["cpu_s"])
         rows.append(row)
         removed = f"{warm.removed_initial}+{warm.removed_stage3}" if coll else "-"
         print(f"{test:<5}{metric:<8}{'on' if coll else 'off':>5}{warm.iterations:>5}{warm.initial['time']:>9.3f}{warm.final['time']:>9.3f}"
               f"{warm.initial['cspace']:>9.3f}{warm.final['cspace']:>9.3f}{impr:>8.1f}{cold.compile_time_s:>10.1f}"
-              f"{warm.init_time_s:>8.2f}{warm.wall_time_s:>8.2f}{1e3 * warm.wall_time_s / warm.iterations:>9.1f}{removed:>14}"
+              f"{warm.init_time_s:>8.2f}{warm.wall_time_s:>8.2f}{1e3 * warm.wall_time_s / warm.iterations:>9.1f}{run['cpu_s']:>7.1f}{removed:>14}"
               + (f"{ws:>8}" if len(warms) > 1 else ""), flush=True)
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(rows, indent=1))
