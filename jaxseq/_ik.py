@@ -92,8 +92,8 @@ class IKConfig(NamedTuple):
     warm_iters: int = 10
     warm_outside: bool = True
     # the warm start stops early once every tracked branch of the probe has converged (per probe,
-    # _iterate_until_converged): small Stage-2 steps take 2-4 of the warm_iters, the large first
-    # ones all of them
+    # _iterate_until_converged): the small Stage-2 steps, most of them, need fewer than the large
+    # first ones, which warm_iters is sized for
     warm_early_stop: bool = True
 
 

@@ -202,6 +202,7 @@ SCHEMA_BAD = {
     "ik.refine_iters": ("3", [0]),
     "ik.warm_iters": ("10", [0]),
     "ik.warm_outside": (1, []),
+    "ik.warm_early_stop": ("yes", []),
     "ik.tol_pos": ("1e-5", [0.0, -1e-5]),
     "ik.tol_rot": (True, [0.0]),
     "ik.max_branches": (8.0, [0]),

@@ -355,7 +355,7 @@ def test_outside_keeps_in_limit_branches_and_tracks_the_others(robot, cases, bas
     Pp, Rp = _perturbed(cases, 200)
     cfg = IKConfig()
     ref = ik_refine(robot, Pp, Rp, out.q[:200], out.valid[:200], cfg._replace(refine_iters=cfg.warm_iters),
-                    outside=True)  # as Stage 3 refines
+                    outside=True, early_stop=cfg.warm_early_stop)  # as Stage 3 refines
     kept, was_in = np.asarray(ref.valid), inl[:200]
     assert kept[was_in].sum() / was_in.sum() >= TRACK_MIN
     assert kept[v_o[:200]].sum() / v_o[:200].sum() >= TRACK_MIN
