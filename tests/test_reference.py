@@ -192,6 +192,21 @@ def test_final_cost_close_to_jaxseq(robot, problem, jax_result, ref_run):
     np.testing.assert_allclose(p, eps.p, atol=FK_TOL)
 
 
+def test_branch_check_sees_a_worse_branch(robot, problem, jax_result, ref_run):
+    """``branch_check`` (summary.json): an entry point moved onto its costliest closed-form
+    branch is counted, with a gain, against the same tour without it."""
+    eps, order = ref_run[0], jax_result.order
+    clean = ref.branch_check(robot, problem, order, eps, "cspace")
+    assert clean["tasks"] == len(eps.k) and clean["excess"] >= 0
+    con = ref.Contour(problem.points[order[0]], problem.normals[order[0]])
+    sols = ref.ClosedFormIK.from_robot(robot).solutions(
+        *ref.goal_pose(*con.frame(eps.k[0]), *eps.abc[0], problem.tool_length), True)
+    q = eps.q.copy()
+    q[0] = sols[np.argmax(np.linalg.norm(sols - eps.q[0], axis=-1))]
+    bad = ref.branch_check(robot, problem, order, eps._replace(q=q), "cspace")
+    assert bad["better_branch"] >= 1 and bad["excess"] > clean["excess"]
+
+
 def test_bad_input(robot, problem, jax_result):
     order, eps0 = jax_result.order, jax_result.initial_eps
     with pytest.raises(ValueError, match="metric"):
