@@ -36,8 +36,10 @@ _AXIS = np.array([0, 0, 1, 1, 2, 2])
 # bound in exact arithmetic, and whether their rounded sum lands an ulp inside or outside
 # decides whether the probe is evaluated or halves its step; that coin flip differs between
 # float32 and float64 and parted the two on generated instances.  1e-5 rad is ~40 float32
-# ulp at pi, and far below the spacing of the probe grid (the least probed step exceeds
-# ``tol_deg``, 0.5 deg = 8.7e-3 rad by default), so no genuinely outside probe is taken in.
+# ulp at pi, and far below the spacing of the probe grid from the window middle (the least
+# probed step exceeds ``tol_deg``, 0.5 deg = 8.7e-3 rad by default), where no probe is
+# genuinely that close outside; from an off-grid start (a polished one) such a probe is
+# evaluated on the bound, inside the window all the same.
 WINDOW_ATOL = 1e-5
 
 
