@@ -1,6 +1,6 @@
 """Many problems at once: the rubber band (Alg. 1) over a leading problem axis.
 
-A research sweep (:mod:`jaxseq._sweep`) or a set of restarts runs ``P`` problems that
+A research sweep (:mod:`jaxseq.app._sweep`) or a set of restarts runs ``P`` problems that
 share their static settings (robot, IK config, objective, Stage-2 settings) and differ
 in traced arrays only: windows, tool length, instance, start.  They are stacked along
 a leading axis and run by two jitted kernels over them, built from the single-problem
@@ -27,8 +27,7 @@ rows and the tour sums run in a fixed order (:func:`jaxseq._entry_points.ordered
 so padding adds exact zeros); what is left (short norms, fusions that differ between
 compiled row counts) may round a last ulp differently, and every "improves" carries
 the tolerance :data:`jaxseq._objective.IMPROVE_RTOL` that such rounding cannot cross:
-so each problem's sequence of tasks, decisions and results is the one it gets alone
-(measured: test A's time cell alone and beside another window end 1.6e-7 apart);
+so each problem's sequence of tasks, decisions and results is the one it gets alone;
 problems only drift apart in how many iterations they have done at a given moment.
 
 Padding: problems with fewer tasks (or spline pieces) are padded by repeating their
@@ -52,10 +51,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _aot
 from ._buckets import repeat_last as _repeat_last
 from ._collision import pad_env
-from ._entry_points import EntryPoints, ProblemArrays, tour_cost
-from ._objective import tour_metrics
+from ._entry_points import EntryPoints, ProblemArrays
+from ._objective import exact_costs
+from ._phases import compilations, compile_excess
 from ._orientation import OrientationState, orientation_done, orientation_result
 from ._position import ACCEPT, CONTINUE, Probes, accept_probe, advance_probes, decide, probe_evaluations, start_probes
 from ._rubber_band import HistoryRow, RBAState, RubberBand, Status
@@ -65,6 +66,7 @@ AXIS = "problems"
 
 # ----------------------------------------------------------------------------- stacking
 
+@functools.partial(_aot.jit, static_argnames=("n", "n_pieces"))  # one kernel, not an eager op per array
 def pad_problem(prob: ProblemArrays, eps: EntryPoints, n: int, n_pieces: int):
     """``(prob, eps)`` padded to ``n`` tasks and ``n_pieces`` spline pieces per task.
 
@@ -98,7 +100,12 @@ def stack_problems(probs: Sequence[ProblemArrays], eps: Sequence[EntryPoints], m
         padded = [(p._replace(collision=p.collision._replace(env=pad_env(p.collision.env, *slots))), e)
                   for p, e in padded]
     padded += [padded[0]] * (-len(padded) % multiple)
-    return jax.tree.map(lambda *xs: jnp.stack(xs), *padded)
+    return _stack(*padded)
+
+
+@_aot.jit
+def _stack(*trees):
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
 
 
 def unstack(tree, p: int, n: int):
@@ -147,7 +154,7 @@ def _rows(idx, P: int):
             lambda full, part: full.at[idx].set(part, mode="drop"), real)
 
 
-@functools.partial(jax.jit, static_argnames=_STATIC)
+@functools.partial(_aot.jit, static_argnames=_STATIC)
 def batched_start(robot, ik_config, objective, orientation, prob: ProblemArrays, eps: EntryPoints, idx, i, dk,
                   ks, state: OrientationState):
     """Start a new Stage-1 step (:func:`start_probes`: the IK discovery) of the problems
@@ -162,7 +169,7 @@ def batched_start(robot, ik_config, objective, orientation, prob: ProblemArrays,
     return put(ks, ks_b), jax.tree.map(put, state, state_b)
 
 
-@functools.partial(jax.jit, static_argnames=_STATIC + ("n_iters",))
+@functools.partial(_aot.jit, static_argnames=_STATIC + ("n_iters",))
 def batched_advance(robot, ik_config, objective, orientation, n_iters: int, prob: ProblemArrays, eps: EntryPoints,
                     idx, i, ks, state: OrientationState):
     """At most ``n_iters`` (static) more Stage-2 iterations of both probes of the problems
@@ -207,15 +214,21 @@ def _gather_index(rows, buckets, P_pad: int) -> jax.Array:
     return jnp.asarray(idx)
 
 
-def _empty_probes(robot, rba: RubberBand, prob, eps):
-    """Zero ``(ks (P, 2), OrientationState (P, 2, ...))`` of the shapes :func:`batched_start` fills."""
+@functools.partial(_aot.jit, static_argnames=_STATIC)
+def _zero_probes(robot, ik_config, objective, orientation, prob, eps):
+    # a kernel, not an eval_shape: its shapes come with the stored executable, untraced
     P = eps.k.shape[0]
-    shapes = jax.eval_shape(jax.vmap(_start_one(robot, rba.ik, rba.objective, rba.orientation)), prob, eps,
+    shapes = jax.eval_shape(jax.vmap(_start_one(robot, ik_config, objective, orientation)), prob, eps,
                             jnp.zeros(P, jnp.int32), jnp.zeros(P, eps.k.dtype))
     return jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
 
 
-@jax.jit
+def _empty_probes(robot, rba: RubberBand, prob, eps):
+    """Zero ``(ks (P, 2), OrientationState (P, 2, ...))`` of the shapes :func:`batched_start` fills."""
+    return _zero_probes(robot, rba.ik, rba.objective, rba.orientation, prob, eps)
+
+
+@_aot.jit
 def _accept_masked(eps, i, probes, j, mask):
     """Problems with ``mask`` take probe ``j`` at entry point ``i``; the others keep theirs."""
     def one(e, i, pr, j, m):
@@ -224,7 +237,7 @@ def _accept_masked(eps, i, probes, j, mask):
     return jax.vmap(one)(eps, i, probes, j, mask)
 
 
-@jax.jit
+@_aot.jit
 def _select(mask, new, old):
     def pick(a, b):
         return jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b)
@@ -232,21 +245,15 @@ def _select(mask, new, old):
     return jax.tree.map(pick, new, old)
 
 
-def exact_costs(objective, prob: ProblemArrays, eps: EntryPoints):
-    """Exact ``(objective, tspace, cspace, time)`` of one problem's tour, each ``()``:
-    the costs of record.  Traceable."""
-    return (tour_cost(prob, eps, objective.pair_cost(prob)), *tour_metrics(prob, eps))
-
-
-@functools.partial(jax.jit, static_argnames=("objective",))
+@functools.partial(_aot.jit, static_argnames=("objective",))
 def batched_costs(objective, prob, eps):
-    """:func:`exact_costs` of every problem: four ``(P,)`` arrays."""
+    """:func:`jaxseq._objective.exact_costs` of every problem: four ``(P,)`` arrays."""
     return jax.vmap(functools.partial(exact_costs, objective))(prob, eps)
 
 
 # ----------------------------------------------------------------------------- Alg. 1: the driver
 
-STAGE2_CHUNK = 4  # Stage-2 iterations per batched call: 4 measured best of 2, 4, 8 on bench_sweep (README)
+STAGE2_CHUNK = 4  # Stage-2 iterations per batched call: the best of 2, 4, 8 on bench_sweep (docs/benchmarks.md)
 
 
 def _kernels(robot, rba: RubberBand, stage2_chunk: int):
@@ -441,14 +448,6 @@ class Driver:
         return out
 
 
-# the jitted functions of a run, bound at import (a test may wrap the module's names to record calls)
-_JITTED = (batched_start, batched_advance, _accept_masked, _select, batched_costs)
-
-
-def _jit_cache_sizes() -> int:
-    return sum(f._cache_size() for f in _JITTED)
-
-
 def compile_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: Sequence[EntryPoints],
                   devices=None, stage2_chunk: int = STAGE2_CHUNK) -> float:
     """Compile :func:`run_batch`'s kernels for these problems' stacked shapes, apart from
@@ -472,15 +471,14 @@ def compile_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: 
         eps = _accept_masked(eps_b, i, Probes(ks, orientation_result(state)), drv.put(jnp.zeros(P, jnp.int32)), mask)
         return jax.block_until_ready((out, batched_costs(rba.objective, drv.prob, _select(mask, eps, eps_b))))
 
-    n_before = _jit_cache_sizes()
+    n_before = compilations()
     t0 = time.perf_counter()
     once()
     t1 = time.perf_counter()
-    if _jit_cache_sizes() == n_before:
+    if compilations() == n_before:
         return 0.0
     once()
-    t2 = time.perf_counter()
-    return max(0.0, (t1 - t0) - (t2 - t1))
+    return compile_excess(t1 - t0, time.perf_counter() - t1, compiled=True)
 
 
 class BatchSnapshot(NamedTuple):

@@ -58,13 +58,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _aot
+
 PairCost = Callable[[jax.Array, jax.Array], jax.Array]
 
 STATUS_OK = 0
 STATUS_EMPTY_LAYER = 1  # some layer has no valid node
 STATUS_NO_FINITE_TOUR = 2  # every tour has an infinite (or NaN) cost
 
-# "auto" runs all_starts directly below this many (start, pair) evaluations (~0.1 s here)
+# "auto" runs all_starts directly below this many (start, pair) evaluations (docs/benchmarks.md)
 # or when the smallest layer is this small: a batch of starts costs one matrix build per
 # layer (~10 ns a pair) plus ~1 ns a pair per start, two relaxed passes ~20 ns a pair.
 _AUTO_DIRECT_PAIRS = 3.0e7
@@ -109,10 +111,9 @@ def _minplus_row(pair_cost: PairCost, V, x_src, x_dst, forward: bool):
     A loop over source nodes, each one's costs to every destination an element-wise
     vector kernel folded into a running minimum over ``(K_dst,)``.  The obvious form, a
     fused broadcast min-reduced over the source axis, makes XLA:CPU emit a scalar
-    reduction loop per output: measured 7.3 ns a pair against 1.8 ns this way (one
-    core, float32, 15 x 2048^2 pairs, CPU time).  8 sources per unrolled iteration
-    measured best (CPU time of the test-B grid DP: 1.30 s at 8, 1.50 s at 16, 1.64 s at
-    32).  The loop stops after the last source with a finite value.
+    reduction loop per output, several times slower; 8 sources per unrolled iteration
+    were best of 8, 16, 32 (docs/benchmarks.md, "Grid DP").  The loop stops after the
+    last source with a finite value.
     """
     K = x_src.shape[0]
     pad = (-K) % _ROWS
@@ -148,7 +149,7 @@ def _step(pair_cost: PairCost, V: jax.Array, x_from: jax.Array, x_to: jax.Array,
     form would recompute every cost once per row, so the matrix is built once (an
     optimisation barrier keeps XLA from fusing it back) and reduced in blocks of
     ``_BLOCK`` from-nodes with element-wise minima over (S, K_to), which XLA:CPU
-    vectorises; measured ~9x faster than the fused reduce for S = 40, K = 544.
+    vectorises, much faster than the fused reduce (docs/benchmarks.md, "Grid DP").
     """
     S = V.shape[0]
     if S == 1:
@@ -368,7 +369,7 @@ def _tour_cost(pair_cost, feats, choice):
     return jnp.sum(_sanitize(pair_cost(x, jnp.roll(x, -1, axis=0))))
 
 
-@functools.partial(jax.jit, static_argnums=0)
+@functools.partial(_aot.jit, static_argnums=0)
 def _jit_forward_bound(pair_cost, feats, valid):
     """Relaxed forward pass + repaired tour: (F, F_close, relaxed min, UB tour, UB)."""
     F, F_close, path = _relaxed_forward(pair_cost, feats, valid)
@@ -376,18 +377,12 @@ def _jit_forward_bound(pair_cost, feats, valid):
     return F, F_close, jnp.min(F_close), choice, ub
 
 
-@functools.partial(jax.jit, static_argnums=0)
+@functools.partial(_aot.jit, static_argnums=0)
 def _jit_lower_bounds(pair_cost, feats, valid, F, F_close):
     return _relaxed_lower_bounds(pair_cost, feats, valid, F, F_close)
 
 
-def _jit_bounds(pair_cost, feats, valid):
-    """(LB (n, K), UB tour (n,), UB) of the prune method (both relaxed passes)."""
-    F, F_close, _, choice, ub = _jit_forward_bound(pair_cost, feats, valid)
-    return _jit_lower_bounds(pair_cost, feats, valid, F, F_close), choice, ub
-
-
-@functools.partial(jax.jit, static_argnums=0)
+@functools.partial(_aot.jit, static_argnums=0)
 def _jit_starts(pair_cost, starts, feats, valid):
     cost, Vs = _cycles_from_starts(pair_cost, starts, feats, valid)
     best = jnp.argmin(cost)
@@ -395,12 +390,12 @@ def _jit_starts(pair_cost, starts, feats, valid):
     return cost[best], choice
 
 
-@functools.partial(jax.jit, static_argnums=0)
+@functools.partial(_aot.jit, static_argnums=0)
 def _jit_layered_dp(pair_cost, feats, valid, home):
     return layered_dp(feats, valid, pair_cost, home)
 
 
-@functools.partial(jax.jit, static_argnums=0)
+@functools.partial(_aot.jit, static_argnums=0)
 def _jit_layered_dp_closed(pair_cost, feats, valid):
     return layered_dp(feats, valid, pair_cost, None)
 

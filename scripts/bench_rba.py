@@ -5,10 +5,10 @@ initial and final costs, wall time of the loop (warm: compile excluded), the Sta
 step's compile time, and the initial solution's time.  Each run is done twice in the
 same process; the second, warm run is the one whose wall time counts.
 
-    python scripts/bench_rba.py [--json out.json] [--cases A:time,B:cspace,...] [--collision on|off|both]
+    python scripts/bench_rba.py [--json out.json] [--cases A:time,B:cspace,...] [--collision on|off|both] [--cache]
                                 [--warm before,fixed,now]
 
-``--collision`` (default ``on``, the config default): the collision check of issue 7
+``--collision`` (default ``on``, the config default): the collision check
 (``[collision]`` defaults: margin 0.01 m, self-collision on, the instance's environment);
 ``both`` runs every case without and with it, for the slowdown.  ``--warm``: Stage 3's warm
 start (:data:`WARM_STARTS`: ``before`` = 3 DLS steps inside the limits, ``fixed`` = 10 steps
@@ -45,13 +45,12 @@ def run_case(test: str, metric: str, collision: bool = True, warm: str = "now") 
     Returns ``{cfg, robot, problem, settings, rba, iterations, cold, warm}``.
     """
     import jaxseq
-    from jaxseq._optimize import OptimizerSettings
 
     fname, iters = CASES[test]
     cfg = jaxseq.load_config(ROOT / "configs" / fname)
     robot = cfg.load_robot()
     problem = cfg.load_problem()
-    settings = OptimizerSettings.from_table(cfg.optimizer, str(cfg.path))
+    settings = cfg.settings()
     rba = settings.rubber_band(metric, cfg.ik_config()._replace(**WARM_STARTS[warm]), cfg.stop)
     rba = dataclasses.replace(rba, max_iterations=iters, max_time_s=float("inf"), rel_tol=0.0)
     coll = dataclasses.replace(cfg.collision, enabled=collision and cfg.collision.enabled)
@@ -71,7 +70,13 @@ def main() -> None:
     ap.add_argument("--collision", choices=("on", "off", "both"), default="on")
     ap.add_argument("--warm", default="now", help=f"comma-separated Stage-3 warm starts of {sorted(WARM_STARTS)} "
                     "(each case is run with each, in this process)")
+    ap.add_argument("--cache", action="store_true", help="the persistent compile cache and the executable store "
+                    "(jaxseq._aot) on, as in `jaxseq run` (JAXSEQ_CACHE_DIR)")
     args = ap.parse_args()
+    if args.cache:
+        from jaxseq.app._cache import setup_compile_cache
+
+        setup_compile_cache()
     modes = {"on": [True], "off": [False], "both": [False, True]}[args.collision]
     import jax
 

@@ -42,3 +42,45 @@ def test_readme_python_example_runs(tmp_path, monkeypatch):
     res = ns["result"]
     assert res.iterations == 30 and res.final["time"] < res.initial["time"]
     assert json.loads((out / "summary.json").read_text())["final"] == res.final
+
+
+# The application side (files, folders, reports, export, render, the CLI) is the package
+# jaxseq.app; the library (every module of jaxseq/ itself) imports none of it.
+
+
+def _imports(path: pathlib.Path) -> set:
+    """The modules ``path`` imports from, absolute (``jaxseq.app._sweep``, ``jaxseq._ik``)."""
+    import ast
+
+    package = ".".join(path.relative_to(ROOT).with_suffix("").parts[:-1])  # jaxseq or jaxseq.app
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom):
+            base = package.rsplit(".", node.level - 1)[0] if node.level > 1 else package
+            mod = node.module if node.level == 0 else ".".join(filter(None, [base, node.module]))
+            out |= {f"{mod}.{a.name}" for a in node.names} if node.module is None or node.level == 0 and mod == "jaxseq" else {mod}
+        elif isinstance(node, ast.Import):
+            out |= {a.name for a in node.names}
+    return {m for m in out if m == "jaxseq" or m.startswith("jaxseq.")}
+
+
+def test_the_library_imports_no_application_module():
+    for path in sorted((ROOT / "jaxseq").glob("*.py")):
+        if path.name == "__main__.py":  # `python -m jaxseq` is the command itself
+            continue
+        bad = {m for m in _imports(path) if m.startswith("jaxseq.app")}
+        assert not bad, (path.name, bad)
+
+
+def test_the_cli_takes_library_names_from_the_public_api():
+    """``jaxseq/app/cli.py`` reaches the library only through ``jaxseq``'s public names (its own
+    application modules it imports directly), and every public name resolves."""
+    import jaxseq
+
+    library = {m for m in _imports(ROOT / "jaxseq" / "app" / "cli.py") if not m.startswith("jaxseq.app")} - {"jaxseq"}
+    private = {m for m in library if m.split(".")[-1].startswith("_") or m.removeprefix("jaxseq.").count(".")}
+    assert not private, private
+    assert {m.split(".")[-1] for m in library} <= set(jaxseq.__all__) | {"reference"}, library
+    assert sorted(jaxseq.__all__) == sorted(jaxseq._EXPORTS)
+    for name in jaxseq.__all__:
+        assert getattr(jaxseq, name) is not None, name

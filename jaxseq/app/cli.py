@@ -26,14 +26,14 @@ def _default_config() -> pathlib.Path:
     here = pathlib.Path.cwd() / DEFAULT_CONFIG
     if here.is_file():
         return here
-    repo = pathlib.Path(__file__).resolve().parents[1] / DEFAULT_CONFIG
+    repo = pathlib.Path(__file__).resolve().parents[2] / DEFAULT_CONFIG
     if repo.is_file():
         return repo
     raise FileNotFoundError(f"{DEFAULT_CONFIG}: no default config here or in the jaxseq checkout; pass CONFIG")
 
 
 def _setup_jax() -> None:
-    from jaxseq._cache import setup_compile_cache
+    from jaxseq.app._cache import setup_compile_cache
 
     setup_compile_cache()  # a second `jaxseq run` reuses the compiled kernels instead of compiling again
 
@@ -64,7 +64,7 @@ def _progress(total: int, phases):
 
 
 def _note_removed(out, removed) -> None:
-    from jaxseq._outdir import removed_note
+    from jaxseq.app._outdir import removed_note
 
     note = removed_note(out, removed)
     if note:
@@ -73,7 +73,7 @@ def _note_removed(out, removed) -> None:
 
 def _claimed(*folders):
     """Check and lock every output folder of a command before it computes anything."""
-    from jaxseq._outdir import claim_output
+    from jaxseq.app._outdir import claim_output
 
     stack = contextlib.ExitStack()
     try:
@@ -86,10 +86,10 @@ def _claimed(*folders):
 
 
 def _run_one(cfg, robot, problem, settings, out, phases, engine="jax"):
-    from jaxseq._optimize import optimize
-    from jaxseq._reference_engine import optimize_reference
+    from jaxseq import optimize
+    from jaxseq.app._reference_engine import optimize_reference
 
-    rba = settings.rubber_band(cfg.metric, cfg.ik_config(), cfg.stop)
+    rba = cfg.rubber_band(settings)
     total = rba.max_iterations if rba.max_iterations < 10**9 else None
     phases.say(f"{problem.name} ({len(problem.task_names)} tasks), objective {rba.objective.describe()}, "
                f"pipeline {settings.pipeline}" + (", engine jaxseq.reference" if engine == "reference" else ""))
@@ -107,21 +107,22 @@ def _run_one(cfg, robot, problem, settings, out, phases, engine="jax"):
 
 
 def _print_deviations(res) -> None:
-    """The paper start's tasks off the window middle (issue 14, README), one line each."""
+    """The paper start's tasks off the window middle (README), one line each."""
     for d in res.start_deviations:
         print(f"{res.pipeline} pipeline, paper start off the window middle: {d.describe()}")
 
 
 def _write(res, robot, out, title, phases, extra=None, include_2pi=None):
-    from jaxseq._report import final_branch_check, result_files, write_outputs
+    import jaxseq
+    from jaxseq.app._report import final_branch_check
 
+    removed = []
     with phases("validation and outputs", f"(FK, limits, clearance by MuJoCo; summary, plots -> {out})"):
         if include_2pi is not None:  # the final tour's branches against the closed form (README)
             extra = {**(extra or {}), "branch_check": final_branch_check(res, robot, include_2pi)}
-        files = result_files(res, robot, title, extra=extra)
-        if phases.profile is not None:  # --profile: the breakdown up to here, beside the results
-            files["profile.json"] = phases.profile.json()
-        removed = write_outputs(out, files, keep=())
+        # --profile: the breakdown up to here, beside the results
+        profile = {} if phases.profile is None else {"profile.json": phases.profile.json}
+        jaxseq.write_run(res, out, robot, title, summary_extra=extra, extra_files=profile, on_removed=removed.extend)
     _note_removed(out, removed)
 
 
@@ -141,11 +142,10 @@ def _load(args, config):
 
 
 def cmd_run(args) -> int:
-    from jaxseq._config import ConfigError
-    from jaxseq._optimize import OptimizerSettings
+    from jaxseq import ConfigError
 
     cfg, robot, problem = _load(args, args.config or _default_config())
-    settings = OptimizerSettings.from_table(cfg.optimizer, str(cfg.path))
+    settings = cfg.settings()
     out = pathlib.Path(args.out) if args.out else cfg.output_dir
     if args.reference and args.compare:
         raise ConfigError("--reference with --compare: jaxseq.reference does not implement the jaxseq pipeline")
@@ -154,9 +154,8 @@ def cmd_run(args) -> int:
 
 
 def _run_claimed(args, cfg, robot, problem, settings, out) -> int:
-    from jaxseq._optimize import OptimizerSettings
-    from jaxseq._report import iterations_line, table_compare, table_one
-    from jaxseq._rubber_band import Status
+    from jaxseq import Status, optimizer_settings
+    from jaxseq.app._report import iterations_line, table_compare, table_one
 
     if args.compare:
         paper_table = {k: v for k, v in cfg.optimizer.items() if k in _PAPER_KEYS}
@@ -164,7 +163,7 @@ def _run_claimed(args, cfg, robot, problem, settings, out) -> int:
         jaxseq_table = {**cfg.optimizer, "pipeline": "jaxseq"}
         runs = {}
         for name, table in (("paper", paper_table), ("jaxseq", jaxseq_table)):
-            s = OptimizerSettings.from_table(table, str(cfg.path))
+            s = optimizer_settings(table, cfg.path)
             runs[name] = _run_one(cfg, robot, problem, s, out / name, args.phases)
             if runs[name].status is Status.INTERRUPTED:
                 return 130
@@ -203,11 +202,11 @@ def _collision_line(res) -> str:
 
 
 def cmd_init(args) -> int:
-    from jaxseq._optimize import OptimizerSettings, optimize
+    from jaxseq import optimize
 
     cfg, robot, problem = _load(args, args.config)
-    settings = OptimizerSettings.from_table(cfg.optimizer, str(cfg.path))
-    rba = settings.rubber_band(cfg.metric, cfg.ik_config(), cfg.stop)
+    settings = cfg.settings()
+    rba = cfg.rubber_band(settings)
     import dataclasses
 
     out = pathlib.Path(args.out) if args.out else cfg.output_dir.with_name(cfg.output_dir.name + "_init")
@@ -226,7 +225,8 @@ def cmd_init(args) -> int:
 
 
 def cmd_sweep(args) -> int:
-    from jaxseq._sweep import CHECKPOINT, load_sweep, run_sweep, table
+    from jaxseq import load_sweep, run_sweep
+    from jaxseq.app._sweep import CHECKPOINT, table
 
     sweep = load_sweep(args.config)
     out = pathlib.Path(args.out) if args.out else sweep.output_dir
@@ -250,7 +250,8 @@ def cmd_sweep(args) -> int:
     return 0
 
 
-def main(argv=None) -> int:
+def _parser() -> argparse.ArgumentParser:
+    """Every subcommand's arguments (each with its ``fn``)."""
     ap = argparse.ArgumentParser(prog="jaxseq", description="Improve robotic task sequences with freedom of execution.")
     sub = ap.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="optimise an experiment (default: configs/default.toml, test B, time)")
@@ -272,12 +273,12 @@ def main(argv=None) -> int:
     i.add_argument("--out", help="output folder")
     i.set_defaults(fn=cmd_init)
     w = sub.add_parser("sweep", help="run a grid of experiments (windows, tool, metric, instance, seed) as batches")
-    w.add_argument("config", help="sweep TOML file (schema: jaxseq/_sweep.py)")
+    w.add_argument("config", help="sweep TOML file (schema: jaxseq/app/_sweep.py)")
     w.add_argument("--out", help="output folder (default: the sweep's output.dir)")
     w.add_argument("--fresh", action="store_true", help="ignore an existing checkpoint and start over")
     w.add_argument("--quiet", action="store_true", help="no progress bars")
     w.set_defaults(fn=cmd_sweep)
-    from jaxseq._export import EXPORT_DESCRIPTION, EXPORT_HELP, FORMATS, run_cli
+    from jaxseq.app._export import EXPORT_DESCRIPTION, EXPORT_HELP, FORMATS, run_cli
 
     x = sub.add_parser("export", help=EXPORT_HELP, description=EXPORT_DESCRIPTION)
     x.add_argument("run_dir", help="output folder of `jaxseq run` (holds summary.json)")
@@ -285,8 +286,8 @@ def main(argv=None) -> int:
                    help="krl: KUKA .src/.dat pair; csv: joint_targets.csv")
     x.add_argument("--out", help="folder to write into (default: RUN_DIR)")
     x.set_defaults(fn=run_cli)
-    from jaxseq._render import RENDER_HELP
-    from jaxseq._render import run_cli as render_cli
+    from jaxseq.app._render import RENDER_HELP
+    from jaxseq.app._render import run_cli as render_cli
 
     g = sub.add_parser("render", help=RENDER_HELP, description=RENDER_HELP)
     g.add_argument("run_dir", help="output folder of `jaxseq run` (holds summary.json)")
@@ -296,37 +297,36 @@ def main(argv=None) -> int:
     g.add_argument("--frames", type=int, default=10, help="animation frames per PTP move")
     g.add_argument("--no-animation", action="store_true", help="contact sheet only")
     g.set_defaults(fn=render_cli)
-    from jaxseq._part import CONTOURS_DESCRIPTION, CONTOURS_HELP, add_arguments
-    from jaxseq._part import run_cli as contours_cli
+    from jaxseq.app._part import CONTOURS_DESCRIPTION, CONTOURS_HELP, add_arguments
+    from jaxseq.app._part import run_cli as contours_cli
 
     c = sub.add_parser("contours", help=CONTOURS_HELP, description=CONTOURS_DESCRIPTION)
     add_arguments(c)
     c.set_defaults(fn=contours_cli)
-    from jaxseq._warmup import WARMUP_HELP, add_arguments as warmup_arguments, run_cli as warmup_cli
+    from jaxseq.app._warmup import WARMUP_HELP, add_arguments as warmup_arguments, run_cli as warmup_cli
 
     u = sub.add_parser("warmup", help=WARMUP_HELP, description=WARMUP_HELP)
     warmup_arguments(u)
     u.set_defaults(fn=warmup_cli)
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
     profile = None
     if getattr(args, "profile", False):
-        from jaxseq._profile import Profile, process_start
+        from jaxseq.app._profile import Profile, process_start
 
         profile = Profile(process_start()).start()
-    from jaxseq._phases import Phases, stderr_phases
+    from jaxseq import Phases
 
     # run and init announce their phases on stderr; the one clock starts here
     timed = args.command in ("run", "init")
-    args.phases = stderr_phases(getattr(args, "quiet", False)) if timed else Phases()
+    args.phases = Phases(None if getattr(args, "quiet", False) else sys.stderr) if timed else Phases()
     args.phases.profile = profile  # --profile: the same phases, split into trace / compile / cache load
     if not timed:  # run and init set jax up inside their phase "startup"
         _setup_jax()
-    from jaxseq._config import ConfigError
-    from jaxseq._outdir import OutputError
-    from jaxseq._problem import ProblemError
-    from jaxseq._render import RenderError
-    from jaxseq._report import ResultError
-    from jaxseq._robot import ModelError
+    from jaxseq import ConfigError, ModelError, OutputError, ProblemError, RenderError, ResultError
 
     try:
         rc = args.fn(args)

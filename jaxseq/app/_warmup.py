@@ -5,10 +5,11 @@ contours), pipeline and collision setting, one short run (one sweep of the rubbe
 of a seeded random instance whose contours fall in the first point bucket
 (:data:`jaxseq._buckets.PIECE_BUCKETS`) compiles every kernel a run of that shape needs:
 the initial solution's IK batches, the rubber band's Stage-1 step, its metrics and the
-validation.  A later ``jaxseq run`` on an instance in those buckets then loads its
-executables from the cache (it still traces them: tracing is per process).  The grid DP
-and the polish of the jaxseq pipeline are compiled for the exact bucket sizes only, so an
-instance of another size recompiles those.
+validation.  Every kernel's executable also goes to the store of :mod:`jaxseq._aot`, so
+a later ``jaxseq run`` on an instance in those buckets loads them without tracing or
+compiling.  The initial solution's layered DP, the grid DP and the polish of the jaxseq
+pipeline are shaped by the exact task count, so an instance of another size traces and
+compiles those.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ WARMUP_HELP = "compile the kernels of the shipped shape buckets into the persist
 
 
 def add_arguments(p) -> None:
-    from ._buckets import TASK_BUCKETS
+    from .._buckets import TASK_BUCKETS
 
     p.add_argument("--tasks", type=int, nargs="+", default=list(TASK_BUCKETS[:3]),
                    help=f"task buckets to compile (default {' '.join(map(str, TASK_BUCKETS[:3]))})")
@@ -54,11 +55,11 @@ dir = "{inst.parent / 'out'}"
 
 
 def run_cli(args) -> int:
-    from ._buckets import bucket
+    from .._buckets import bucket
     from ._cache import cache_dir
     from ._config import load_config
-    from ._optimize import optimize
-    from ._random_instances import random_instance, write_instance
+    from .._optimize import optimize
+    from .._random_instances import random_instance, write_instance
 
     t0 = time.perf_counter()
     robot = None

@@ -1,0 +1,315 @@
+"""Compiled kernels stored ahead of time, so that a fresh process neither traces nor compiles them.
+
+The persistent compile cache (:mod:`jaxseq.app._cache`) serves XLA's compilation, but a fresh
+process still traces and lowers every kernel before it can ask the cache, and for the
+Stage-1 step (Stage 2 and 3 with the IK and collision kernels inlined) that tracing costs
+far more than the cache load.  :func:`jit` is ``jax.jit`` plus a store of serialized
+executables (``jax.experimental.serialize_executable``) keyed by what is known *before*
+tracing: this module's :func:`environment` (jax, jaxlib and the libraries a trace reads,
+their versions; the backend and its devices; the jax settings that change a trace; the
+hash of every jaxseq source file), the function's name, its static arguments' values
+(:func:`fingerprint`) and the shapes, dtypes and devices of its array arguments.  Any
+change to the code, a static setting or a shape gives another key, so an entry can only
+be loaded by the code that wrote it.
+
+A call with a key the process has seen runs the loaded executable directly (one
+dictionary look-up more than ``jax.jit``); a new key loads it from
+``<compile cache dir>/aot/<key>.bin``, or else traces and compiles it, loads its serialized
+form back and runs that, and only then writes it there (an executable XLA:CPU loaded from the
+persistent compile cache serializes without its functions, so this compilation bypasses
+that cache).  The store is on exactly when jax's persistent cache is
+(:func:`jaxseq.app._cache.setup_compile_cache`; ``JAXSEQ_AOT=0`` turns it off alone).  Calls
+inside another trace, with arguments spread over several devices, or whose executable
+cannot be serialized go to the plain ``jax.jit``; results are the same executable's either
+way.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import inspect
+import os
+import pathlib
+import pickle
+import sys
+import tempfile
+from typing import Any, Callable, Optional
+
+import jax
+import numpy as np
+
+_FORMAT = 1  # bump when the entry layout changes
+_LIBRARIES = ("jax", "jaxlib", "numpy", "mujoco", "mujoco-mjx", "optax")
+_CONFIG = ("jax_enable_x64", "jax_numpy_dtype_promotion", "jax_default_matmul_precision",
+           "jax_default_prng_impl", "jax_threefry_partitionable", "jax_numpy_rank_promotion")
+_stats = {"memo": 0, "loaded": 0, "stored": 0, "plain": 0}
+
+
+def stats() -> dict:
+    """This process's counts: calls served from memory, entries loaded, entries written,
+    calls that went to the plain ``jax.jit``."""
+    return dict(_stats)
+
+
+@functools.lru_cache(maxsize=1)
+def _source_hash() -> str:
+    """Hash of every file of the jaxseq package (sources and assets)."""
+    root = pathlib.Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*")):
+        if p.is_file() and p.suffix in (".py", ".xml", ".stl", ".obj", ".json", ".toml") and "__pycache__" not in p.parts:
+            h.update(str(p.relative_to(root)).encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def _cpu_flags() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next((ln for ln in f if ln.startswith(("flags", "Features"))), "")
+    except OSError:
+        return ""
+
+
+@functools.lru_cache(maxsize=1)
+def environment() -> str:
+    """Everything outside a kernel's own arguments that its executable depends on."""
+    from importlib import metadata
+
+    versions = []
+    for lib in _LIBRARIES:
+        try:
+            versions.append((lib, metadata.version(lib)))
+        except metadata.PackageNotFoundError:
+            versions.append((lib, None))
+    dev = jax.devices()[0]
+    parts = (_FORMAT, sys.version, versions, dev.platform, dev.client.platform_version, dev.device_kind,
+             jax.device_count(), [(k, str(getattr(jax.config, k, None))) for k in _CONFIG],
+             os.environ.get("XLA_FLAGS", ""), _cpu_flags(), _source_hash())
+    return hashlib.sha256(repr(parts).encode()).hexdigest()
+
+
+def fingerprint(x) -> str:
+    """A value's text for the key: equal for equal static arguments across processes.
+    Raises TypeError for values without one (then the call is not stored)."""
+    key = getattr(x, "_key", None)  # jaxseq.Robot: its value (model file hash and limits)
+    if key is not None and type(x).__name__ == "Robot":
+        return "Robot" + fingerprint(key)
+    if x is None or isinstance(x, (bool, int, float, str, bytes)):
+        return repr(x)
+    if isinstance(x, np.ndarray):
+        return f"nd{x.dtype}{x.shape}" + hashlib.sha256(np.ascontiguousarray(x).tobytes()).hexdigest()
+    if isinstance(x, np.generic):
+        return repr(x.item()) + str(x.dtype)
+    if isinstance(x, tuple):  # NamedTuple settings: their type and fields
+        name = type(x).__qualname__ if hasattr(x, "_fields") else "tuple"
+        return name + "(" + ",".join(fingerprint(v) for v in x) + ")"
+    if isinstance(x, frozenset):
+        return "frozenset(" + ",".join(sorted(fingerprint(v) for v in x)) + ")"
+    import dataclasses
+
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return type(x).__qualname__ + "(" + ",".join(
+            f"{f.name}={fingerprint(getattr(x, f.name))}" for f in dataclasses.fields(x)) + ")"
+    raise TypeError(f"no fingerprint for {type(x).__qualname__}")
+
+
+_STORE: list = []  # [folder or None], settled on the first kernel call (as jax settles its cache)
+
+
+def store_dir() -> Optional[pathlib.Path]:
+    """The folder of stored executables, None while the store is off: ``aot/`` in jax's
+    persistent cache folder, read on the first call of a kernel (:func:`reset` reads again)."""
+    if not _STORE:
+        d = jax.config.jax_compilation_cache_dir
+        _STORE.append(pathlib.Path(d) / "aot" if d and os.environ.get("JAXSEQ_AOT", "1") != "0" else None)
+    return _STORE[0]
+
+
+def reset() -> None:
+    """Forget the store folder and every executable this process has loaded."""
+    _STORE.clear()
+    for f in _ALL:
+        f._memo.clear()
+
+
+def _aval(x):
+    """``(shape, dtype, weak_type, device id)`` of one argument for the stored key."""
+    if isinstance(x, jax.Array):
+        devs = x.sharding.device_set
+        if len(devs) != 1:
+            raise _Plain
+        return (x.shape, x.dtype, x.weak_type, next(iter(devs)).id)
+    a = jax.api_util.shaped_abstractify(x)
+    return (a.shape, a.dtype, a.weak_type, None)
+
+
+_ARRAY: list = []  # the concrete jax.Array type, found on the first call (not at import: no backend yet)
+
+
+def _signature(leaves) -> tuple:
+    """What the in-process memo tells calls apart by: per leaf its abstract value (shape,
+    dtype, weak type); raises :class:`_Plain` for a tracer."""
+    if not _ARRAY:
+        _ARRAY.append(type(jax.numpy.zeros(())))
+    array = _ARRAY[0]
+    out = []
+    for x in leaves:
+        if type(x) is array:  # its placement is checked by the executable's call (see __call__)
+            out.append(x.aval)
+        elif isinstance(x, jax.core.Tracer):
+            raise _Plain
+        else:
+            out.append(jax.api_util.shaped_abstractify(x))
+    return tuple(out)
+
+
+class _Plain(Exception):
+    """This call goes to the plain ``jax.jit``."""
+
+
+_ALL: list = []  # every AotJit, for reset()
+_NO_KEY = object()  # memo value of calls that go to the plain jax.jit
+
+
+class AotJit:
+    """``jax.jit(fun, static_argnames=...)`` with the executable store of this module."""
+
+    def __init__(self, fun: Callable, static_argnames=(), static_argnums=()):
+        self._fun = fun
+        self._sig = inspect.signature(fun)
+        names = list(self._sig.parameters)
+        static = set(static_argnames if not isinstance(static_argnames, str) else (static_argnames,))
+        static |= {names[i] for i in ((static_argnums,) if isinstance(static_argnums, int) else static_argnums)}
+        self._static = frozenset(static)
+        self._static_pos = frozenset(i for i, n in enumerate(names) if n in static)
+        self._jit = jax.jit(fun, static_argnames=tuple(sorted(static)))
+        self._name = f"{fun.__module__}.{fun.__qualname__}"
+        self._memo: dict = {}
+        _ALL.append(self)
+        functools.update_wrapper(self, fun)
+
+    # what jax.jit offers that callers here use
+    def lower(self, *args, **kwargs):
+        return self._jit.lower(*args, **kwargs)
+
+    def trace(self, *args, **kwargs):
+        return self._jit.trace(*args, **kwargs)
+
+    def _cache_size(self) -> int:
+        return self._jit._cache_size() + len(self._memo)
+
+    def clear_cache(self) -> None:
+        self._memo.clear()
+        self._jit.clear_cache()
+
+    def __get__(self, obj, objtype=None):  # a plain function in a class body stays unbound
+        return self
+
+    def __call__(self, *args, **kwargs):
+        if store_dir() is None:
+            return self._jit(*args, **kwargs)
+        sp = self._static_pos
+        try:
+            pos = tuple(a for i, a in enumerate(args) if i not in sp)
+            if kwargs:
+                kw = {k: v for k, v in kwargs.items() if k not in self._static}
+                skw = tuple(sorted((k, v) for k, v in kwargs.items() if k in self._static))
+            else:
+                kw, skw = kwargs, ()
+            leaves, tree = jax.tree.flatten((pos, kw))
+            memo_key = (len(args), tuple(a for i, a in enumerate(args) if i in sp), skw, tree, _signature(leaves))
+            compiled = self._memo.get(memo_key)
+            if compiled is _NO_KEY:
+                _stats["plain"] += 1
+                return self._jit(*args, **kwargs)
+            if compiled is not None:
+                _stats["memo"] += 1
+                try:
+                    return compiled(*pos, **kw)
+                except ValueError:  # arguments placed elsewhere (sharded, another device): refused before running
+                    _stats["plain"] += 1
+                    return self._jit(*args, **kwargs)
+        except (_Plain, TypeError):  # a tracer, an unhashable static argument
+            _stats["plain"] += 1
+            return self._jit(*args, **kwargs)
+        try:
+            bound = self._sig.bind(*args, **kwargs)
+            key = self._key(bound)
+        except (_Plain, TypeError):  # spread over devices, a static argument without a fingerprint
+            self._memo[memo_key] = _NO_KEY
+            _stats["plain"] += 1
+            return self._jit(*args, **kwargs)
+        compiled, out = self._first_call(store_dir() / f"{key}.bin", bound, pos, kw)
+        self._memo[memo_key] = compiled
+        return out
+
+    def _key(self, bound) -> str:
+        """The stored entry's name: a hash of everything the executable depends on."""
+        static = [(n, fingerprint(v)) for n, v in bound.arguments.items() if n in self._static]
+        pos = tuple(v for i, v in enumerate(bound.args) if i not in self._static_pos)
+        kw = {n: v for n, v in bound.kwargs.items() if n not in self._static}
+        leaves, tree = jax.tree.flatten((pos, kw))
+        avals = [(s, str(d), w, dev) for s, d, w, dev in map(_aval, leaves)]
+        parts = (environment(), self._name, static, str(tree), avals)
+        return hashlib.sha256(repr(parts).encode()).hexdigest()
+
+    def _first_call(self, path: pathlib.Path, bound, pos, kw):
+        """``(executable, its output)`` for a key new to this process: the stored entry at
+        ``path``, else a fresh compilation, stored only once its serialized form has been
+        loaded back and has run this call (so a stored entry is always a whole one)."""
+        from jax.experimental import serialize_executable as se
+
+        if path.is_file():
+            try:
+                with open(path, "rb") as f:
+                    name, blob, in_tree, out_tree = pickle.load(f)
+                if name == self._name:
+                    compiled = se.deserialize_and_load(blob, in_tree, out_tree)
+                    out = compiled(*pos, **kw)
+                    _stats["loaded"] += 1
+                    return compiled, out
+            except Exception:  # a torn or foreign entry: compiled again and replaced below
+                pass
+        compiled = _fresh_compile(self._jit.lower(*bound.args, **bound.kwargs))
+        try:
+            blob, in_tree, out_tree = se.serialize(compiled)
+            loaded = se.deserialize_and_load(blob, in_tree, out_tree)
+            out = loaded(*pos, **kw)
+        except Exception:  # not serializable, or its reload does not run: this process only
+            return compiled, compiled(*pos, **kw)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp_")
+            with os.fdopen(fd, "wb") as f:
+                pickle.dump((self._name, blob, in_tree, out_tree), f)
+            os.replace(tmp, path)  # atomic: a concurrent reader sees the whole entry or none
+            _stats["stored"] += 1
+        except OSError:
+            pass
+        return loaded, out
+
+
+def _fresh_compile(lowered):
+    """``lowered.compile()`` by XLA itself, never from the persistent cache: an executable
+    loaded from that cache serializes without its compiled functions on XLA:CPU (its
+    reload fails to run), a freshly compiled one whole."""
+    from jax._src import compilation_cache as cc
+
+    was = jax.config.jax_enable_compilation_cache
+    jax.config.update("jax_enable_compilation_cache", False)
+    cc.reset_cache()
+    try:
+        return lowered.compile()
+    finally:
+        jax.config.update("jax_enable_compilation_cache", was)
+        cc.reset_cache()
+
+
+def jit(fun: Optional[Callable] = None, *, static_argnames=(), static_argnums=()) -> Any:
+    """``jax.jit`` with the executable store; use as ``@jit`` or
+    ``@functools.partial(jit, static_argnames=(...))``."""
+    if fun is None:
+        return functools.partial(jit, static_argnames=static_argnames, static_argnums=static_argnums)
+    return AotJit(fun, static_argnames, static_argnums)
