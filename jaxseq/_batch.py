@@ -84,17 +84,24 @@ def pad_problem(prob: ProblemArrays, eps: EntryPoints, n: int, n_pieces: int):
     return prob._replace(tasks=t), jax.tree.map(lambda x: _repeat_last(x, n), eps)
 
 
-def stack_problems(probs: Sequence[ProblemArrays], eps: Sequence[EntryPoints], multiple: int = 1):
+def stack_sizes(probs: Sequence[ProblemArrays]) -> tuple:
+    """``(tasks, pieces, box slots, cylinder slots)``: the padded sizes of a stack of ``probs``."""
+    env = [p.collision.env for p in probs if p.collision is not None]
+    return (max(int(p.tasks.coeffs.shape[0]) for p in probs), max(int(p.tasks.coeffs.shape[1]) for p in probs),
+            *(max((int(getattr(e, f).shape[0]) for e in env), default=0) for f in ("box_p", "cyl_p")))
+
+
+def stack_problems(probs: Sequence[ProblemArrays], eps: Sequence[EntryPoints], multiple: int = 1, sizes=None):
     """Pad and stack problems along a new leading axis of length ``P_pad``.
 
     ``P_pad`` is ``len(probs)`` rounded up to ``multiple`` (the device count); the
-    extra rows are copies of problem 0.  Returns ``(prob (P_pad, ...), eps (P_pad, ...))``.
+    extra rows are copies of problem 0.  ``sizes``: :func:`stack_sizes` to pad to
+    (default those of ``probs``; a process of a multi-process batch passes the
+    global ones).  Returns ``(prob (P_pad, ...), eps (P_pad, ...))``.
     """
-    n = max(int(p.tasks.coeffs.shape[0]) for p in probs)
-    pieces = max(int(p.tasks.coeffs.shape[1]) for p in probs)
+    n, pieces, *slots = stack_sizes(probs) if sizes is None else sizes
     padded = [pad_problem(p, e, n, pieces) for p, e in zip(probs, eps)]
     if padded[0][0].collision is not None:  # environments of different sizes: pad to common slot counts
-        slots = [max(int(getattr(p.collision.env, f).shape[0]) for p, _ in padded) for f in ("box_p", "cyl_p")]
         padded = [(p._replace(collision=p.collision._replace(env=pad_env(p.collision.env, *slots))), e)
                   for p, e in padded]
     padded += [padded[0]] * (-len(padded) % multiple)
@@ -303,6 +310,9 @@ class Driver:
       cost of record (:meth:`RubberBand.advance`), else the old tour is kept.
 
     Hyper-parameters and static shapes only; the state is a :class:`DriverState`.
+    ``get``, ``index`` and ``clock`` are how it reads device results to the host, places
+    a gather index and reads the time: a multi-process batch
+    (:mod:`jaxseq._distributed`) replaces them so that every process reads the same.
     """
 
     robot: object
@@ -313,6 +323,10 @@ class Driver:
     buckets: tuple  # row counts of the gathered calls (_buckets)
     start_kernel: Callable
     advance_kernel: Callable
+    get: Callable = jax.device_get  # device tree -> host NumPy tree
+    index: Callable = lambda idx: idx  # a gather index of _rows, placed for the kernels
+    clock: Callable = time.perf_counter
+    multi_process: bool = False  # rows on several processes: Ctrl-C cannot save (see run_batch)
 
     @classmethod
     def create(cls, robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: Sequence[EntryPoints],
@@ -335,20 +349,20 @@ class Driver:
              elapsed_s: float = 0.0) -> DriverState:
         """The state before the first round: each problem's initial exact costs, or the
         booked ``states`` of a snapshot whose loop had run ``elapsed_s``."""
-        t0 = time.perf_counter()
         if states is None:
-            c = np.asarray(jax.device_get(batched_costs(self.rba.objective, self.prob, eps)), np.float64)  # (4, P_pad)
+            c = np.asarray(self.get(batched_costs(self.rba.objective, self.prob, eps)), np.float64)  # (4, P_pad)
+            t0 = self.clock()
             states = [self.rba.init_from_row(None, HistoryRow(0, -1, *map(float, c[:, p]), 0.0, False), t0)
                       for p in range(len(self.n_real))]
             t_start = t0
         else:
-            t_start = t0 - elapsed_s
+            t_start = self.clock() - elapsed_s
             states = [s._replace(eps=None, t_start=t_start) for s in states]
         return DriverState(eps, None, None, tuple(Lane(s, n) for s, n in zip(states, self.n_real)), t_start)
 
     def begin(self, ds: DriverState) -> DriverState:
         """Problems between iterations stop (their status recorded) or begin their next."""
-        now = time.perf_counter()
+        now = self.clock()
         lanes = []
         for lane in ds.lanes:
             if not lane.mid:
@@ -365,8 +379,8 @@ class Driver:
         return any(lane.mid for lane in ds.lanes)
 
     def _rows(self, lanes, flag: str) -> jax.Array:
-        return _gather_index(np.array([p for p, lane in enumerate(lanes) if getattr(lane, flag)], np.int64),
-                             self.buckets, self.P_pad)
+        return self.index(_gather_index(np.array([p for p, lane in enumerate(lanes) if getattr(lane, flag)],
+                                                 np.int64), self.buckets, self.P_pad))
 
     def _padded(self, values, fill, dtype):
         return self.put(jnp.asarray(np.array(list(values) + [fill] * (self.P_pad - len(values)), dtype)))
@@ -385,7 +399,7 @@ class Driver:
             ks, probes = self.start_kernel(self.prob, ds.eps, self._rows(lanes, "need_start"), i, dk, ks, probes)
             lanes = [lane._replace(need_start=False) for lane in lanes]
         probes, done2 = self.advance_kernel(self.prob, ds.eps, self._rows(lanes, "mid"), i, ks, probes)
-        done2, costs, iters, n_rem = jax.device_get((done2, probes.choice.cost, probes.it, probes.removed))
+        done2, costs, iters, n_rem = self.get((done2, probes.choice.cost, probes.it, probes.removed))
         decided = {}  # problem -> (accepted, probe)
         for p, lane in enumerate(lanes):
             if not (lane.mid and done2[p].all()):
@@ -410,8 +424,8 @@ class Driver:
         eps_acc, new_costs = ds.eps, None
         if accept.any():
             eps_acc = _accept_masked(ds.eps, i, probes, self.put(jnp.asarray(j)), self.put(jnp.asarray(accept)))
-            new_costs = np.asarray(jax.device_get(batched_costs(self.rba.objective, self.prob, eps_acc)), np.float64)
-        wall = time.perf_counter() - ds.t_start
+            new_costs = np.asarray(self.get(batched_costs(self.rba.objective, self.prob, eps_acc)), np.float64)
+        wall = self.clock() - ds.t_start
         keep = np.zeros(self.P_pad, bool)
         for p in decided:
             lane = lanes[p]
@@ -423,15 +437,15 @@ class Driver:
         return eps, lanes
 
     def snapshot(self, ds: DriverState) -> "BatchSnapshot":
-        eps_np = jax.device_get(ds.eps)
+        eps_np = self.get(ds.eps)
         return BatchSnapshot(tuple(unstack(eps_np, p, n) for p, n in enumerate(self.n_real)),
-                             tuple(lane.state for lane in ds.lanes), time.perf_counter() - ds.t_start)
+                             tuple(lane.state for lane in ds.lanes), self.clock() - ds.t_start)
 
     def finish(self, ds: DriverState, interrupted: bool) -> list:
         """The final :class:`RBAState` per problem, its entry points unstacked; problems still
         running when ``interrupted`` are INTERRUPTED."""
-        now = time.perf_counter()
-        eps_np = jax.device_get(ds.eps)
+        eps_np = self.get(ds.eps)
+        now = self.clock()
         out = []
         for p, lane in enumerate(ds.lanes):
             status = self.rba.terminate(lane.state, now)
@@ -450,13 +464,13 @@ def _jit_cache_sizes() -> int:
 
 
 def compile_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: Sequence[EntryPoints],
-                  devices=None, stage2_chunk: int = STAGE2_CHUNK) -> float:
+                  devices=None, stage2_chunk: int = STAGE2_CHUNK, make_driver: Optional[Callable] = None) -> float:
     """Compile :func:`run_batch`'s kernels for these problems' stacked shapes, apart from
     the run; returns the seconds spent (a warm-up of every kernel and start bucket,
     minus a second, compiled pass), 0 when everything was compiled already.  A later
     :func:`run_batch` on the same shapes, devices and ``stage2_chunk`` then starts
-    compiled."""
-    drv, eps_b = Driver.create(robot, rba, probs, eps0, devices, stage2_chunk)
+    compiled.  ``make_driver``: as :func:`run_batch`'s."""
+    drv, eps_b = (make_driver or Driver.create)(robot, rba, probs, eps0, devices, stage2_chunk)
     P = drv.P_pad
     i = drv.put(jnp.zeros(P, jnp.int32))
     dk = drv.put(jnp.full(P, 0.5, eps_b.k.dtype))
@@ -466,7 +480,7 @@ def compile_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: 
     def once():
         out = []
         for b in drv.buckets:
-            none = jnp.full(b, P, jnp.int32)  # every row padding: compiles the bucket, changes nothing
+            none = drv.index(jnp.full(b, P, jnp.int32))  # every row padding: compiles the bucket, changes nothing
             out.append(drv.start_kernel(drv.prob, eps_b, none, i, dk, ks, state))
             out.append(drv.advance_kernel(drv.prob, eps_b, none, i, ks, state))
         eps = _accept_masked(eps_b, i, Probes(ks, orientation_result(state)), drv.put(jnp.zeros(P, jnp.int32)), mask)
@@ -498,7 +512,8 @@ class BatchSnapshot(NamedTuple):
 def run_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: Sequence[EntryPoints],
               callback: Optional[Callable] = None, checkpoint: Optional[Callable] = None,
               states: Optional[Sequence[RBAState]] = None, elapsed_s: float = 0.0, devices=None,
-              checkpoint_every_s: float = 0.0, stage2_chunk: int = STAGE2_CHUNK) -> list:
+              checkpoint_every_s: float = 0.0, stage2_chunk: int = STAGE2_CHUNK,
+              make_driver: Optional[Callable] = None) -> list:
     """Run Alg. 1 on every problem at once (:class:`Driver`); returns one final
     :class:`RBAState` per problem.
 
@@ -512,21 +527,24 @@ def run_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: Sequ
     ``eps`` as ``eps0``, its ``states`` and ``elapsed_s``.  ``devices``: default
     ``jax.devices()``, the problem axis is sharded over them.  ``stage2_chunk``: at most
     this many Stage-2 iterations per batched call (static: one compilation each).
+    ``make_driver``: replaces :meth:`Driver.create` (same arguments), for a batch
+    whose rows are spread over several processes (:mod:`jaxseq._distributed`).
 
     Per problem the stopping rules of ``rba`` apply as alone (``max_iterations``,
     ``rel_tol`` -> CONVERGED, ``max_time_s`` counted from the batch's start).  Ctrl-C
     (or a ``KeyboardInterrupt`` from a callback) returns the states of the last
     booked iterations, the running ones marked INTERRUPTED; a resumed run redoes only
     the iterations that were under way (Stage 1 of an iteration depends on the booked
-    state only, so they end the same).
+    state only, so they end the same).  A multi-process batch re-raises the interrupt
+    instead: its last periodic checkpoint is what a rerun resumes from.
     """
-    drv, eps_b = Driver.create(robot, rba, probs, eps0, devices, stage2_chunk)
+    drv, eps_b = (make_driver or Driver.create)(robot, rba, probs, eps0, devices, stage2_chunk)
     ds = drv.init(eps_b, states, elapsed_s)
     last_save = -float("inf")
 
     def save(force=False):
         nonlocal last_save
-        now = time.perf_counter()
+        now = drv.clock()
         if checkpoint is not None and (force or now - last_save >= checkpoint_every_s):
             checkpoint(drv.snapshot(ds))
             last_save = now
@@ -548,6 +566,8 @@ def run_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: Sequ
                 report()
         save(force=True)
     except KeyboardInterrupt:  # the one interrupt path, for a single run and a batch
+        if drv.multi_process:  # the other processes wait in another collective: the last checkpoint stands
+            raise
         interrupted = True
         save(force=True)  # ds is replaced as a whole: a consistent picture of the booked iterations
     return drv.finish(ds, interrupted)

@@ -45,8 +45,10 @@ process loses at most the last 5 s); ``--fresh`` ignores it.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
+import functools
 import hashlib
 import io
 import itertools
@@ -298,103 +300,165 @@ def run_sweep(sweep: SweepConfig, out_dir=None, *, robot=None, fresh: bool = Fal
     the sweep with the checkpoint of the booked iterations and nothing else written
     (``interrupted=True``).  On success the outputs are written.  The output folder is
     checked and locked before anything is computed (:func:`jaxseq._outdir.claim_output`).
+
+    Under ``jax.distributed`` every process calls this alike; each builds only its own
+    cells, process 0 alone touches the folder (:mod:`jaxseq._distributed`), and every
+    process returns every row.
     """
+    from ._distributed import team as current_team
+
     out_dir = pathlib.Path(out_dir) if out_dir is not None else sweep.output_dir
-    with claim_output(out_dir):
-        return _run_sweep(sweep, out_dir, robot, fresh, progress, callback, devices)
-
-
-def _run_sweep(sweep, out_dir, robot, fresh, progress, callback, devices) -> SweepOutcome:
-    from ._batch import compile_batch, run_batch
-    from ._optimize import problem_arrays
-    from ._rubber_band import Status
-
-    robot = robot if robot is not None else sweep.base.load_robot()
-    settings = sweep.settings()
-    ck_path = out_dir / CHECKPOINT
+    team = current_team()
     fp = sweep.fingerprint()
-    ck = None
-    if ck_path.is_file() and not fresh:
+    team.same(fp, "sweep (config, instances or collision settings)")
+    with contextlib.ExitStack() as held:
+        def claim():
+            held.enter_context(claim_output(out_dir))
+            return _load_checkpoint(out_dir / CHECKPOINT, fp, fresh, team.count)
+
+        ck = team.agree(claim)
+        robot = robot if robot is not None else sweep.base.load_robot()
+        return _run_sweep(sweep, out_dir, robot, ck, team, progress and team.main, callback, devices)
+
+
+def _load_checkpoint(path: pathlib.Path, fp: str, fresh: bool, processes: int) -> dict:
+    """The checkpoint to resume from (a new one if there is none or ``fresh``)."""
+    if path.is_file() and not fresh:
         try:
-            ck = pickle.loads(ck_path.read_bytes())
+            ck = pickle.loads(path.read_bytes())
         except Exception as e:  # a foreign or corrupt file: refuse rather than overwrite it
-            raise ConfigError(f"{ck_path}: unreadable checkpoint ({type(e).__name__}); rerun with --fresh") from None
+            raise ConfigError(f"{path}: unreadable checkpoint ({type(e).__name__}); rerun with --fresh") from None
         if ck.get("version") != CHECKPOINT_VERSION or ck.get("fingerprint") != fp:
-            raise ConfigError(f"{ck_path}: checkpoint of a different sweep or version; rerun with --fresh")
-    if ck is None:
-        ck = dict(version=CHECKPOINT_VERSION, fingerprint=fp, starts={}, groups={})
+            raise ConfigError(f"{path}: checkpoint of a different sweep or version; rerun with --fresh")
+        if ck.get("processes", 1) != processes:
+            raise ConfigError(f"{path}: checkpoint of this sweep over {ck.get('processes', 1)} process(es), this run "
+                              f"has {processes}; rerun over {ck.get('processes', 1)} or with --fresh")
+        return ck
+    ck = dict(version=CHECKPOINT_VERSION, fingerprint=fp, starts={}, groups={})
+    if processes > 1:  # one process keeps the checkpoints of earlier versions readable
+        ck["processes"] = processes
+    return ck
 
+
+def _run_sweep(sweep, out_dir, robot, ck, team, progress, callback, devices) -> SweepOutcome:
     def save():
-        out_dir.mkdir(parents=True, exist_ok=True)
-        write_file_atomic(ck_path, pickle.dumps(ck, protocol=pickle.HIGHEST_PROTOCOL))
-
-    # initial solutions: one per distinct start, seeds drawn per cell
-    problems = {c.index: c.problem() for c in sweep.cells}
-    if progress:
-        from tqdm import tqdm
-    missing = [c for c in sweep.cells if c.index not in ck["starts"]]
-    if missing:
-        it = tqdm(missing, desc="starts", unit="cell", file=sys.stderr, dynamic_ncols=True) if progress else missing
-        for c, (order, prob, eps, init_s, info) in zip(it, cell_starts(sweep, robot, missing, problems)):
-            ck["starts"][c.index] = dict(order=np.asarray(order), eps0=_to_numpy(eps), init_s=init_s, **info)
-            save()
+        if team.main:
+            out_dir.mkdir(parents=True, exist_ok=True)
+            write_file_atomic(out_dir / CHECKPOINT, pickle.dumps(ck, protocol=pickle.HIGHEST_PROTOCOL))
 
     groups = {}
     for c in sweep.cells:
         groups.setdefault(c.metric, []).append(c)
-    interrupted = False
+    layouts = {m: team.layout(len(cells), devices, functools.partial(_pad_row, sweep, robot, ck, cells[0]))
+               for m, cells in groups.items()}
+    owned = {cells[r].index for m, cells in groups.items() for r in layouts[m].mine}
+    mine = [c for c in sweep.cells if c.index in owned]
+    problems = {c.index: c.problem() for c in mine}
+    _starts(sweep, robot, problems, mine, ck, save, progress, team)
     for metric, cells in groups.items():
-        g = ck["groups"].setdefault(metric, dict(snapshot=None, final=None))
-        if g["final"] is not None:
-            continue
-        rba = sweep.rubber_band(metric)
-        probs = [problem_arrays(problems[c.index], robot, ck["starts"][c.index]["order"], sweep.collision)
-                 for c in cells]
-        snap = g["snapshot"]
-        eps = list(snap.eps) if snap is not None else [ck["starts"][c.index]["eps0"] for c in cells]
-        if progress:
-            sys.stderr.write(f"sweep {sweep.name}: {len(cells)} cells, objective {metric}; compiling ...\n")
-        compile_batch(robot, rba, probs, eps, devices)
-        bar = None
-        done_its = [sum(s.iteration for s in snap.states) if snap is not None else 0]
-        if progress:
-            cap = min(rba.max_iterations, 10**6)
-            bar = tqdm(total=cap * len(cells), initial=done_its[0], desc=f"{metric} ({len(cells)} cells)",
-                       unit="it", file=sys.stderr, dynamic_ncols=True)
-
-        def on_checkpoint(s, g=g):
-            g["snapshot"] = s
-            save()
-
-        def on_iteration(states, bar=bar):
-            if bar is not None:
-                n = sum(s.iteration for s in states)
-                bar.update(n - done_its[0])
-                done_its[0] = n
-                bar.set_postfix_str(f"running {sum(s.status is Status.RUNNING for s in states)}")
-            if callback is not None:
-                callback(states)
-
-        try:
-            final = run_batch(robot, rba, probs, eps, callback=on_iteration, checkpoint=on_checkpoint,
-                              states=None if snap is None else snap.states,
-                              elapsed_s=0.0 if snap is None else snap.elapsed_s, devices=devices,
-                              checkpoint_every_s=CHECKPOINT_EVERY_S)
-        finally:
-            if bar is not None:
-                bar.close()
-        if any(s.status is Status.INTERRUPTED for s in final):
-            interrupted = True
-            break
-        g["final"] = [(_to_numpy(s.eps), s._replace(eps=None)) for s in final]
-        g["snapshot"] = None
-        g["cells"] = [c.index for c in cells]
-        save()
-    if interrupted:
-        return SweepOutcome(sweep, [], [], True, out_dir, {})
-    rows, summaries, files = _outputs(sweep, robot, problems, ck)
+        if _run_group(sweep, robot, cells, layouts[metric], problems, ck, save, progress, callback, devices):
+            return SweepOutcome(sweep, [], [], True, out_dir, {})
+    final = {i: f for g in ck["groups"].values() for i, f in zip(g["cells"], g["final"])}
+    results = [(c.index, *_cell_result(sweep, robot, problems[c.index], ck["starts"][c.index], final[c.index], c))
+               for c in mine]
+    if team.count > 1:
+        results = sorted((x for part in team.gather(results) for x in part), key=lambda x: x[0])
+    rows, summaries = [r for _, r, _ in results], [s for _, _, s in results]
+    if not team.main:
+        return SweepOutcome(sweep, rows, summaries, False, out_dir, {})
+    files = _files(sweep, rows, summaries)
     removed = write_outputs(out_dir, files, keep={CHECKPOINT})
     return SweepOutcome(sweep, rows, summaries, False, out_dir, files, removed)
+
+
+def _starts(sweep, robot, problems, cells, ck, save, progress, team) -> None:
+    """The initial solutions of ``cells`` not in the checkpoint yet (one per distinct
+    start, seeds drawn per cell), then every process's."""
+    missing = [c for c in cells if c.index not in ck["starts"]]
+    new = {}
+    if missing:
+        if progress:
+            from tqdm import tqdm
+        it = tqdm(missing, desc="starts", unit="cell", file=sys.stderr, dynamic_ncols=True) if progress else missing
+        for c, (order, prob, eps, init_s, info) in zip(it, cell_starts(sweep, robot, missing, problems)):
+            new[c.index] = ck["starts"][c.index] = dict(order=np.asarray(order), eps0=_to_numpy(eps), init_s=init_s,
+                                                        **info)
+            save()
+    if team.count > 1:
+        for part in team.gather(new):
+            ck["starts"].update(part)
+        save()
+
+
+def _pad_row(sweep, robot, ck, cell):
+    """``(ProblemArrays, EntryPoints)`` of ``cell`` from its checkpointed start: the
+    padding rows of a process that holds no cell of a batch."""
+    import jax
+    import jax.numpy as jnp
+
+    from ._optimize import problem_arrays
+
+    st = ck["starts"][cell.index]
+    return (problem_arrays(cell.problem(), robot, st["order"], sweep.collision),
+            jax.tree.map(jnp.asarray, st["eps0"]))
+
+
+def _run_group(sweep, robot, cells, layout, problems, ck, save, progress, callback, devices) -> bool:
+    """Run one batch (the cells of one metric) unless the checkpoint holds its finals;
+    True when it was interrupted."""
+    from ._batch import compile_batch, run_batch
+    from ._optimize import problem_arrays
+    from ._rubber_band import Status
+
+    metric = cells[0].metric
+    g = ck["groups"].setdefault(metric, dict(snapshot=None, final=None))
+    if g["final"] is not None:
+        return False
+    rba = sweep.rubber_band(metric)
+    probs = [problem_arrays(problems[cells[r].index], robot, ck["starts"][cells[r].index]["order"], sweep.collision)
+             for r in layout.mine]
+    snap = g["snapshot"]
+    eps = [snap.eps[r] if snap is not None else ck["starts"][cells[r].index]["eps0"] for r in layout.mine]
+    if progress:
+        from tqdm import tqdm
+
+        sys.stderr.write(f"sweep {sweep.name}: {len(cells)} cells, objective {metric}; compiling ...\n")
+    compile_batch(robot, rba, probs, eps, devices, make_driver=layout.make_driver)
+    bar = None
+    done_its = [sum(s.iteration for s in snap.states) if snap is not None else 0]
+    if progress:
+        cap = min(rba.max_iterations, 10**6)
+        bar = tqdm(total=cap * len(cells), initial=done_its[0], desc=f"{metric} ({len(cells)} cells)",
+                   unit="it", file=sys.stderr, dynamic_ncols=True)
+
+    def on_checkpoint(s):
+        g["snapshot"] = s
+        save()
+
+    def on_iteration(states):
+        if bar is not None:
+            n = sum(s.iteration for s in states)
+            bar.update(n - done_its[0])
+            done_its[0] = n
+            bar.set_postfix_str(f"running {sum(s.status is Status.RUNNING for s in states)}")
+        if callback is not None:
+            callback(states)
+
+    try:
+        final = run_batch(robot, rba, probs, eps, callback=on_iteration, checkpoint=on_checkpoint,
+                          states=None if snap is None else snap.states,
+                          elapsed_s=0.0 if snap is None else snap.elapsed_s, devices=devices,
+                          checkpoint_every_s=CHECKPOINT_EVERY_S, make_driver=layout.make_driver)
+    finally:
+        if bar is not None:
+            bar.close()
+    if any(s.status is Status.INTERRUPTED for s in final):
+        return True
+    g["final"] = [(_to_numpy(s.eps), s._replace(eps=None)) for s in final]
+    g["snapshot"] = None
+    g["cells"] = [c.index for c in cells]
+    save()
+    return False
 
 
 # ----------------------------------------------------------------------------- outputs
@@ -405,48 +469,44 @@ CSV_FIELDS = ("cell", "instance", "metric", "tool_length", "a_half_width_deg", "
               "improvement_pct", "iterations", "status", "init_s", "wall_s")
 
 
-def _outputs(sweep: SweepConfig, robot, problems: dict, ck: dict):
-    """Validated rows, per-cell summaries and the rendered files (nothing written here)."""
+def _cell_result(sweep: SweepConfig, robot, problem, st: dict, final: tuple, c: Cell):
+    """``(row, summary)`` of cell ``c``, validated: its checkpointed start ``st`` and
+    ``final`` ``(eps, RBAState)``."""
     import jax
     import jax.numpy as jnp
 
     from ._optimize import Result, problem_arrays
-    from ._report import result_summary, summary_json
+    from ._report import result_summary
 
-    final = {}
-    for metric, g in ck["groups"].items():
-        for idx, (eps, state) in zip(g["cells"], g["final"]):
-            final[idx] = (eps, state)
-    rows, summaries = [], []
-    for c in sweep.cells:
-        st = ck["starts"][c.index]
-        eps, state = final[c.index]
-        problem = problems[c.index]
-        rba = sweep.rubber_band(c.metric)
-        res = Result.of_run(problem, rba.objective, st["order"],
-                            problem_arrays(problem, robot, st["order"], sweep.collision),
-                            jax.tree.map(jnp.asarray, st["eps0"]), state._replace(eps=jax.tree.map(jnp.asarray, eps)),
-                            init_time_s=st["init_s"], pipeline=sweep.settings().pipeline,
-                            paper_initial=st.get("paper_initial"), removed_initial=st.get("removed", 0),
-                            collision=sweep.base.collision, rba_iterations=state.iteration)
-        axes = c.axes()
-        summary, _ = result_summary(res, robot, extra=dict(sweep=sweep.name, cell=axes))
-        summaries.append(summary)
-        i0, f0 = res.initial[c.metric], res.final[c.metric]
-        rows.append(dict(axes, tool_length=problem.tool_length, n_tasks=problem.n_tasks,
-                         **{f"initial_{m}": res.initial[m] for m in METRICS},
-                         **{f"final_{m}": res.final[m] for m in METRICS},
-                         improvement_pct=100.0 * (1.0 - f0 / i0) if i0 else 0.0,
-                         iterations=res.iterations, status=res.status.value, init_s=st["init_s"],
-                         wall_s=res.wall_time_s))
+    eps, state = final
+    rba = sweep.rubber_band(c.metric)
+    res = Result.of_run(problem, rba.objective, st["order"], problem_arrays(problem, robot, st["order"], sweep.collision),
+                        jax.tree.map(jnp.asarray, st["eps0"]), state._replace(eps=jax.tree.map(jnp.asarray, eps)),
+                        init_time_s=st["init_s"], pipeline=sweep.settings().pipeline,
+                        paper_initial=st.get("paper_initial"), removed_initial=st.get("removed", 0),
+                        collision=sweep.base.collision, rba_iterations=state.iteration)
+    axes = c.axes()
+    summary, _ = result_summary(res, robot, extra=dict(sweep=sweep.name, cell=axes))
+    i0, f0 = res.initial[c.metric], res.final[c.metric]
+    row = dict(axes, tool_length=problem.tool_length, n_tasks=problem.n_tasks,
+               **{f"initial_{m}": res.initial[m] for m in METRICS},
+               **{f"final_{m}": res.final[m] for m in METRICS},
+               improvement_pct=100.0 * (1.0 - f0 / i0) if i0 else 0.0,
+               iterations=res.iterations, status=res.status.value, init_s=st["init_s"], wall_s=res.wall_time_s)
+    return row, summary
+
+
+def _files(sweep: SweepConfig, rows: list, summaries: list) -> dict:
+    """The rendered output files (nothing written here)."""
+    from ._report import summary_json
+
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=CSV_FIELDS)
     w.writeheader()
     w.writerows(rows)
-    files = {"sweep.csv": buf.getvalue(), "sweep.png": sweep_png(rows, sweep.name),
-             "sweep.json": summary_json(dict(sweep=sweep.name, path=str(sweep.path), base=str(sweep.base.path),
-                                             cells=summaries))}
-    return rows, summaries, files
+    return {"sweep.csv": buf.getvalue(), "sweep.png": sweep_png(rows, sweep.name),
+            "sweep.json": summary_json(dict(sweep=sweep.name, path=str(sweep.path), base=str(sweep.base.path),
+                                            cells=summaries))}
 
 
 def sweep_png(rows: list, title: str) -> bytes:

@@ -224,10 +224,15 @@ def cmd_init(args) -> int:
 
 
 def cmd_sweep(args) -> int:
+    from jaxseq._distributed import team
     from jaxseq._sweep import CHECKPOINT, load_sweep, run_sweep, table
 
     sweep = load_sweep(args.config)
     out = pathlib.Path(args.out) if args.out else sweep.output_dir
+    if not team().main:  # one of several processes: process 0 speaks for the sweep
+        args.quiet = True
+        run_sweep(sweep, out, fresh=args.fresh)
+        return 0
     if not args.quiet:
         print(f"jaxseq sweep {sweep.name}: {len(sweep.cells)} cells from {sweep.base.path.name} -> {out}",
               file=sys.stderr)
@@ -317,9 +322,18 @@ def main(argv=None) -> int:
     timed = args.command in ("run", "init")
     args.phases = stderr_phases(getattr(args, "quiet", False)) if timed else Phases()
     args.phases.profile = profile  # --profile: the same phases, split into trace / compile / cache load
+    if args.command == "sweep":  # several processes join before anything starts jax
+        from jaxseq._distributed import DistributedError, initialize_from_env
+
+        try:
+            initialize_from_env()
+        except DistributedError as e:
+            print(f"jaxseq: error: {e}", file=sys.stderr)
+            return 2
     if not timed:  # run and init set jax up inside their phase "startup"
         _setup_jax()
     from jaxseq._config import ConfigError
+    from jaxseq._distributed import EXIT_PEER_LOST, DistributedError, PeerLost
     from jaxseq._outdir import OutputError
     from jaxseq._problem import ProblemError
     from jaxseq._render import RenderError
@@ -331,7 +345,11 @@ def main(argv=None) -> int:
         if profile is not None:
             print(profile.table(), file=sys.stderr)
         return rc
-    except (ConfigError, OutputError, ProblemError, ModelError, ResultError, RenderError,
+    except PeerLost as e:  # leave now: exiting normally would wait for the dead process's shutdown
+        print(f"jaxseq: error: {e}", file=sys.stderr, flush=True)
+        sys.stdout.flush()
+        os._exit(EXIT_PEER_LOST)
+    except (ConfigError, OutputError, DistributedError, ProblemError, ModelError, ResultError, RenderError,
             FileNotFoundError) as e:
         print(f"jaxseq: error: {e}", file=sys.stderr)
         return 2
