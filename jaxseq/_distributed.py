@@ -37,9 +37,11 @@ gets :class:`Solo`, which changes nothing of the single-process path):
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import pickle
+import sys
 import time
 from typing import Callable, Optional
 
@@ -154,8 +156,23 @@ class Solo:
         return Rows(n, tuple(range(n)))
 
 
+@contextlib.contextmanager
+def _stdout_to_stderr():
+    """File descriptor 1 onto 2: gloo greets each connection on stdout, the command's table."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    os.dup2(2, 1)
+    try:
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
 class Team(Solo):
     """This process among ``count`` (``jax.process_index()`` is ``index``)."""
+
+    _connected = False  # gloo's connections are opened by the first collective
 
     def __init__(self):
         import jax
@@ -165,7 +182,12 @@ class Team(Solo):
 
     def _collective(self, fn: Callable):
         try:
-            return fn()
+            if Team._connected:
+                return fn()
+            with _stdout_to_stderr():
+                out = fn()
+            Team._connected = True
+            return out
         except Exception as e:  # noqa: BLE001 - a dead peer surfaces as XLA's runtime error
             if any(w in str(e).lower() for w in _LOST):
                 raise PeerLost(f"process {self.index} of {self.count}: lost contact with another process of "
