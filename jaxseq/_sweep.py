@@ -41,6 +41,10 @@ points).  ``checkpoint.pkl`` in the output folder is rewritten atomically after 
 initial solution, during a batch at most every 5 s (and at once on Ctrl-C), and after it; running the same sweep again
 resumes from it (finished batches and booked iterations are not redone; a killed
 process loses at most the last 5 s); ``--fresh`` ignores it.
+
+Several processes (``jax.distributed``, :mod:`jaxseq._distributed`): each builds and
+validates only the cells of its rows of each batch, process 0 alone claims the folder
+and writes it; the checkpoint records the process count and is resumed by the same.
 """
 
 from __future__ import annotations

@@ -16,15 +16,29 @@ sides (``--iterations``, default 100; no time limit, no rel_tol).
 Initial solutions are apart from both walls (listed as ``init``: the batch shares one
 start per distinct window middle, the sequential calls compute one each).
 
+``--processes N`` measures something else: the same sweep as ``jaxseq sweep`` (the
+command, fresh processes, float32) over 1 process with 1 CPU device, over 1 process
+with N forced host devices (``XLA_FLAGS=--xla_force_host_platform_device_count=N``) and
+over N processes of 1 device each on localhost (``jax.distributed``, gloo), and prints
+each one's command wall, its rubber-band loop (the largest ``wall_s`` of
+``sweep.csv``), the loop's speed-up over 1 process, and how many rows equal the
+1-process rows.
+
     python scripts/bench_sweep.py [--iterations 100] [--sequential 64] [--json out.json]
+    python scripts/bench_sweep.py --processes 2 [--iterations 100]
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import json
+import os
 import pathlib
 import platform
+import socket
+import subprocess
+import sys
 import tempfile
 import time
 
@@ -61,7 +75,11 @@ def main() -> None:
     ap.add_argument("--chunk", type=int, default=None, help="Stage-2 iterations per batched call "
                     "(default jaxseq._batch.STAGE2_CHUNK)")
     ap.add_argument("--json")
+    ap.add_argument("--processes", type=int, default=None,
+                    help="compare `jaxseq sweep` over this many processes against 1 (see the docstring)")
     args = ap.parse_args()
+    if args.processes is not None:
+        return processes_main(args)
     import jax
     import numpy as np
 
@@ -157,6 +175,68 @@ def main() -> None:
             stage2_chunk=args.chunk,
             batched_finals=[f.history[-1].objective for f in finals],
             sequential_finals=[r.final[rba.objective.metric] for r in seq]), indent=1))
+
+
+def _sweep_command(path: pathlib.Path, out: pathlib.Path, processes: int = 1, devices: int = 1) -> float:
+    """Wall seconds of ``jaxseq sweep path --out out`` over ``processes`` processes of
+    ``devices`` CPU devices each (every process must succeed)."""
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        port = s.getsockname()[1]
+    procs = []
+    t0 = time.perf_counter()
+    for i in range(processes):
+        env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=os.pathsep.join([str(ROOT)] + sys.path))
+        env.pop("XLA_FLAGS", None)
+        if devices > 1:
+            env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+        if processes > 1:
+            env.update(JAXSEQ_COORDINATOR=f"localhost:{port}", JAXSEQ_NUM_PROCESSES=str(processes),
+                       JAXSEQ_PROCESS_ID=str(i))
+        procs.append(subprocess.Popen([sys.executable, "-m", "jaxseq.cli", "sweep", str(path), "--out", str(out),
+                                       "--quiet"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                      text=True))
+    errs = [p.communicate()[1] for p in procs]
+    wall = time.perf_counter() - t0
+    for p, err in zip(procs, errs):
+        if p.returncode:
+            raise SystemExit(f"jaxseq sweep failed (exit {p.returncode}):\n{err[-2000:]}")
+    return wall
+
+
+def processes_main(args) -> None:
+    """``--processes N``: the sweep over 1 process, 1 process of N devices, N processes."""
+    n = args.processes
+    if n < 2:
+        raise SystemExit("--processes: give 2 or more")
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix="bench_sweep."))
+    path = sweep_config(tmp, args.iterations)
+    print(f"jaxseq sweep over processes: {platform.machine()}, {os.cpu_count()} cores, 64 cells of test B, "
+          f"{args.iterations} iterations each, load average {os.getloadavg()[0]:.1f}", flush=True)
+    sides = [("1 process, 1 device", 1, 1), (f"1 process, {n} host devices", 1, n),
+             (f"{n} processes, 1 device each", n, 1)]
+    rows = []
+    for name, procs, devices in sides:
+        out = tmp / f"p{procs}d{devices}"
+        wall = _sweep_command(path, out, procs, devices)
+        with open(out / "sweep.csv") as f:
+            cells = list(csv.DictReader(f))
+        rows.append(dict(side=name, processes=procs, devices=devices, command_s=wall,
+                         loop_s=max(float(r["wall_s"]) for r in cells), cells=cells,
+                         load=os.getloadavg()[0]))
+        print(f"  {name}: command {wall:.1f} s, loop {rows[-1]['loop_s']:.1f} s", flush=True)
+    metrics = ("initial_time", "final_time", "final_tspace", "final_cspace", "iterations")
+    base = rows[0]
+    print(f"{'side':<30}{'command s':>10}{'loop s':>9}{'loop speed-up':>15}{'rows = 1 process':>18}{'load':>6}")
+    for r in rows:
+        same = sum(all(a[m] == b[m] for m in metrics) for a, b in zip(r["cells"], base["cells"]))
+        r["same_rows"] = same
+        print(f"{r['side']:<30}{r['command_s']:>10.1f}{r['loop_s']:>9.1f}{base['loop_s'] / r['loop_s']:>14.2f}x"
+              f"{same:>12} of {len(r['cells'])}{r['load']:>6.1f}")
+    if args.json:
+        pathlib.Path(args.json).write_text(json.dumps(dict(
+            machine=platform.machine(), cores=os.cpu_count(), iterations=args.iterations,
+            rows=[{k: v for k, v in r.items() if k != "cells"} for r in rows]), indent=1))
 
 
 if __name__ == "__main__":
