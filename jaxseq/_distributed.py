@@ -31,8 +31,11 @@ gets :class:`Solo`, which changes nothing of the single-process path):
   count is refused (:func:`jaxseq._sweep._load_checkpoint`).
 * A process that dies makes the next collective of the others fail at once (gloo: the
   connection is closed), and :class:`PeerLost` says so in one line; the command then
-  leaves without waiting for the dead process (exit 3).  A process silent for the
-  timeout is declared dead by the coordination service, which ends the others.
+  leaves without waiting for the dead process (exit 3).  Process 0 hosts jax's
+  coordination service: when it dies, the service's agent in every other process ends
+  that process itself (jax's message, SIGABRT) within about a second, before the failed
+  collective can say so.  A process silent for the timeout is declared dead by the
+  coordination service, which ends the others.
 """
 
 from __future__ import annotations
