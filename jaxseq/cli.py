@@ -86,10 +86,10 @@ def _claimed(*folders):
 
 
 def _run_one(cfg, robot, problem, settings, out, phases, engine="jax"):
-    from jaxseq._optimize import optimize
+    from jaxseq import optimize
     from jaxseq._reference_engine import optimize_reference
 
-    rba = settings.rubber_band(cfg.metric, cfg.ik_config(), cfg.stop)
+    rba = cfg.rubber_band(settings)
     total = rba.max_iterations if rba.max_iterations < 10**9 else None
     phases.say(f"{problem.name} ({len(problem.task_names)} tasks), objective {rba.objective.describe()}, "
                f"pipeline {settings.pipeline}" + (", engine jaxseq.reference" if engine == "reference" else ""))
@@ -107,19 +107,19 @@ def _run_one(cfg, robot, problem, settings, out, phases, engine="jax"):
 
 
 def _print_deviations(res) -> None:
-    """The paper start's tasks off the window middle (issue 14, README), one line each."""
+    """The paper start's tasks off the window middle (README), one line each."""
     for d in res.start_deviations:
         print(f"{res.pipeline} pipeline, paper start off the window middle: {d.describe()}")
 
 
 def _write(res, robot, out, title, phases, extra=None):
-    from jaxseq._report import result_files, write_outputs
+    import jaxseq
 
+    removed = []
     with phases("validation and outputs", f"(FK, limits, clearance by MuJoCo; summary, plots -> {out})"):
-        files = result_files(res, robot, title, extra=extra)
-        if phases.profile is not None:  # --profile: the breakdown up to here, beside the results
-            files["profile.json"] = phases.profile.json()
-        removed = write_outputs(out, files, keep=())
+        # --profile: the breakdown up to here, beside the results
+        profile = {} if phases.profile is None else {"profile.json": phases.profile.json}
+        jaxseq.write_run(res, out, robot, title, summary_extra=extra, extra_files=profile, on_removed=removed.extend)
     _note_removed(out, removed)
 
 
@@ -139,11 +139,10 @@ def _load(args, config):
 
 
 def cmd_run(args) -> int:
-    from jaxseq._config import ConfigError
-    from jaxseq._optimize import OptimizerSettings
+    from jaxseq import ConfigError
 
     cfg, robot, problem = _load(args, args.config or _default_config())
-    settings = OptimizerSettings.from_table(cfg.optimizer, str(cfg.path))
+    settings = cfg.settings()
     out = pathlib.Path(args.out) if args.out else cfg.output_dir
     if args.reference and args.compare:
         raise ConfigError("--reference with --compare: jaxseq.reference does not implement the jaxseq pipeline")
@@ -152,9 +151,8 @@ def cmd_run(args) -> int:
 
 
 def _run_claimed(args, cfg, robot, problem, settings, out) -> int:
-    from jaxseq._optimize import OptimizerSettings
+    from jaxseq import Status, optimizer_settings
     from jaxseq._report import iterations_line, table_compare, table_one
-    from jaxseq._rubber_band import Status
 
     if args.compare:
         paper_table = {k: v for k, v in cfg.optimizer.items() if k in _PAPER_KEYS}
@@ -162,7 +160,7 @@ def _run_claimed(args, cfg, robot, problem, settings, out) -> int:
         jaxseq_table = {**cfg.optimizer, "pipeline": "jaxseq"}
         runs = {}
         for name, table in (("paper", paper_table), ("jaxseq", jaxseq_table)):
-            s = OptimizerSettings.from_table(table, str(cfg.path))
+            s = optimizer_settings(table, cfg.path)
             runs[name] = _run_one(cfg, robot, problem, s, out / name, args.phases)
             if runs[name].status is Status.INTERRUPTED:
                 return 130
@@ -201,11 +199,11 @@ def _collision_line(res) -> str:
 
 
 def cmd_init(args) -> int:
-    from jaxseq._optimize import OptimizerSettings, optimize
+    from jaxseq import optimize
 
     cfg, robot, problem = _load(args, args.config)
-    settings = OptimizerSettings.from_table(cfg.optimizer, str(cfg.path))
-    rba = settings.rubber_band(cfg.metric, cfg.ik_config(), cfg.stop)
+    settings = cfg.settings()
+    rba = cfg.rubber_band(settings)
     import dataclasses
 
     out = pathlib.Path(args.out) if args.out else cfg.output_dir.with_name(cfg.output_dir.name + "_init")
@@ -224,8 +222,9 @@ def cmd_init(args) -> int:
 
 
 def cmd_sweep(args) -> int:
+    from jaxseq import load_sweep, run_sweep
     from jaxseq._distributed import team
-    from jaxseq._sweep import CHECKPOINT, load_sweep, run_sweep, table
+    from jaxseq._sweep import CHECKPOINT, table
 
     sweep = load_sweep(args.config)
     out = pathlib.Path(args.out) if args.out else sweep.output_dir
@@ -253,7 +252,8 @@ def cmd_sweep(args) -> int:
     return 0
 
 
-def main(argv=None) -> int:
+def _parser() -> argparse.ArgumentParser:
+    """Every subcommand's arguments (each with its ``fn``)."""
     ap = argparse.ArgumentParser(prog="jaxseq", description="Improve robotic task sequences with freedom of execution.")
     sub = ap.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="optimise an experiment (default: configs/default.toml, test B, time)")
@@ -310,17 +310,21 @@ def main(argv=None) -> int:
     u = sub.add_parser("warmup", help=WARMUP_HELP, description=WARMUP_HELP)
     warmup_arguments(u)
     u.set_defaults(fn=warmup_cli)
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
     profile = None
     if getattr(args, "profile", False):
         from jaxseq._profile import Profile, process_start
 
         profile = Profile(process_start()).start()
-    from jaxseq._phases import Phases, stderr_phases
+    from jaxseq import Phases
 
     # run and init announce their phases on stderr; the one clock starts here
     timed = args.command in ("run", "init")
-    args.phases = stderr_phases(getattr(args, "quiet", False)) if timed else Phases()
+    args.phases = Phases(None if getattr(args, "quiet", False) else sys.stderr) if timed else Phases()
     args.phases.profile = profile  # --profile: the same phases, split into trace / compile / cache load
     if args.command == "sweep":  # several processes join before anything starts jax
         from jaxseq._distributed import DistributedError, initialize_from_env
@@ -332,13 +336,8 @@ def main(argv=None) -> int:
             return 2
     if not timed:  # run and init set jax up inside their phase "startup"
         _setup_jax()
-    from jaxseq._config import ConfigError
+    from jaxseq import ConfigError, ModelError, OutputError, ProblemError, RenderError, ResultError
     from jaxseq._distributed import EXIT_PEER_LOST, DistributedError, PeerLost
-    from jaxseq._outdir import OutputError
-    from jaxseq._problem import ProblemError
-    from jaxseq._render import RenderError
-    from jaxseq._report import ResultError
-    from jaxseq._robot import ModelError
 
     try:
         rc = args.fn(args)

@@ -7,7 +7,7 @@ same process; the second, warm run is the one whose wall time counts.
 
     python scripts/bench_rba.py [--json out.json] [--cases A:time,B:cspace,...] [--collision on|off|both]
 
-``--collision`` (default ``on``, the config default): the collision check of issue 7
+``--collision`` (default ``on``, the config default): the collision check
 (``[collision]`` defaults: margin 0.01 m, self-collision on, the instance's environment);
 ``both`` runs every case without and with it, for the slowdown.
 """
@@ -31,13 +31,12 @@ def run_case(test: str, metric: str, collision: bool = True) -> dict:
     Returns ``{cfg, robot, problem, settings, rba, iterations, cold, warm}``.
     """
     import jaxseq
-    from jaxseq._optimize import OptimizerSettings
 
     fname, iters = CASES[test]
     cfg = jaxseq.load_config(ROOT / "configs" / fname)
     robot = cfg.load_robot()
     problem = cfg.load_problem()
-    settings = OptimizerSettings.from_table(cfg.optimizer, str(cfg.path))
+    settings = cfg.settings()
     rba = settings.rubber_band(metric, cfg.ik_config(), cfg.stop)
     rba = dataclasses.replace(rba, max_iterations=iters, max_time_s=float("inf"), rel_tol=0.0)
     coll = dataclasses.replace(cfg.collision, enabled=collision and cfg.collision.enabled)
