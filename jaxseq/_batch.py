@@ -319,7 +319,7 @@ class Driver:
     advance_kernel: Callable
     get: Callable = jax.device_get  # device tree -> host NumPy tree
     index: Callable = lambda idx: idx  # a gather index of _rows, placed for the kernels
-    clock: Callable = time.perf_counter
+    clock: Callable = lambda: time.perf_counter()  # looked up per call: a test may move the module's clock
     multi_process: bool = False  # rows on several processes: Ctrl-C cannot save (see run_batch)
 
     @classmethod
