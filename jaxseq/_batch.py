@@ -1,6 +1,6 @@
 """Many problems at once: the rubber band (Alg. 1) over a leading problem axis.
 
-A research sweep (:mod:`jaxseq._sweep`) or a set of restarts runs ``P`` problems that
+A research sweep (:mod:`jaxseq.app._sweep`) or a set of restarts runs ``P`` problems that
 share their static settings (robot, IK config, objective, Stage-2 settings) and differ
 in traced arrays only: windows, tool length, instance, start.  They are stacked along
 a leading axis and run by two jitted kernels over them, built from the single-problem
@@ -306,7 +306,7 @@ class Driver:
     Hyper-parameters and static shapes only; the state is a :class:`DriverState`.
     ``get``, ``index`` and ``clock`` are how it reads device results to the host, places
     a gather index and reads the time: a multi-process batch
-    (:mod:`jaxseq._distributed`) replaces them so that every process reads the same.
+    (:mod:`jaxseq.app._distributed`) replaces them so that every process reads the same.
     """
 
     robot: object
@@ -513,7 +513,7 @@ def run_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: Sequ
     ``jax.devices()``, the problem axis is sharded over them.  ``stage2_chunk``: at most
     this many Stage-2 iterations per batched call (static: one compilation each).
     ``make_driver``: replaces :meth:`Driver.create` (same arguments), for a batch
-    whose rows are spread over several processes (:mod:`jaxseq._distributed`).
+    whose rows are spread over several processes (:mod:`jaxseq.app._distributed`).
 
     Per problem the stopping rules of ``rba`` apply as alone (``max_iterations``,
     ``rel_tol`` -> CONVERGED, ``max_time_s`` counted from the batch's start).  Ctrl-C

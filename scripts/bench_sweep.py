@@ -84,7 +84,7 @@ def main() -> None:
     import numpy as np
 
     import jaxseq
-    from jaxseq import _sweep
+    from jaxseq.app import _sweep
     from jaxseq import _batch as _batch_mod
     from jaxseq._batch import compile_batch, run_batch
 
@@ -193,7 +193,7 @@ def _sweep_command(path: pathlib.Path, out: pathlib.Path, processes: int = 1, de
         if processes > 1:
             env.update(JAXSEQ_COORDINATOR=f"localhost:{port}", JAXSEQ_NUM_PROCESSES=str(processes),
                        JAXSEQ_PROCESS_ID=str(i))
-        procs.append(subprocess.Popen([sys.executable, "-m", "jaxseq.cli", "sweep", str(path), "--out", str(out),
+        procs.append(subprocess.Popen([sys.executable, "-m", "jaxseq", "sweep", str(path), "--out", str(out),
                                        "--quiet"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                                       text=True))
     errs = [p.communicate()[1] for p in procs]

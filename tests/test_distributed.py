@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 import jaxseq
-from jaxseq import _distributed, _sweep
+from jaxseq.app import _distributed, _sweep
 from test_sweep import _write_sweep
 
 KILL_BOUND_S = 120  # after the kill, the survivor must be gone: its next collective fails at once
@@ -30,7 +30,7 @@ import sys
 import jax
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
-from jaxseq import cli
+from jaxseq.app import cli
 sys.exit(cli.main(sys.argv[1:]))
 """
 

@@ -1,6 +1,6 @@
 """``jaxseq sweep CONFIG``: a grid of experiments run as batches (:mod:`jaxseq._batch`).
 
-A sweep file (TOML) names a base experiment (:mod:`jaxseq._config`: instance, stop
+A sweep file (TOML) names a base experiment (:mod:`jaxseq.app._config`: instance, stop
 rule, IK, robot, optimizer) and a grid of axes; every combination is one *cell*::
 
     name = "sweep_windows"          # default: the file's stem
@@ -42,7 +42,7 @@ initial solution, during a batch at most every 5 s (and at once on Ctrl-C), and 
 resumes from it (finished batches and booked iterations are not redone; a killed
 process loses at most the last 5 s); ``--fresh`` ignores it.
 
-Several processes (``jax.distributed``, :mod:`jaxseq._distributed`): each builds and
+Several processes (``jax.distributed``, :mod:`jaxseq.app._distributed`): each builds and
 validates only the cells of its rows of each batch, process 0 alone claims the folder
 and writes it; the checkpoint records the process count and is resumed by the same.
 """
@@ -66,9 +66,9 @@ from typing import Callable, Optional
 import numpy as np
 
 from ._config import Config, ConfigError, _Reader, load_config
-from ._metrics import METRICS, check_metric
+from .._metrics import METRICS, check_metric
 from ._outdir import claim_output, write_file_atomic, write_outputs
-from ._validate import type_name
+from .._validate import type_name
 
 SWEEP_KEYS = {"name", "base", "grid", "output"}
 GRID_KEYS = ("a_half_width_deg", "b_half_width_deg", "c_range_deg", "tool_length", "metric", "instance", "seed")
@@ -98,7 +98,7 @@ class Cell:
 
     def problem(self, dtype=None):
         """The cell's instance with its window and tool length."""
-        from ._problem import load_problem
+        from .._problem import load_problem
 
         p = load_problem(self.instance, [list(r) for r in self.window_deg], dtype=dtype)
         return p if self.tool_length is None else dataclasses.replace(p, tool_length=self.tool_length)
@@ -210,10 +210,10 @@ def seeded_start(robot, rba, prob, eps0, seed: int):
         return eps0
     import jax.numpy as jnp
 
-    from ._feasibility import free_of_collision
-    from ._initial import entry_goals, initial_entry_points
-    from . import _ik
-    from ._configuration import base_config
+    from .._feasibility import free_of_collision
+    from .._initial import entry_goals, initial_entry_points
+    from .. import _ik
+    from .._configuration import base_config
 
     rng = np.random.default_rng(seed)
     n = int(eps0.k.shape[0])
@@ -249,8 +249,8 @@ def cell_starts(sweep: SweepConfig, robot, cells, problems: Optional[dict] = Non
     loaded."""
     import jax
 
-    from ._arrays import problem_arrays
-    from ._pipeline import start
+    from .._arrays import problem_arrays
+    from .._pipeline import start
 
     settings = sweep.settings()
     cache = {}
@@ -297,10 +297,10 @@ def run_sweep(sweep: SweepConfig, out_dir=None, *, robot=None, fresh: bool = Fal
     :func:`jaxseq._batch.run_batch`); a ``KeyboardInterrupt`` from it (or Ctrl-C) stops
     the sweep with the checkpoint of the booked iterations and nothing else written
     (``interrupted=True``).  On success the outputs are written.  The output folder is
-    checked and locked before anything is computed (:func:`jaxseq._outdir.claim_output`).
+    checked and locked before anything is computed (:func:`jaxseq.app._outdir.claim_output`).
 
     Under ``jax.distributed`` every process calls this alike; each builds only its own
-    cells, process 0 alone touches the folder (:mod:`jaxseq._distributed`), and every
+    cells, process 0 alone touches the folder (:mod:`jaxseq.app._distributed`), and every
     process returns every row.
     """
     from ._distributed import team as current_team
@@ -394,7 +394,7 @@ def _pad_row(sweep, robot, ck, cell):
     import jax
     import jax.numpy as jnp
 
-    from ._arrays import problem_arrays
+    from .._arrays import problem_arrays
 
     st = ck["starts"][cell.index]
     return (problem_arrays(cell.problem(), robot, st["order"], sweep.collision),
@@ -404,9 +404,9 @@ def _pad_row(sweep, robot, ck, cell):
 def _run_group(sweep, robot, cells, layout, problems, ck, save, progress, callback, devices) -> bool:
     """Run one batch (the cells of one metric) unless the checkpoint holds its finals;
     True when it was interrupted."""
-    from ._batch import compile_batch, run_batch
-    from ._arrays import problem_arrays
-    from ._rubber_band import Status
+    from .._batch import compile_batch, run_batch
+    from .._arrays import problem_arrays
+    from .._rubber_band import Status
 
     metric = cells[0].metric
     g = ck["groups"].setdefault(metric, dict(snapshot=None, final=None))
@@ -473,9 +473,9 @@ def _cell_result(sweep: SweepConfig, robot, problem, st: dict, final: tuple, c: 
     import jax
     import jax.numpy as jnp
 
-    from ._arrays import problem_arrays
+    from .._arrays import problem_arrays
+    from .._result import Result
     from ._report import result_summary
-    from ._result import Result
 
     eps, state = final
     rba = sweep.rubber_band(c.metric)

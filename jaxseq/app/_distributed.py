@@ -28,7 +28,7 @@ gets :class:`Solo`, which changes nothing of the single-process path):
   branch and calls the same collectives in the same order.
 * Process 0 alone claims the output folder, reads and writes ``checkpoint.pkl`` and
   writes the outputs; a checkpoint records the process count, and a rerun over another
-  count is refused (:func:`jaxseq._sweep._load_checkpoint`).
+  count is refused (:func:`jaxseq.app._sweep._load_checkpoint`).
 * A process that dies makes the next collective of the others fail at once (gloo: the
   connection is closed), and :class:`PeerLost` says so in one line; the command then
   leaves without waiting for the dead process (exit 3).  Process 0 hosts jax's
@@ -270,7 +270,7 @@ def _rows(n: int, devices):
     process holds one contiguous block."""
     import jax
 
-    from ._batch import _mesh
+    from .._batch import _mesh
 
     devs = sorted(jax.devices() if devices is None else devices, key=lambda d: (d.process_index, d.id))
     P_pad = -(-n // len(devs)) * len(devs)
@@ -341,7 +341,7 @@ def _driver(team: Team, robot, rba, probs, eps0, stage2_chunk: int, n: int, devi
     import jax
     import jax.numpy as jnp
 
-    from ._batch import Driver, _kernels, _mesh, stack_problems, stack_sizes
+    from .._batch import Driver, _kernels, _mesh, stack_problems, stack_sizes
 
     local = [(p, jax.tree.map(jnp.asarray, e)) for p, e in zip(probs, eps0)]
     if not local:  # every row of this process pads: copy a cell of the batch
