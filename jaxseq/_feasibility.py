@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _ik
+from . import _aot, _ik
 from ._buckets import on_task_rows
 from ._collision import CollisionArrays, robot_collision_free
 from ._configuration import base_config
@@ -79,7 +79,7 @@ def middle_goals(problem: Problem, n_k: int = 64):
     return _middle_goals(problem.tasks, problem.tool_length, n_k)
 
 
-@functools.partial(jax.jit, static_argnames=("n_k",))
+@functools.partial(_aot.jit, static_argnames=("n_k",))
 def _middle_goals(tasks: Tasks, tool_length, n_k: int):
     k = jnp.arange(n_k, dtype=tasks.coeffs.dtype) / n_k
     ti = jnp.arange(tasks.n_tasks)[:, None]
@@ -87,7 +87,7 @@ def _middle_goals(tasks: Tasks, tool_length, n_k: int):
     return entry_goal(tasks, ti, k[None, :], abc[..., 0], abc[..., 1], abc[..., 2], tool_length)
 
 
-@functools.partial(jax.jit, static_argnames=("robot",))
+@functools.partial(_aot.jit, static_argnames=("robot",))
 def free_of_collision(robot, q, coll):
     """``(*b)`` bool: ``q (*b, 6)`` rad keeps the margin of ``coll`` (the Stage-3 rule), jitted."""
     return robot_collision_free(robot, q, coll)

@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _metrics
+from . import _aot, _metrics
 
 
 # A step must lower the cost by more than this fraction of it to count as a gain (Stage 1's
@@ -160,7 +160,7 @@ def exact_costs(objective: Objective, prob, eps):
 
 # The jitted tour costs every host loop calls (the one home: the global DP's fallback, the
 # polish's accept, the start's metrics of record).
-@functools.partial(jax.jit, static_argnames=("objective",))
+@functools.partial(_aot.jit, static_argnames=("objective",))
 def tour_objective(objective: Objective, prob, eps) -> jax.Array:
     """``()``: the tour's cost under ``objective`` (its pair cost, surrogate included)."""
     from ._entry_points import tour_cost
@@ -168,7 +168,7 @@ def tour_objective(objective: Objective, prob, eps) -> jax.Array:
     return tour_cost(prob, eps, objective.pair_cost(prob))
 
 
-@jax.jit
+@_aot.jit
 def exact_metrics(prob, eps):
     """:func:`tour_metrics`, jitted."""
     return tour_metrics(prob, eps)
