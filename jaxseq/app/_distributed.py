@@ -115,6 +115,8 @@ def initialize_from_env(environ=None) -> bool:
     if jax.distributed.is_initialized():
         return True
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    # the executable store (jaxseq._aot) keys and compiles for one process's devices; off here
+    os.environ["JAXSEQ_AOT"] = "0"
     try:
         jax.distributed.initialize(**kwargs, initialization_timeout=timeout, heartbeat_timeout_seconds=timeout)
     except Exception as e:  # noqa: BLE001 - jax raises several types; the first line says why
@@ -308,6 +310,8 @@ class _Sync:
         import jax
 
         def one(x):
+            if isinstance(x, jax.Array) and not x.is_fully_addressable:  # a kernel's output over the mesh
+                return jax.jit(lambda a: a, out_shardings=sharding)(x)
             x = np.asarray(x)
             return jax.make_array_from_callback(x.shape, sharding, lambda i: x[i])
 
