@@ -226,10 +226,15 @@ def cmd_init(args) -> int:
 
 def cmd_sweep(args) -> int:
     from jaxseq import load_sweep, run_sweep
+    from jaxseq.app._distributed import team
     from jaxseq.app._sweep import CHECKPOINT, table
 
     sweep = load_sweep(args.config)
     out = pathlib.Path(args.out) if args.out else sweep.output_dir
+    if not team().main:  # one of several processes: process 0 speaks for the sweep
+        args.quiet = True
+        run_sweep(sweep, out, fresh=args.fresh)
+        return 0
     if not args.quiet:
         print(f"jaxseq sweep {sweep.name}: {len(sweep.cells)} cells from {sweep.base.path.name} -> {out}",
               file=sys.stderr)
@@ -324,16 +329,29 @@ def main(argv=None) -> int:
     timed = args.command in ("run", "init")
     args.phases = Phases(None if getattr(args, "quiet", False) else sys.stderr) if timed else Phases()
     args.phases.profile = profile  # --profile: the same phases, split into trace / compile / cache load
+    if args.command == "sweep":  # several processes join before anything starts jax
+        from jaxseq.app._distributed import DistributedError, initialize_from_env
+
+        try:
+            initialize_from_env()
+        except DistributedError as e:
+            print(f"jaxseq: error: {e}", file=sys.stderr)
+            return 2
     if not timed:  # run and init set jax up inside their phase "startup"
         _setup_jax()
     from jaxseq import ConfigError, ModelError, OutputError, ProblemError, RenderError, ResultError
+    from jaxseq.app._distributed import EXIT_PEER_LOST, DistributedError, PeerLost
 
     try:
         rc = args.fn(args)
         if profile is not None:
             print(profile.table(), file=sys.stderr)
         return rc
-    except (ConfigError, OutputError, ProblemError, ModelError, ResultError, RenderError,
+    except PeerLost as e:  # leave now: exiting normally would wait for the dead process's shutdown
+        print(f"jaxseq: error: {e}", file=sys.stderr, flush=True)
+        sys.stdout.flush()
+        os._exit(EXIT_PEER_LOST)
+    except (ConfigError, OutputError, DistributedError, ProblemError, ModelError, ResultError, RenderError,
             FileNotFoundError) as e:
         print(f"jaxseq: error: {e}", file=sys.stderr)
         return 2
