@@ -42,7 +42,6 @@ import functools
 import time
 from typing import NamedTuple, Optional
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 

@@ -8,7 +8,6 @@ processes run the ``jaxseq`` command line in float64, as these tests do.
 """
 
 import os
-import pathlib
 import pickle
 import signal
 import socket

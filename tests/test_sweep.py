@@ -14,8 +14,6 @@ import subprocess
 import sys
 import time
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -23,7 +21,6 @@ import jaxseq
 from jaxseq.app import _sweep
 from jaxseq._batch import pad_problem
 from jaxseq._entry_points import neighbours, tour_cost
-from jaxseq import OptimizerSettings
 from random_instances import random_instance, write_instance
 
 N_ITER = 5  # the 3-task instance wraps around its tour, the 4-task one does not

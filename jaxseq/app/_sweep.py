@@ -56,7 +56,6 @@ import functools
 import hashlib
 import io
 import itertools
-import os
 import pathlib
 import pickle
 import sys
