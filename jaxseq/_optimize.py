@@ -17,6 +17,7 @@ import jax
 
 from ._batch import compile_batch, pad_problem
 from ._buckets import bucket, pad_rows
+from ._objective import improves
 from ._phases import Phases
 from ._pipeline import start
 from ._problem import Problem
@@ -134,7 +135,7 @@ def _polish_rounds(robot, rba: RubberBand, settings: OptimizerSettings, prob, pr
         iterations += sw.iteration
         evaluations += sw.evaluations
         removed_stage3 += sw.removed
-        gained = sw.cost < sw.history[0].objective
+        gained = bool(improves(sw.cost, sw.history[0].objective))
         eps = real(sw.eps)
         if sw.status in (Status.INTERRUPTED, Status.TIME_LIMIT):
             status = sw.status

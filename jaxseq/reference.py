@@ -12,8 +12,8 @@ It follows jaxseq's algorithmic choices, written again on purpose (nothing of ja
 driver, :class:`jaxseq._batch.Driver`, is used), so the two differ only in float
 precision, in how the IK set is found (closed form here, damped least squares there), in
 the clearance code (MuJoCo's C distances here, the JAX kernel there; verdicts agree away
-from the margin by ~1e-6 m) and in the order of equal-cost IK solutions (a tie goes to
-the first).  The rules it must mirror (jaxseq/_batch.py ``Driver``, _position.py
+from the margin by ~1e-6 m) and in the slot order of IK solutions, which decides only
+between solutions equal in cost and in C-space detour.  The rules it must mirror (jaxseq/_batch.py ``Driver``, _position.py
 ``decide``, _orientation.py ``orientation_step``, _rubber_band.py ``RubberBand.advance``),
 where "c improves on c0" always means ``c < c0 * (1 - IMPROVE_RTOL)``, ``IMPROVE_RTOL =
 1e-5`` (a gain within float32 rounding of the tour sum is no gain; jaxseq/_objective.py
@@ -30,15 +30,20 @@ says why):
 * Stage 2 (Alg. 3): from the window middle, six probes ``+-Delta`` around the same
   centre per iteration, scanned in the order a-, a+, b-, b+, c-, c+: a probe replaces
   the best so far only if it improves on it; move to the best if it improves on the
-  centre; closed window; a probe outside the window halves its axis' step; no
+  centre; closed window, a probe within ``WINDOW_ATOL = 1e-5`` rad outside a bound
+  being on it (clipped onto it: whether a sum that is on the bound in exact arithmetic
+  rounds an ulp out must not decide); a probe outside the window halves its axis' step; no
   improvement halves all; steps below ``tol_deg`` are not probed; stop when every
   step is below ``tol_deg`` or after ``max_iters`` iterations.
 * Stage 3 (Alg. 4): goal pose, every in-limit IK solution (2pi variants of the joints
   spanning more than a turn included when enabled), the one with least cost to both
-  neighbours' configurations; unreachable costs ``inf``.  With a validity rule
-  (:class:`ClearanceRule`, jaxseq's collision check) the least-cost VALID solution: the
-  candidates are checked in cost order up to the first valid one (the same choice as an
-  argmin over the valid set, ties to the first), and a probe without one costs ``inf``.
+  neighbours' configurations; unreachable costs ``inf``.  Near-ties (jaxseq/_configuration.py
+  ``choose_solution``): among the solutions whose whole-tour cost the least one does not
+  improve on, the least C-space detour ``|q - q_prev| + |q_next - q|``, then the first (the
+  time metric ties whole sets of branches, T-space all of a pose's; the solver's slot order
+  must not decide).  With a validity rule (:class:`ClearanceRule`, jaxseq's collision
+  check) the same among the VALID solutions: the candidates are checked in cost order up to
+  the last near-tie of the first valid one, and a probe without one costs ``inf``.
 * Validity (jaxseq/_collision.py, _configuration.py): a joint vector is invalid when a
   checked pair is closer than the margin; the pairs are the collision model's
   (:func:`jaxseq._collision.robot_collision_model`: self pairs when self-collision is on,
@@ -62,6 +67,7 @@ Public interface::
     tour_metrics(q (n, 6), p (n, 3), v_max, a_max, home_q=None, home_p=None) -> {tspace, cspace, time}
     reference_optimize(robot, problem, order, eps0, metric, max_iterations, ...) -> (eps, history, wall_s)
     reference_run(...) -> RefRun (eps, history, wall_s, status, evaluations, checked, rejected)
+    branch_check(robot, problem, order, eps, metric, ...) -> {tasks, better_branch, excess}
     ClearanceRule(robot, environment, margin_m, self_check)(q (6,)) -> bool
 """
 
@@ -82,6 +88,7 @@ _GEOM_TOL = 1e-9  # model axes this close to perpendicular / parallel / intersec
 _REACH_EPS = 1e-12  # |cos| this far past 1 is rounding of a stretched (or folded) arm, not unreachability
 _DUP_TOL = 1e-9  # rad: closed-form copies of one configuration (double roots) agree to rounding
 IMPROVE_RTOL = 1e-5  # a gain must exceed this fraction of the cost (jaxseq/_objective.py: float32 rounding)
+WINDOW_ATOL = 1e-5  # rad: a Stage-2 probe this close outside its window is on the bound (jaxseq/_orientation.py)
 
 
 def _improves(new: float, old: float) -> bool:
@@ -480,16 +487,26 @@ def _stage3(ctx: _Ctx, nb: _Neighbours, i: int, k: float, abc) -> _Probe:
     if len(sols) == 0:
         return _Probe(math.inf, None, p_goal)
     edge = _pair(ctx, nb.q_prev, sols, nb.p_prev, p_goal) + _pair(ctx, sols, nb.q_next, p_goal, nb.p_next)
-    if ctx.valid is None:
-        j = int(np.argmin(edge))
-        return _Probe(nb.others + float(edge[j]), sols[j], p_goal)
-    # the least-cost valid solution: checking in cost order stops at the first valid one
-    for j in np.argsort(edge, kind="stable"):
-        ctx.tally[0] += 1
-        if ctx.valid(sols[j]):
-            return _Probe(nb.others + float(edge[j]), sols[j], p_goal)
-        ctx.tally[1] += 1
-    return _Probe(math.inf, None, p_goal)
+    cost = nb.others + edge
+    # in cost order: the least-cost valid solution, then every valid one within IMPROVE_RTOL of
+    # it (validity is checked only that far); of those the least C-space detour, then the first
+    near = []
+    for j in np.argsort(cost, kind="stable"):
+        if near and _improves(cost[near[0]], cost[j]):
+            break
+        if ctx.valid is not None:
+            ctx.tally[0] += 1
+            if not ctx.valid(sols[j]):
+                ctx.tally[1] += 1
+                continue
+        near.append(j)
+    if not near:
+        return _Probe(math.inf, None, p_goal)
+    near = sorted(near)  # "the first" = the closed form's solution order
+    detour = [float(pair_cost("cspace", nb.q_prev, sols[j], None, None, None, None)
+                    + pair_cost("cspace", sols[j], nb.q_next, None, None, None, None)) for j in near]
+    j = near[int(np.argmin(detour))]
+    return _Probe(float(cost[j]), sols[j], p_goal)
 
 
 _SIGN = (-1.0, 1.0, -1.0, 1.0, -1.0, 1.0)  # probes a-, a+, b-, b+, c-, c+
@@ -513,9 +530,10 @@ def _stage2(ctx: _Ctx, nb: _Neighbours, i: int, k: float, abc0, counter: list):
             delta = steps[ax]
             cand = abc.copy()
             cand[ax] += _SIGN[j] * delta
-            if not (window[ax, 0] <= cand[ax] <= window[ax, 1]):
+            if not (window[ax, 0] - WINDOW_ATOL <= cand[ax] <= window[ax, 1] + WINDOW_ATOL):
                 n_out[ax] += 1
                 continue
+            cand[ax] = min(max(cand[ax], window[ax, 0]), window[ax, 1])  # on the bound within WINDOW_ATOL
             if not delta > tol:
                 continue
             probe = _stage3(ctx, nb, i, k, cand)
@@ -685,6 +703,27 @@ def reference_run(robot, problem, order, eps0, metric: str = "time", max_iterati
         status = "interrupted"
     return RefRun(eps, tuple(history), time.perf_counter() - t0, status,
                   sum(r.evaluations for r in history), ctx.tally[0], ctx.tally[1])
+
+
+def branch_check(robot, problem, order, eps, metric: str = "time", *, cspace_weight: float = 0.0,
+                 include_2pi: bool = True, valid: Optional[Callable[[np.ndarray], bool]] = None) -> dict:
+    """The IK branches of a finished tour against the closed form (``summary.json``'s
+    ``branch_check``): at every entry point of ``eps`` (tour ``order``; ``k``, ``abc`` rad,
+    ``q`` rad, e.g. ``Result.final_eps``), this module's Stage 3 (every closed-form solution,
+    the validity rule ``valid``) with the tour's own neighbours.  Returns ``{tasks,
+    better_branch, excess}``: entry points where a solution improves (``IMPROVE_RTOL``) on the
+    tour's objective, and the sum of those gains (objective units).  A branch the warm start
+    lost or mis-chose shows here; so does one the search would still switch (its neighbours
+    moved after it was chosen), which full discovery leaves too."""
+    ctx = _context(robot, problem, order, ReferenceSettings(metric, cspace_weight, include_2pi), valid)
+    e = _as_entry_points(ctx, eps)
+    cost = _objective(ctx, e)
+    better, excess = 0, 0.0
+    for i in range(len(e.k)):
+        probe = _stage3(ctx, _neighbours(ctx, e, i), i, e.k[i], e.abc[i])
+        if _improves(probe.cost, cost):
+            better, excess = better + 1, excess + (cost - probe.cost)
+    return dict(tasks=len(e.k), better_branch=better, excess=excess)
 
 
 class ClearanceRule:
