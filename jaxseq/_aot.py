@@ -7,7 +7,7 @@ far more than the cache load.  :func:`jit` is ``jax.jit`` plus a store of serial
 executables (``jax.experimental.serialize_executable``) keyed by what is known *before*
 tracing: this module's :func:`environment` (jax, jaxlib and the libraries a trace reads,
 their versions; the backend and its devices; the jax settings that change a trace; the
-hash of every jaxseq source file), the function's name, its static arguments' values
+hash of every library source file, `jaxseq/app` aside), the function's name, its static arguments' values
 (:func:`fingerprint`) and the shapes, dtypes and devices of its array arguments.  Any
 change to the code, a static setting or a shape gives another key, so an entry can only
 be loaded by the code that wrote it.
@@ -54,10 +54,14 @@ def stats() -> dict:
 
 @functools.lru_cache(maxsize=1)
 def _source_hash() -> str:
-    """Hash of every file of the jaxseq package (sources and assets)."""
+    """Hash of every file of the library (sources and assets).  The application package
+    ``jaxseq/app`` is left out: no kernel imports it (``tests/test_api.py`` checks that), so
+    no trace reads it, and an edit there keeps every stored executable."""
     root = pathlib.Path(__file__).resolve().parent
     h = hashlib.sha256()
     for p in sorted(root.rglob("*")):
+        if p.relative_to(root).parts[0] == "app":
+            continue
         if p.is_file() and p.suffix in (".py", ".xml", ".stl", ".obj", ".json", ".toml") and "__pycache__" not in p.parts:
             h.update(str(p.relative_to(root)).encode())
             h.update(p.read_bytes())
@@ -138,7 +142,9 @@ def _aval(x):
     """``(shape, dtype, weak_type, device id)`` of one argument for the stored key."""
     if isinstance(x, jax.Array):
         devs = x.sharding.device_set
-        if len(devs) != 1:
+        # spread over devices, or a typed PRNG key (no weak type; its executable's calling
+        # convention is jax's own): the plain jax.jit
+        if len(devs) != 1 or not hasattr(x, "weak_type"):
             raise _Plain
         return (x.shape, x.dtype, x.weak_type, next(iter(devs)).id)
     a = jax.api_util.shaped_abstractify(x)
