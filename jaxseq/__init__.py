@@ -21,12 +21,14 @@ _EXPORTS = {  # public name -> the private module that defines it
     # load: an experiment file (the application's TOML layer), an instance, the robot
     **dict.fromkeys(("Config", "ConfigError", "load_config", "optimizer_settings"), ".app._config"),
     **dict.fromkeys(("Problem", "ProblemError", "load_problem"), "._problem"),
+    **dict.fromkeys(("random_instance", "low_near_instance", "benchmark_instance", "fidelity_instance",
+                     "write_instance"), "._random_instances"),  # seeded instances to test on
     **dict.fromkeys(("ModelError", "Robot", "load_robot"), "._robot"),
     **dict.fromkeys(("Contour", "ContourError", "part_instance", "pose_matrix", "read_contours"), ".app._part"),
     # configure: the settings types (the one way: OptimizerSettings; the stage objects derive from it)
     **dict.fromkeys(("CollisionSettings", "OptimizerSettings", "StopRule"), "._settings"),
     **dict.fromkeys(("IKConfig", "IKSolutions", "add_2pi_variants", "ik_refine", "ik_solve"), "._ik"),
-    **dict.fromkeys(("Objective",), "._objective"),
+    **dict.fromkeys(("Objective", "exact_metrics"), "._objective"),
     **dict.fromkeys(("OrientationSettings",), "._orientation"),
     **dict.fromkeys(("PositionSettings",), "._position"),
     **dict.fromkeys(("PolishSettings", "polish"), "._polish"),
@@ -40,7 +42,7 @@ _EXPORTS = {  # public name -> the private module that defines it
     **dict.fromkeys(("collision_arrays", "problem_arrays"), "._arrays"),
     **dict.fromkeys(("EntryPoints", "ProblemArrays"), "._entry_points"),
     **dict.fromkeys(("RubberBand", "Status"), "._rubber_band"),
-    **dict.fromkeys(("run_batch",), "._batch"),
+    **dict.fromkeys(("compile_batch", "run_batch"), "._batch"),
     **dict.fromkeys(("get_goal",), "._goal"),
     **dict.fromkeys(("fk", "fk_jacobian"), "._kinematics"),
     # sweep, report, export

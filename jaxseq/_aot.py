@@ -17,8 +17,10 @@ dictionary look-up more than ``jax.jit``); a new key loads it from
 ``<compile cache dir>/aot/<key>.bin``, or else traces and compiles it, loads its serialized
 form back and runs that, and only then writes it there (an executable XLA:CPU loaded from the
 persistent compile cache serializes without its functions, so this compilation bypasses
-that cache).  The store is on exactly when jax's persistent cache is
-(:func:`jaxseq.app._cache.setup_compile_cache`; ``JAXSEQ_AOT=0`` turns it off alone).  Calls
+that cache).  The store is EXPERIMENTAL and off unless ``JAXSEQ_AOT=1`` (and jax's persistent
+cache is on, :func:`jaxseq.app._cache.setup_compile_cache`): a stored polish executable crashed
+a fresh process that loaded it (SIGSEGV in its first run), which the reload check in the writing
+process does not catch.  Calls
 inside another trace, with arguments spread over several devices, or whose executable
 cannot be serialized go to the plain ``jax.jit``; results are the same executable's either
 way.
@@ -127,7 +129,10 @@ def store_dir() -> Optional[pathlib.Path]:
     persistent cache folder, read on the first call of a kernel (:func:`reset` reads again)."""
     if not _STORE:
         d = jax.config.jax_compilation_cache_dir
-        _STORE.append(pathlib.Path(d) / "aot" if d and os.environ.get("JAXSEQ_AOT", "1") != "0" else None)
+        # opt-in: a stored executable of the polish kernel crashed (SIGSEGV) when a fresh process
+        # ran it, although its reload had run in the process that wrote it; until the cause is
+        # known, every kernel goes through jax.jit and the persistent compile cache by default
+        _STORE.append(pathlib.Path(d) / "aot" if d and os.environ.get("JAXSEQ_AOT", "0") == "1" else None)
     return _STORE[0]
 
 

@@ -36,7 +36,7 @@ import jaxseq
 from jaxseq import reference
 from jaxseq import CollisionSettings, OptimizerSettings
 from jaxseq._orientation import warm_check_tally
-from jaxseq._random_instances import fidelity_instance, write_instance
+from jaxseq import fidelity_instance, write_instance
 
 RATIO_MAX, RATIO_MEDIAN = 1.05, 1.0  # the targets: every instance, and the median
 

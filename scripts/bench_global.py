@@ -37,9 +37,7 @@ def main() -> None:
     import numpy as np
 
     import jaxseq
-    from jaxseq import GridSettings, global_initial_solution, initial_solution
-    from jaxseq._batch import compile_batch
-    from jaxseq._objective import exact_metrics
+    from jaxseq import GridSettings, compile_batch, exact_metrics, global_initial_solution, initial_solution
 
     cfg = jaxseq.load_config(args.config)
     robot = cfg.load_robot()

@@ -83,7 +83,7 @@ def main() -> None:
 
     import jaxseq
     from jaxseq import OptimizerSettings
-    from jaxseq._random_instances import benchmark_instance, write_instance
+    from jaxseq import benchmark_instance, write_instance
 
     print(f"jaxseq quality benchmark: {platform.machine()}, {jax.device_count()} x {jax.devices()[0].platform}, "
           f"jax {jax.__version__}, x64={jax.config.jax_enable_x64}")

@@ -55,7 +55,7 @@ def import_time(python, env, cwd, code: str, repeats: int) -> float:
 
 def write_config(folder: pathlib.Path, n: int, pipeline: str, seed: int) -> pathlib.Path:
     sys.path.insert(0, str(TREE))
-    from jaxseq._random_instances import random_instance, write_instance
+    from jaxseq import random_instance, write_instance
 
     inst = write_instance(folder / f"inst_{n}.json", random_instance(seed, n_tasks=n))
     cfg = folder / f"exp_{n}_{pipeline}.toml"
