@@ -132,7 +132,10 @@ def store_dir() -> Optional[pathlib.Path]:
         # opt-in: a stored executable of the polish kernel crashed (SIGSEGV) when a fresh process
         # ran it, although its reload had run in the process that wrote it; until the cause is
         # known, every kernel goes through jax.jit and the persistent compile cache by default
-        _STORE.append(pathlib.Path(d) / "aot" if d and os.environ.get("JAXSEQ_AOT", "0") == "1" else None)
+        # one process's executables only: an entry keys and compiles for this process's devices
+        # (a multi-process sweep's stored executables failed to run across processes)
+        on = d and os.environ.get("JAXSEQ_AOT", "0") == "1" and jax.process_count() == 1
+        _STORE.append(pathlib.Path(d) / "aot" if on else None)
     return _STORE[0]
 
 

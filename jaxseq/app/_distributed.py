@@ -115,8 +115,6 @@ def initialize_from_env(environ=None) -> bool:
     if jax.distributed.is_initialized():
         return True
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
-    # the executable store (jaxseq._aot) keys and compiles for one process's devices; off here
-    os.environ["JAXSEQ_AOT"] = "0"
     try:
         jax.distributed.initialize(**kwargs, initialization_timeout=timeout, heartbeat_timeout_seconds=timeout)
     except Exception as e:  # noqa: BLE001 - jax raises several types; the first line says why
