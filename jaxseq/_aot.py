@@ -17,10 +17,13 @@ dictionary look-up more than ``jax.jit``); a new key loads it from
 ``<compile cache dir>/aot/<key>.bin``, or else traces and compiles it, loads its serialized
 form back and runs that, and only then writes it there (an executable XLA:CPU loaded from the
 persistent compile cache serializes without its functions, so this compilation bypasses
-that cache).  The store is EXPERIMENTAL and off unless ``JAXSEQ_AOT=1`` (and jax's persistent
-cache is on, :func:`jaxseq.app._cache.setup_compile_cache`): a stored polish executable crashed
-a fresh process that loaded it (SIGSEGV in its first run), which the reload check in the writing
-process does not catch.  Calls
+that cache).  The store is on wherever jax's persistent cache is
+(:func:`jaxseq.app._cache.setup_compile_cache`) in a single-process run; ``JAXSEQ_AOT=0``
+turns it off.  A deserialized executable runs XLA's compiled code only: what jax's lowering
+would have set up in the process first is done here (:func:`_prepare_process`: LAPACK's
+function table, without which a stored linear solve crashed the fresh process that ran it),
+and an executable that calls any other host library (a custom call outside
+:data:`_KNOWN_CALLS`) is not stored.  Calls
 inside another trace, with arguments spread over several devices, or whose executable
 cannot be serialized go to the plain ``jax.jit``; results are the same executable's either
 way.
@@ -34,6 +37,7 @@ import inspect
 import os
 import pathlib
 import pickle
+import re
 import sys
 import tempfile
 from typing import Any, Callable, Optional
@@ -129,12 +133,9 @@ def store_dir() -> Optional[pathlib.Path]:
     persistent cache folder, read on the first call of a kernel (:func:`reset` reads again)."""
     if not _STORE:
         d = jax.config.jax_compilation_cache_dir
-        # opt-in: a stored executable of the polish kernel crashed (SIGSEGV) when a fresh process
-        # ran it, although its reload had run in the process that wrote it; until the cause is
-        # known, every kernel goes through jax.jit and the persistent compile cache by default
         # one process's executables only: an entry keys and compiles for this process's devices
         # (a multi-process sweep's stored executables failed to run across processes)
-        on = d and os.environ.get("JAXSEQ_AOT", "0") == "1" and jax.process_count() == 1
+        on = d and os.environ.get("JAXSEQ_AOT", "1") != "0" and jax.process_count() == 1
         _STORE.append(pathlib.Path(d) / "aot" if on else None)
     return _STORE[0]
 
@@ -277,6 +278,7 @@ class AotJit:
 
         if path.is_file():
             try:
+                _prepare_process()
                 with open(path, "rb") as f:
                     name, blob, in_tree, out_tree = pickle.load(f)
                 if name == self._name:
@@ -286,7 +288,10 @@ class AotJit:
                     return compiled, out
             except Exception:  # a torn or foreign entry: compiled again and replaced below
                 pass
-        compiled = _fresh_compile(self._jit.lower(*bound.args, **bound.kwargs))
+        lowered = self._jit.lower(*bound.args, **bound.kwargs)
+        compiled = _fresh_compile(lowered)
+        if not _storable(lowered):
+            return compiled, compiled(*pos, **kw)
         try:
             blob, in_tree, out_tree = se.serialize(compiled)
             loaded = se.deserialize_and_load(blob, in_tree, out_tree)
@@ -303,6 +308,30 @@ class AotJit:
         except OSError:
             pass
         return loaded, out
+
+
+# Custom calls a stored executable may make: LAPACK's (its table is filled by _prepare_process)
+# and the partitioner's annotations (no code behind them).  Any other target is a host library
+# whose set-up this module does not know, so such an executable stays in its own process.
+_KNOWN_CALLS = re.compile(r"lapack_\w+|Sharding|SPMDFullToShardShape|SPMDShardToFullShape")
+_CUSTOM_CALL = re.compile(r"stablehlo\.custom_call\s+@([\w.]+)")
+
+
+def _storable(lowered) -> bool:
+    """Whether a fresh process can run this executable after :func:`_prepare_process`."""
+    return all(_KNOWN_CALLS.fullmatch(t) for t in _CUSTOM_CALL.findall(lowered.as_text()))
+
+
+@functools.lru_cache(maxsize=1)
+def _prepare_process() -> None:
+    """What a deserialized executable needs of the process that runs it: jaxlib fills LAPACK's
+    function table when it first *lowers* a linear-algebra op, and a stored executable skips
+    lowering, so its first solve called a null pointer (SIGSEGV; ``jax.export`` does the same
+    set-up before it runs a deserialized module).  Lowering one tiny solve fills the table."""
+    import jax.numpy as jnp
+
+    a = jax.ShapeDtypeStruct((2, 2), jnp.float32)
+    jax.jit(jnp.linalg.solve).lower(a, jax.ShapeDtypeStruct((2,), jnp.float32))
 
 
 def _fresh_compile(lowered):

@@ -99,6 +99,7 @@ def test_stored_executable_runs_untraced_and_bit_identical(robot, tmp_path, monk
     entries = sorted(tmp_path.glob("*.bin"))
     assert len(entries) == 1
     fk._memo.clear()
+    _aot._prepare_process()  # its one lowering of a solve, once per process, is not the kernel's
     loaded, n_traces = _traces(lambda: jax.block_until_ready(fk(robot, q)))
     assert n_traces == 0 and sorted(tmp_path.glob("*.bin")) == entries
     for a, b, c in zip(jax.tree.leaves(plain), jax.tree.leaves(first), jax.tree.leaves(loaded)):
@@ -130,3 +131,36 @@ def test_stored_key_follows_code_and_settings(robot, monkeypatch):
     monkeypatch.setattr(_aot, "environment", lambda: "another jaxseq source tree")
     assert key() != k0
     assert _aot.fingerprint(Objective("time", 0.01)) != _aot.fingerprint(Objective("time", 0.02))
+
+
+_SOLVE_KERNEL = """
+import sys, jax, jax.numpy as jnp, numpy as np, pathlib
+from jaxseq import _aot
+_aot._STORE[:] = [pathlib.Path(sys.argv[1])]
+solve = _aot.jit(lambda a, b: jnp.linalg.solve(a, b))
+x = solve(jnp.array([[2.0, 1.0], [1.0, 3.0]]), jnp.array([1.0, 2.0]))
+np.testing.assert_allclose(np.asarray(x), [0.2, 0.6], rtol=1e-6)
+print(_aot.stats()["stored"], _aot.stats()["loaded"])
+"""
+
+
+def test_stored_linear_solve_runs_in_a_fresh_process(tmp_path):
+    """A stored executable with a LAPACK call, loaded by a process that never lowered one
+    (the polish kernel's SIGSEGV): the first process stores it, the second loads and runs it."""
+    run = lambda: subprocess.run([sys.executable, "-c", _SOLVE_KERNEL, str(tmp_path)], check=True,
+                                 capture_output=True, text=True, timeout=300).stdout.split()
+    assert run() == ["1", "0"]
+    assert run() == ["0", "1"]
+
+
+def test_host_callbacks_are_not_stored(tmp_path, monkeypatch):
+    """An executable that calls back into this process's Python (a custom call the store does
+    not know) runs, and is never written for another process to load."""
+    from jaxseq import _aot
+
+    monkeypatch.setattr(_aot, "_STORE", [tmp_path])
+    seen = []
+    f = _aot.jit(lambda x: (jax.debug.callback(seen.append, x), x + 1)[1])
+    np.testing.assert_array_equal(jax.block_until_ready(f(jnp.arange(3.0))), [1.0, 2.0, 3.0])
+    jax.effects_barrier()
+    assert len(seen) == 1 and not list(tmp_path.glob("*.bin"))
