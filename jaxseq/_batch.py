@@ -52,7 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _aot
-from ._buckets import repeat_last as _repeat_last
+from ._buckets import pad_problem
 from ._collision import pad_env
 from ._entry_points import EntryPoints, ProblemArrays
 from ._objective import exact_costs
@@ -65,26 +65,6 @@ AXIS = "problems"
 
 
 # ----------------------------------------------------------------------------- stacking
-
-@functools.partial(_aot.jit, static_argnames=("n", "n_pieces"))  # one kernel, not an eager op per array
-def pad_problem(prob: ProblemArrays, eps: EntryPoints, n: int, n_pieces: int):
-    """``(prob, eps)`` padded to ``n`` tasks and ``n_pieces`` spline pieces per task.
-
-    Padded tasks repeat the last real task (finite geometry, a valid entry point);
-    ``prob.n_tasks`` stays the real count, which gives them zero weight.  Padded pieces
-    repeat the last piece with the padding knot, which the segment search never picks.
-    """
-    from ._contour import _PAD_KNOT
-
-    t = prob.tasks
-    extra = n_pieces - t.coeffs.shape[1]
-    if extra > 0:
-        t = t._replace(coeffs=_repeat_last(t.coeffs, n_pieces, 1), normals=_repeat_last(t.normals, n_pieces, 1),
-                       knots=jnp.concatenate([t.knots, jnp.full((t.knots.shape[0], extra), _PAD_KNOT,
-                                                                t.knots.dtype)], axis=1))
-    t = jax.tree.map(lambda x: _repeat_last(x, n), t)
-    return prob._replace(tasks=t), jax.tree.map(lambda x: _repeat_last(x, n), eps)
-
 
 def stack_sizes(probs: Sequence[ProblemArrays]) -> tuple:
     """``(tasks, pieces, box slots, cylinder slots)``: the padded sizes of a stack of ``probs``."""

@@ -13,9 +13,10 @@ every shipped bucket ahead of time.
   :data:`PIECE_BUCKETS`, then steps of 64; padded pieces carry the padding knot, never
   picked by the segment search.
 
-Not bucketed: the layered DPs' layer count (the initial solution's DP over IK solutions and
-the jaxseq pipeline's grid DP run on the real task count; their node axes are padded by
-:mod:`jaxseq._layered_dp`), the polish, and the sweeps' problem axis (:mod:`jaxseq._batch`).
+The gradient polish (:mod:`jaxseq._polish`) runs on the padded problem too.  Not bucketed:
+the layered DPs' layer count (the initial solution's DP over IK solutions and the jaxseq
+pipeline's grid DP run on the real task count; their node axes are padded by
+:mod:`jaxseq._layered_dp`) and the sweeps' problem axis (:mod:`jaxseq._batch`).
 
 A bigger bucket costs a little work on padded rows; the buckets are few so that a
 warm cache covers 6-64 contours of up to 128 points with a handful of executables.
@@ -24,11 +25,15 @@ warm cache covers 6-64 contours of up to 128 points with a handful of executable
 from __future__ import annotations
 
 import functools
+from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
 
 from . import _aot
+
+if TYPE_CHECKING:
+    from ._entry_points import EntryPoints, ProblemArrays
 
 TASK_BUCKETS = (8, 16, 24, 32, 48, 64)
 PIECE_BUCKETS = (31, 63, 127)  # 2^j - 1: the segment search runs ceil(log2(P + 1)) steps
@@ -51,6 +56,26 @@ def repeat_last(x: jax.Array, n: int, axis: int = 0) -> jax.Array:
         return x
     last = jax.lax.slice_in_dim(x, x.shape[axis] - 1, x.shape[axis], axis=axis)
     return jnp.concatenate([x, jnp.repeat(last, extra, axis=axis)], axis=axis)
+
+
+@functools.partial(_aot.jit, static_argnames=("n", "n_pieces"))  # one kernel, not an eager op per array
+def pad_problem(prob: ProblemArrays, eps: EntryPoints, n: int, n_pieces: int):
+    """``(prob, eps)`` padded to ``n`` tasks and ``n_pieces`` spline pieces per task.
+
+    Padded tasks repeat the last real task (finite geometry, a valid entry point);
+    ``prob.n_tasks`` stays the real count, which gives them zero weight.  Padded pieces
+    repeat the last piece with the padding knot, which the segment search never picks.
+    """
+    from ._contour import _PAD_KNOT  # local: _contour imports this module
+
+    t = prob.tasks
+    extra = n_pieces - t.coeffs.shape[1]
+    if extra > 0:
+        t = t._replace(coeffs=repeat_last(t.coeffs, n_pieces, 1), normals=repeat_last(t.normals, n_pieces, 1),
+                       knots=jnp.concatenate([t.knots, jnp.full((t.knots.shape[0], extra), _PAD_KNOT,
+                                                                t.knots.dtype)], axis=1))
+    t = jax.tree.map(lambda x: repeat_last(x, n), t)
+    return prob._replace(tasks=t), jax.tree.map(lambda x: repeat_last(x, n), eps)
 
 
 @functools.partial(_aot.jit, static_argnames=("n",))  # one kernel, not an eager op per array

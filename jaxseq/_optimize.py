@@ -15,8 +15,8 @@ from typing import Callable, Optional
 
 import jax
 
-from ._batch import compile_batch, pad_problem
-from ._buckets import bucket, pad_rows
+from ._batch import compile_batch
+from ._buckets import bucket, pad_problem, pad_rows
 from ._objective import improves
 from ._phases import Phases
 from ._pipeline import start

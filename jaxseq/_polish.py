@@ -45,6 +45,7 @@ import numpy as np
 import optax
 
 from . import _aot, _ik
+from ._buckets import bucket, pad_problem
 from ._configuration import base_config
 from ._collision import robot_collision_free
 from ._contour import frame_terms, gather_pieces
@@ -259,14 +260,15 @@ def _polish_chunk(robot, ik_config, smooth, exact, settings: PolishSettings, pro
     return carry
 
 
-def _starts(settings: PolishSettings, window, z0, q0):
-    """Restart 0 = ``z0 (n, 4)``; restarts 1.. perturbed and projected: ``(R, n, 4)``, ``(R, n, 6)``."""
+def _starts(settings: PolishSettings, window, z0, q0, n_real: int):
+    """Restart 0 = ``z0 (n, 4)``; restarts 1.. perturbed and projected: ``(R, n, 4)``, ``(R, n, 6)``.
+    Only the first ``n_real`` tasks are perturbed (the draws do not depend on the padding)."""
     R = settings.restarts
     rng = np.random.default_rng(settings.seed)
-    n = z0.shape[0]
-    noise = np.zeros((R, n, 4))
-    noise[1:, :, 0] = rng.normal(0.0, settings.sigma_k, (R - 1, n))
-    noise[1:, :, 1:] = rng.normal(0.0, settings.sigma_z, (R - 1, n, 3))
+    n = n_real
+    noise = np.zeros((R, z0.shape[0], 4))
+    noise[1:, :n, 0] = rng.normal(0.0, settings.sigma_k, (R - 1, n))
+    noise[1:, :n, 1:] = rng.normal(0.0, settings.sigma_z, (R - 1, n, 3))
     z = project(window, z0[None] + jnp.asarray(noise, z0.dtype))
     return z, jnp.broadcast_to(q0, (R,) + q0.shape)
 
@@ -308,9 +310,14 @@ def polish(robot, prob: ProblemArrays, eps: EntryPoints, objective: Objective, i
     t0 = time.perf_counter()
     exact = objective.exact()
     smooth = objective.smooth(settings.temperature)
+    eps_in, n = eps, int(eps.k.shape[0])
+    # the kernels run on the task count rounded up to a bucket, so one compilation serves every
+    # instance of the bucket: padded tasks weigh zero, so their gradient is zero and they never
+    # move, and the tour costs are exactly the unpadded ones (jaxseq._entry_points.ordered_sum)
+    prob, eps = pad_problem(prob, eps, bucket(n), int(prob.tasks.coeffs.shape[1]))
     window = prob.tasks.window
     cost_in = float(tour_objective(exact, prob, eps))
-    z, q = _starts(settings, window, to_z(window, eps.k, eps.abc), eps.q)
+    z, q = _starts(settings, window, to_z(window, eps.k, eps.abc), eps.q, n)
     opt = _optimizer(settings)
     Rn = settings.restarts
     dt = eps.k.dtype
@@ -333,7 +340,7 @@ def polish(robot, prob: ProblemArrays, eps: EntryPoints, objective: Objective, i
         if np.isfinite(best_prev) and best_prev - best <= settings.stall_rtol * abs(best_prev):
             break
         best_prev = min(best_prev, best)
-    out, info = eps, PolishInfo(False, cost_in, cost_in, -1, steps, 0.0)
+    out, info = eps_in, PolishInfo(False, cost_in, cost_in, -1, steps, 0.0)
     costs = np.asarray(carry.best_cost)
     for r in np.argsort(costs):
         if not np.isfinite(costs[r]) or not costs[r] < cost_in:
@@ -344,7 +351,7 @@ def polish(robot, prob: ProblemArrays, eps: EntryPoints, objective: Objective, i
         cand, ok = _finish(robot, ik_config, prob, eps, k, abc, carry.best_q[r])
         cost = float(tour_objective(exact, prob, cand))
         if bool(ok) and cost < cost_in:  # the fused kernel's goal agrees: accept
-            out, info = cand, PolishInfo(True, cost_in, cost, int(r), steps, 0.0)
+            out, info = jax.tree.map(lambda x: x[:n], cand), PolishInfo(True, cost_in, cost, int(r), steps, 0.0)
             break
     compile_s = compile_excess(chunk_s[0], chunk_s[1] if len(chunk_s) > 1 else 0.0, compiled)
     info = info._replace(wall_s=time.perf_counter() - t0 - compile_s, compile_s=compile_s)

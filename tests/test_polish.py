@@ -134,6 +134,29 @@ def test_polish_never_worse_and_valid(robot, cases, settings):
                    for prob, eps in cases[:1])
 
 
+def _first_tasks(prob, eps, m: int):
+    """The tour of the first ``m`` tasks of ``(prob, eps)``: a smaller instance, still valid."""
+    cut = lambda t: jax.tree.map(lambda x: x[:m], t)
+    return prob._replace(tasks=cut(prob.tasks), n_tasks=jnp.asarray(m, prob.n_tasks.dtype)), cut(eps)
+
+
+def test_polish_compiles_once_per_task_bucket(robot, cases):
+    """Instances of 4 and 3 tasks share the polish's kernels (both run on the bucket of 8 tasks,
+    padded tasks weigh zero); the result has the instance's own rows, valid, never worse."""
+    from jaxseq import _polish
+
+    polish(robot, *cases[1], OBJ, IK, FEW)
+    n_kernels = _polish._polish_chunk._cache_size()
+    prob, eps = _first_tasks(*cases[1], 3)
+    out, info = polish(robot, prob, eps, OBJ, IK, FEW, return_info=True)
+    assert _polish._polish_chunk._cache_size() == n_kernels
+    assert out.k.shape == (3,) and info.cost_out <= info.cost_in
+    np.testing.assert_allclose(float(jaxseq._entry_points.tour_cost(prob, out, OBJ.pair_cost(prob))),
+                               info.cost_out, rtol=1e-12)
+    p, R = probe_goal(prob, jnp.arange(3, dtype=jnp.int32), out.k, out.abc)
+    assert bool(jnp.all(reached(robot, IK, out.q, p, R)))
+
+
 def test_bad_settings_are_one_line_errors():
     with pytest.raises(ValueError, match="polish.restarts"):
         PolishSettings(restarts=0).check()

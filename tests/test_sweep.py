@@ -19,7 +19,7 @@ import pytest
 
 import jaxseq
 from jaxseq.app import _sweep
-from jaxseq._batch import pad_problem
+from jaxseq._buckets import pad_problem
 from jaxseq._entry_points import neighbours, tour_cost
 from random_instances import random_instance, write_instance
 
