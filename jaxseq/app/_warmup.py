@@ -7,9 +7,9 @@ of a seeded random instance whose contours fall in the first point bucket
 the initial solution's IK batches, the rubber band's Stage-1 step, its metrics and the
 validation.  Every kernel's executable also goes to the store of :mod:`jaxseq._aot`, so
 a later ``jaxseq run`` on an instance in those buckets loads them without tracing or
-compiling.  The initial solution's layered DP, the grid DP and the polish of the jaxseq
-pipeline are shaped by the exact task count, so an instance of another size traces and
-compiles those.
+compiling.  The polish runs on the task bucket too; the initial solution's layered DP and
+the grid DP of the jaxseq pipeline are shaped by the exact task count, so an instance of
+another size traces and compiles those.
 """
 
 from __future__ import annotations
