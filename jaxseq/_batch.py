@@ -30,7 +30,8 @@ the tolerance :data:`jaxseq._objective.IMPROVE_RTOL` that such rounding cannot c
 so each problem's sequence of tasks, decisions and results is the one it gets alone;
 problems only drift apart in how many iterations they have done at a given moment.
 
-Padding: problems with fewer tasks (or spline pieces) are padded by repeating their
+Padding: every problem is padded to the stack's task count rounded up to a bucket (as a
+single run is, :mod:`jaxseq._buckets`), and to its spline-piece count, by repeating its
 last real task; ``ProblemArrays.n_tasks`` keeps the real count, so padded tasks add
 exactly zero to every tour cost and are never stepped.  The problem count is padded to
 a multiple of the device count with copies of problem 0 that are never active.
@@ -52,7 +53,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _aot
-from ._buckets import pad_problem
+from ._buckets import bucket, pad_problem
 from ._collision import pad_env
 from ._entry_points import EntryPoints, ProblemArrays
 from ._objective import exact_costs
@@ -67,9 +68,11 @@ AXIS = "problems"
 # ----------------------------------------------------------------------------- stacking
 
 def stack_sizes(probs: Sequence[ProblemArrays]) -> tuple:
-    """``(tasks, pieces, box slots, cylinder slots)``: the padded sizes of a stack of ``probs``."""
+    """``(tasks, pieces, box slots, cylinder slots)``: the padded sizes of a stack of ``probs``;
+    the task count rounded up to a bucket (:func:`jaxseq._buckets.bucket`), as a single run's,
+    so that sweeps of instances of other sizes share the kernels."""
     env = [p.collision.env for p in probs if p.collision is not None]
-    return (max(int(p.tasks.coeffs.shape[0]) for p in probs), max(int(p.tasks.coeffs.shape[1]) for p in probs),
+    return (bucket(max(int(p.tasks.coeffs.shape[0]) for p in probs)), max(int(p.tasks.coeffs.shape[1]) for p in probs),
             *(max((int(getattr(e, f).shape[0]) for e in env), default=0) for f in ("box_p", "cyl_p")))
 
 
