@@ -24,13 +24,11 @@ warm cache covers 6-64 contours of up to 128 points with a handful of executable
 
 from __future__ import annotations
 
-import functools
 from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
-
-from . import _aot
+import numpy as np
 
 if TYPE_CHECKING:
     from ._entry_points import EntryPoints, ProblemArrays
@@ -49,18 +47,9 @@ def bucket(m: int, sizes: tuple = TASK_BUCKETS) -> int:
     return sizes[-1] + -(-(m - sizes[-1]) // step) * step
 
 
-def repeat_last(x: jax.Array, n: int, axis: int = 0) -> jax.Array:
-    """``x`` padded to length ``n`` along ``axis`` by repeating its last slice."""
-    extra = n - x.shape[axis]
-    if extra <= 0:
-        return x
-    last = jax.lax.slice_in_dim(x, x.shape[axis] - 1, x.shape[axis], axis=axis)
-    return jnp.concatenate([x, jnp.repeat(last, extra, axis=axis)], axis=axis)
-
-
-@functools.partial(_aot.jit, static_argnames=("n", "n_pieces"))  # one kernel, not an eager op per array
-def pad_problem(prob: ProblemArrays, eps: EntryPoints, n: int, n_pieces: int):
-    """``(prob, eps)`` padded to ``n`` tasks and ``n_pieces`` spline pieces per task.
+def pad_problem(prob: "ProblemArrays", eps: "EntryPoints", n: int, n_pieces: int):
+    """``(prob, eps)`` padded to ``n`` tasks and ``n_pieces`` spline pieces per task (on the
+    host, see :func:`_host_rows`).
 
     Padded tasks repeat the last real task (finite geometry, a valid entry point);
     ``prob.n_tasks`` stays the real count, which gives them zero weight.  Padded pieces
@@ -71,22 +60,35 @@ def pad_problem(prob: ProblemArrays, eps: EntryPoints, n: int, n_pieces: int):
     t = prob.tasks
     extra = n_pieces - t.coeffs.shape[1]
     if extra > 0:
-        t = t._replace(coeffs=repeat_last(t.coeffs, n_pieces, 1), normals=repeat_last(t.normals, n_pieces, 1),
-                       knots=jnp.concatenate([t.knots, jnp.full((t.knots.shape[0], extra), _PAD_KNOT,
-                                                                t.knots.dtype)], axis=1))
-    t = jax.tree.map(lambda x: repeat_last(x, n), t)
-    return prob._replace(tasks=t), jax.tree.map(lambda x: repeat_last(x, n), eps)
+        pieces = lambda x: np.swapaxes(np.asarray(_host_rows(np.swapaxes(np.asarray(x), 0, 1), n_pieces)), 0, 1)
+        knots = np.asarray(t.knots)
+        t = t._replace(coeffs=device_array(pieces(t.coeffs)), normals=device_array(pieces(t.normals)),
+                       knots=device_array(np.concatenate([knots, np.full((knots.shape[0], extra), _PAD_KNOT,
+                                                                         knots.dtype)], axis=1)))
+    return prob._replace(tasks=pad_rows(t, n)), pad_rows(eps, n)
 
 
-@functools.partial(_aot.jit, static_argnames=("n",))  # one kernel, not an eager op per array
+def device_array(x, dtype=None) -> jax.Array:
+    """Host data ``x`` (NumPy, lists) as a device array of ``dtype``, cast on the host.
+    ``jnp.asarray`` of a NumPy array runs a copy kernel compiled once per shape and dtype,
+    so host code that builds arrays of the instance's sizes would compile one per size."""
+    return jax.device_put(np.asarray(x, dtype))
+
+
+def _host_rows(x, n: int):
+    """``x``'s first ``n`` rows, the last one repeated past its end, as a new device array.
+    On the host (NumPy): a kernel, or an eager jnp op, would compile once per input size,
+    and these inputs have the instance's own sizes."""
+    a = np.asarray(x)
+    if a.shape[0] < n:
+        a = np.concatenate([a, np.repeat(a[-1:], n - a.shape[0], axis=0)], axis=0)
+    return device_array(a[:n])
+
+
 def pad_rows(tree, n: int):
-    """Every array of ``tree`` padded along axis 0 to ``n`` rows by repeating its last row."""
-    return jax.tree.map(lambda x: repeat_last(x, n), tree)
-
-
-@functools.partial(_aot.jit, static_argnames=("n",))
-def _first_rows(tree, n: int):
-    return jax.tree.map(lambda x: x[:n], tree)
+    """Every array of ``tree`` padded along axis 0 to ``n`` rows by repeating its last row
+    (host arrays, see :func:`_host_rows`)."""
+    return jax.tree.map(lambda x: _host_rows(x, n), tree)
 
 
 def on_task_rows(f, n: int, *trees):
@@ -98,4 +100,4 @@ def on_task_rows(f, n: int, *trees):
     if nb == n:
         return f(*trees)
     out = f(*(pad_rows(t, nb) for t in trees))
-    return _first_rows(out, n)
+    return jax.tree.map(lambda x: _host_rows(x, n), out)

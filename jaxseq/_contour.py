@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._buckets import PIECE_BUCKETS, bucket
+from ._buckets import PIECE_BUCKETS, bucket, device_array
 from ._kinematics import fused_outputs
 
 # Knot value given to the padding slots of shorter contours: larger than any
@@ -121,12 +121,12 @@ def make_tasks(points_list: Sequence, normals_list: Sequence, windows_rad, dtype
         coeffs[t, P:] = coeffs[t, P - 1]
         normals[t, P:] = normals[t, P - 1]
     fdt = jnp.asarray(0.0).dtype if dtype is None else dtype
-    return Tasks(
-        coeffs=jnp.asarray(coeffs, fdt),
-        normals=jnp.asarray(normals, fdt),
-        knots=jnp.asarray(knots, fdt),
-        n_points=jnp.asarray(sizes),
-        window=jnp.asarray(inward_window(windows_rad, fdt), fdt),
+    return Tasks(  # cast on the host (device_array): no kernel per instance size
+        coeffs=device_array(coeffs, fdt),
+        normals=device_array(normals, fdt),
+        knots=device_array(knots, fdt),
+        n_points=device_array(sizes, jnp.asarray(0).dtype),
+        window=device_array(inward_window(windows_rad, fdt), fdt),
     )
 
 
@@ -237,6 +237,7 @@ def window_middle(tasks: Tasks, task_idx=None) -> jax.Array:
 
 
 def take_tasks(tasks: Tasks, idx) -> Tasks:
-    """The tasks ``idx`` (e.g. a tour order), in that order: every field indexed on axis 0."""
-    idx = jnp.asarray(idx)
-    return jax.tree_util.tree_map(lambda x: x[idx], tasks)
+    """The tasks ``idx`` (e.g. a tour order), in that order: every field indexed on axis 0,
+    on the host (an eager gather would compile once per task count)."""
+    idx = np.asarray(idx)
+    return jax.tree_util.tree_map(lambda x: device_array(np.asarray(x)[idx]), tasks)

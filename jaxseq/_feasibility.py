@@ -75,7 +75,8 @@ def middle_goals(problem: Problem, n_k: int = 64):
 
     Returns ``(p_world_flange (n_tasks, n_k, 3), R_world_flange (n_tasks, n_k, 3, 3))``.
     """
-    return _middle_goals(problem.tasks, problem.tool_length, n_k)
+    tool = problem.tool_length  # the goals run on the task bucket (jaxseq._buckets), row by row
+    return on_task_rows(lambda tasks: _middle_goals(tasks, tool, n_k), problem.n_tasks, problem.tasks)
 
 
 @functools.partial(_aot.jit, static_argnames=("n_k",))

@@ -17,7 +17,7 @@ import numpy as np
 
 from . import _aot, _ik
 from ._arrays import collision_arrays, problem_arrays
-from ._buckets import on_task_rows
+from ._buckets import device_array, on_task_rows
 from ._cih import CIHResult, cih_tour
 from ._configuration import base_config, probe_goal
 from ._contour import positions, window_middle
@@ -74,7 +74,9 @@ def initial_configurations(
     n, K, _ = q_sets.shape
     if p_flange.shape != (n, 3):
         raise ValueError(f"initial configurations: p_flange must be {(n, 3)}, got {p_flange.shape}")
-    feats = jnp.concatenate([q_sets, jnp.broadcast_to(p_flange[:, None, :], (n, K, 3))], axis=-1)
+    # on the host (device_array): eager ops here would compile once per task count
+    feats = device_array(np.concatenate([np.asarray(q_sets), np.broadcast_to(np.asarray(p_flange)[:, None, :], (n, K, 3))],
+                                        axis=-1))
     h = None
     if home is not None:
         if p_home is None:
@@ -136,8 +138,9 @@ def initial_solution(robot, problem: Problem, rba, samples: int = 64,
     dtype = problem.tasks.coeffs.dtype
     coll = None if collision is None else collision_arrays(problem, collision, dtype)
     feas = task_feasibility(robot, problem, rba.ik, collision, coll, samples, ik_chunk)
-    pts = np.asarray(_positions(problem.tasks, jnp.arange(problem.n_tasks)[:, None],
-                                jnp.asarray(feas.k, dtype)[None, :]))
+    k_row = jnp.asarray(feas.k, dtype)[None, :]
+    pts = np.asarray(on_task_rows(lambda tasks, ti: _positions(tasks, ti, k_row), problem.n_tasks, problem.tasks,
+                                  jnp.arange(problem.n_tasks)[:, None]))
     # CIH sees the k with a feasible middle; only a task without one sees its other feasible k
     cand_ok = np.where(feas.middle.any(1, keepdims=True), feas.middle, feas.feasible)
     idx = [np.flatnonzero(cand_ok[t]) for t in range(problem.n_tasks)]
@@ -171,7 +174,7 @@ def initial_entry_points(robot, ik_config, objective, prob: ProblemArrays, k, ab
     from ._feasibility import free_of_collision
 
     n = int(k.shape[0])
-    p, R = entry_goals(prob, k, abc)
+    p, R = on_task_rows(lambda tasks, k, abc: entry_goals(prob._replace(tasks=tasks), k, abc), n, prob.tasks, k, abc)
     base = on_task_rows(lambda p, R: _ik.ik_solve(robot, p, R, base_config(ik_config)), n, p, R)
     variants = lambda b: (on_task_rows(lambda b: _ik.add_2pi_variants(robot, b, ik_config.max_solutions), n, b)
                           if ik_config.include_2pi else b)
@@ -189,7 +192,7 @@ def initial_entry_points(robot, ik_config, objective, prob: ProblemArrays, k, ab
     home = prob.home_q if bool(prob.has_home) else None
     p_home = prob.home_p if home is not None else None
     choice, _ = initial_configurations(sols.q, sols.valid, p, pair, home, p_home)
-    q = jnp.take_along_axis(sols.q, jnp.asarray(choice)[:, None, None], axis=1)[:, 0]
+    q = device_array(np.take_along_axis(np.asarray(sols.q), np.asarray(choice)[:, None, None], axis=1)[:, 0])
     return EntryPoints(k, abc, q, p, base.q, base.valid), removed
 
 

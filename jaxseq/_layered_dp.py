@@ -59,6 +59,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _aot
+from ._buckets import device_array
 
 PairCost = Callable[[jax.Array, jax.Array], jax.Array]
 
@@ -418,7 +419,7 @@ def _exact_from_starts(pair_cost, feats, valid, start_order, start_lb, best_cost
         # pad a short last chunk only to a multiple of 8 starts (few distinct compilations)
         size = min(_START_CHUNK, _pad_to(chunk.size, 8))
         chunk = np.concatenate([chunk, np.full(size - chunk.size, chunk[0], np.int32)])
-        cost, choice = _jit_starts(pair_cost, jnp.asarray(chunk), feats, valid)
+        cost, choice = _jit_starts(pair_cost, device_array(chunk), feats, valid)
         cost = float(cost)
         if cost < best_cost:
             best_cost, best_choice = cost, np.asarray(choice)
@@ -475,7 +476,7 @@ def cyclic_layered_dp(
         home = jnp.asarray(home, features.dtype)
         if home.shape != (D,):
             raise ValueError(f"layered DP: home must be ({D},), got shape {home.shape}")
-        res = _jit_layered_dp(pair_cost, features, jnp.asarray(valid_np), home)
+        res = _jit_layered_dp(pair_cost, features, device_array(valid_np), home)
         return _checked(res)
 
     pairs = float(np.sum(counts * np.roll(counts, -1)))
@@ -504,7 +505,7 @@ def _compact(features, keep):
         idx[i, : k.size] = k
         idx[i, k.size :] = k[0]
         v[i, : k.size] = True
-    feats = jnp.take_along_axis(features, jnp.asarray(idx)[:, :, None], axis=1)
+    feats = device_array(np.take_along_axis(np.asarray(features), idx[:, :, None], axis=1))
     return feats, v, idx
 
 
@@ -513,13 +514,13 @@ def _all_starts_compact(pair_cost, features, valid_np):
     n = valid_np.shape[0]
     perm = _rotation(valid_np.sum(axis=1))
     keep = [np.flatnonzero(valid_np[i]) for i in perm]
-    feats, v, idx = _compact(features[jnp.asarray(perm)], keep)
+    feats, v, idx = _compact(np.asarray(features)[perm], keep)
     if n == 1:
-        res = _jit_layered_dp_closed(pair_cost, feats, jnp.asarray(v))
+        res = _jit_layered_dp_closed(pair_cost, feats, device_array(v))
         choice_c, cost = np.asarray(res.choice), float(res.cost)
     else:
         cost, choice_c = _exact_from_starts(
-            pair_cost, feats, jnp.asarray(v), np.arange(keep[0].size), None, np.inf, None
+            pair_cost, feats, device_array(v), np.arange(keep[0].size), None, np.inf, None
         )
     return _finish(perm, idx, choice_c, cost)
 
@@ -536,9 +537,9 @@ def _finish(perm, idx, choice_c, cost):
 def _prune(pair_cost, features, valid_np):
     n = valid_np.shape[0]
     perm = _rotation(valid_np.sum(axis=1))
-    feats = features[jnp.asarray(perm)]
+    feats = device_array(np.asarray(features)[perm])
     v = valid_np[perm]
-    vj = jnp.asarray(v)
+    vj = device_array(v)
     F, F_close, relaxed_min, ub_choice, ub = _jit_forward_bound(pair_cost, feats, vj)
     ub, relaxed_min = float(ub), float(relaxed_min)
     if not np.isfinite(relaxed_min):
@@ -560,13 +561,13 @@ def _prune(pair_cost, features, valid_np):
     # rotate the pruned graph so its smallest layer is the cut layer
     perm2 = _rotation(np.array([k.size for k in keep]))
     keep2 = [keep[i] for i in perm2]
-    feats2, v2, idx2 = _compact(feats[jnp.asarray(perm2)], keep2)
+    feats2, v2, idx2 = _compact(np.asarray(feats)[perm2], keep2)
     lb_start = LB[perm2[0]][keep2[0]]
     order = np.argsort(lb_start, kind="stable")
     # the UB tour, in pruned coordinates, seeds the incumbent
     ub_c = np.array([int(np.searchsorted(keep2[j], int(ub_choice[perm2[j]]))) for j in range(n)])
     cost, choice_c = _exact_from_starts(
-        pair_cost, feats2, jnp.asarray(v2), order, lb_start[order] - tol, ub, ub_c
+        pair_cost, feats2, device_array(v2), order, lb_start[order] - tol, ub, ub_c
     )
     # compose: pruned -> rotated -> original
     choice_rot = np.zeros(n, np.int64)

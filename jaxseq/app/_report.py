@@ -14,6 +14,7 @@ complete new folder beside the output folder and swapped in with one rename
 from __future__ import annotations
 
 import csv
+import functools
 import io
 import json
 import math
@@ -399,25 +400,38 @@ def summary_json(summary: dict) -> str:
     return json.dumps(summary, indent=1, default=default, allow_nan=False)
 
 
+@functools.lru_cache(maxsize=1)
+def _float64_frames():
+    """``jit(f)(tasks, k (n,), abc (n, 3), tool_length) -> (p_node, R_node, p_goal, R_goal)``:
+    one kernel, where eager ops would compile one small kernel each per task count."""
+    import jax
+    import jax.numpy as jnp
+
+    from .._contour import node_frames
+    from .._goal import goal_pose
+
+    def f(tasks, k, abc, tool_length):
+        p_node, R_node = node_frames(tasks, jnp.arange(k.shape[0]), k)
+        return (p_node, R_node, *goal_pose(p_node, R_node, abc[:, 0], abc[:, 1], abc[:, 2], tool_length))
+
+    return jax.jit(f)
+
+
 def _frames_and_goals(problem, order, eps):
     """Node frames and goals ``(n, 4, 4)`` of the entry points, recomputed in float64
     from the instance's points (independent of the optimiser's float32 arrays)."""
     import jax
     import jax.numpy as jnp
 
-    from .._contour import make_tasks, node_frames
-    from .._goal import goal_pose
+    from .._contour import make_tasks
 
     order = np.asarray(order)
     with jax.enable_x64(True):
         tasks = make_tasks([problem.points[t] for t in order], [problem.normals[t] for t in order],
                            np.zeros((len(order), 3, 2)), dtype=jnp.float64)
-        k = jnp.asarray(np.asarray(eps.k, np.float64))
-        abc = jnp.asarray(np.asarray(eps.abc, np.float64))
-        p_node, R_node = node_frames(tasks, jnp.arange(len(order)), k)
-        p_goal, R_goal = goal_pose(p_node, R_node, abc[:, 0], abc[:, 1], abc[:, 2],
-                                   jnp.asarray(problem.tool_length, jnp.float64))
-        p_node, R_node, p_goal, R_goal = (np.asarray(x, np.float64) for x in (p_node, R_node, p_goal, R_goal))
+        out = _float64_frames()(tasks, jnp.asarray(np.asarray(eps.k, np.float64)),
+                                jnp.asarray(np.asarray(eps.abc, np.float64)), jnp.asarray(float(problem.tool_length)))
+        p_node, R_node, p_goal, R_goal = (np.asarray(x, np.float64) for x in out)
     n = p_node.shape[0]
 
     def hom(R, p):
