@@ -423,14 +423,17 @@ def _frames_and_goals(problem, order, eps):
     import jax
     import jax.numpy as jnp
 
+    from .._buckets import on_task_rows
     from .._contour import make_tasks
 
     order = np.asarray(order)
     with jax.enable_x64(True):
         tasks = make_tasks([problem.points[t] for t in order], [problem.normals[t] for t in order],
                            np.zeros((len(order), 3, 2)), dtype=jnp.float64)
-        out = _float64_frames()(tasks, jnp.asarray(np.asarray(eps.k, np.float64)),
-                                jnp.asarray(np.asarray(eps.abc, np.float64)), jnp.asarray(float(problem.tool_length)))
+        tool = jnp.asarray(float(problem.tool_length))
+        # row by row, so on the task bucket: one kernel serves every instance of the bucket
+        out = on_task_rows(lambda t, k, abc: _float64_frames()(t, k, abc, tool), len(order), tasks,
+                           np.asarray(eps.k, np.float64), np.asarray(eps.abc, np.float64))
         p_node, R_node, p_goal, R_goal = (np.asarray(x, np.float64) for x in out)
     n = p_node.shape[0]
 
