@@ -46,6 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _aot, _ik
+from ._buckets import device_array, on_task_rows
 from ._configuration import base_config, candidate_set
 from ._entry_points import EntryPoints, ProblemArrays
 from ._goal import entry_goal
@@ -186,11 +187,12 @@ def _solve_chunk(robot, ik_config, p, R, collision=None):
 def _solve_all(robot, ik_config, p, R, chunk: int, collision=None):
     """:func:`_solve_chunk` over ``p (B, 3)``, ``R (B, 3, 3)`` in fixed-size chunks (NumPy out)."""
     B = p.shape[0]
+    p, R = np.asarray(p), np.asarray(R)  # chunks cut on the host: an eager gather compiles per size
     outs = []
     for lo in range(0, B, chunk):
         idx = np.arange(lo, lo + chunk)
         idx = np.where(idx < B, idx, lo)  # pad the last chunk with its first pose
-        o = _solve_chunk(robot, ik_config, p[idx], R[idx], collision)
+        o = _solve_chunk(robot, ik_config, device_array(p[idx]), device_array(R[idx]), collision)
         outs.append([np.asarray(x)[: min(chunk, B - lo)] for x in o])
     return [np.concatenate([o[j] for o in outs], axis=0) for j in range(4)]
 
@@ -218,10 +220,12 @@ def _one_round(robot, prob, ik_config, objective, grid, k_centre, abc_centre, r:
     k, abc, goal_ok = _grid(windows, grid, k_centre, abc_centre, r)
     G = k.shape[1]
     t0 = time.perf_counter()
-    p_goal, R_goal = _grid_goals(prob.tasks, prob.tool_length, jnp.asarray(k, dtype), jnp.asarray(abc, dtype))
+    # the goals on the task bucket (row by row, jaxseq._buckets), the IK in fixed-size chunks
+    p_goal, R_goal = (np.asarray(x) for x in on_task_rows(
+        lambda t, k, abc: _grid_goals(t, prob.tool_length, k, abc), n, prob.tasks, np.asarray(k, dtype),
+        np.asarray(abc, dtype)))
     base_q, base_valid, q, valid = _solve_all(
         robot, ik_config, p_goal.reshape(-1, 3), R_goal.reshape(-1, 3, 3), grid.ik_chunk, prob.collision)
-    p_goal = np.asarray(p_goal)
     ik_s = time.perf_counter() - t0
     M = q.shape[1]
     q = q.reshape(n, G * M, 6)
