@@ -6,15 +6,18 @@ follows the instance therefore sees sizes rounded up to a bucket, so that instan
 8 and 20 contours share the executables of 8 and 24, and ``jaxseq warmup`` can compile
 every shipped bucket ahead of time.
 
-* tasks (the rubber band's problem arrays, the initial solution's IK batches):
-  :data:`TASK_BUCKETS`, then steps of 16; padded tasks repeat the last real one and
-  weigh zero (``ProblemArrays.n_tasks``, see :mod:`jaxseq._batch`);
+* tasks (the rubber band's problem arrays, a sweep's stack, the polish, the goal, IK and
+  collision batches of the initial solution and the grid): :data:`TASK_BUCKETS`, then
+  steps of 16; padded tasks repeat the last real one and weigh zero
+  (``ProblemArrays.n_tasks``, see :mod:`jaxseq._batch`);
 * spline pieces per task (``Tasks.coeffs`` ``(n, P, 4, 3)``, one per contour point):
   :data:`PIECE_BUCKETS`, then steps of 64; padded pieces carry the padding knot, never
   picked by the segment search.
 
-The gradient polish (:mod:`jaxseq._polish`) runs on the padded problem too.  Not bucketed:
-the layered DPs' layer count (the initial solution's DP over IK solutions and the jaxseq
+Padding, cutting and host-to-device copies run on the host (:func:`device_array`): an
+eager jnp op, ``jnp.asarray`` of a NumPy array included, compiles a small kernel per input
+shape, so host code on arrays of the instance's own sizes would compile once per size.
+Not bucketed: the layered DPs' layer count (the initial solution's DP over IK solutions and the jaxseq
 pipeline's grid DP run on the real task count; their node axes are padded by
 :mod:`jaxseq._layered_dp`) and the sweeps' problem axis (:mod:`jaxseq._batch`).
 
@@ -27,7 +30,6 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 if TYPE_CHECKING:
