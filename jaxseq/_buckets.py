@@ -62,7 +62,7 @@ def pad_problem(prob: "ProblemArrays", eps: "EntryPoints", n: int, n_pieces: int
     t = prob.tasks
     extra = n_pieces - t.coeffs.shape[1]
     if extra > 0:
-        pieces = lambda x: np.swapaxes(np.asarray(_host_rows(np.swapaxes(np.asarray(x), 0, 1), n_pieces)), 0, 1)
+        pieces = lambda x: np.swapaxes(_np_rows(np.swapaxes(np.asarray(x), 0, 1), n_pieces), 0, 1)
         knots = np.asarray(t.knots)
         t = t._replace(coeffs=device_array(pieces(t.coeffs)), normals=device_array(pieces(t.normals)),
                        knots=device_array(np.concatenate([knots, np.full((knots.shape[0], extra), _PAD_KNOT,
@@ -77,14 +77,18 @@ def device_array(x, dtype=None) -> jax.Array:
     return jax.device_put(np.asarray(x, dtype))
 
 
-def _host_rows(x, n: int):
-    """``x``'s first ``n`` rows, the last one repeated past its end, as a new device array.
-    On the host (NumPy): a kernel, or an eager jnp op, would compile once per input size,
-    and these inputs have the instance's own sizes."""
-    a = np.asarray(x)
+def _np_rows(a: np.ndarray, n: int) -> np.ndarray:
+    """``a``'s first ``n`` rows, the last one repeated past its end."""
     if a.shape[0] < n:
         a = np.concatenate([a, np.repeat(a[-1:], n - a.shape[0], axis=0)], axis=0)
-    return device_array(a[:n])
+    return a[:n]
+
+
+def _host_rows(x, n: int):
+    """:func:`_np_rows` of ``x`` as a new device array.  On the host (NumPy): a kernel, or an
+    eager jnp op, would compile once per input size, and these inputs have the instance's
+    own sizes."""
+    return device_array(_np_rows(np.asarray(x), n))
 
 
 def pad_rows(tree, n: int):
