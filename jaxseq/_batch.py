@@ -8,9 +8,9 @@ Stage-1 pieces of :mod:`jaxseq._position` under ``jax.vmap`` (Stage 1/2/3 have o
 implementation): :func:`batched_start` starts new Stage-1 probes (the IK discovery of
 :func:`jaxseq._position.start_probes`) for the problems that need it only, gathered
 into a few bucket sizes; :func:`batched_advance` runs at most ``stage2_chunk``
-Stage-2 iterations (:func:`jaxseq._position.advance_probes`) of the running problems,
+Stage-2 iterations (:func:`jaxseq._position.probes_step`) of the running problems,
 gathered the same way, carrying each one's :class:`jaxseq._orientation.OrientationState`
-across calls.  A vmapped ``while_loop`` runs every lane until the slowest is done, so a
+across calls.  A ``while_loop`` runs every lane until the slowest is done, so a
 short chunk keeps the lanes that finished early from idling for long (they decide and
 start their next step in the next call), and the gathering keeps problems that have
 stopped off the lanes: a sweep's cells differ in work, and its last ones run alone.
@@ -57,8 +57,9 @@ from ._collision import pad_env
 from ._entry_points import EntryPoints, ProblemArrays
 from ._objective import exact_costs
 from ._phases import compilations, compile_excess
-from ._orientation import OrientationState, orientation_done, orientation_result
-from ._position import ACCEPT, CONTINUE, Probes, accept_probe, advance_probes, decide, probe_evaluations, start_probes
+from ._orientation import OrientationState, orientation_done, orientation_result, orientation_run
+from ._position import (ACCEPT, CONTINUE, Probes, accept_probe, decide, probe_evaluations, probe_setup, probes_step,
+                        start_probes)
 from ._rubber_band import HistoryRow, RBAState, RubberBand, Status
 
 AXIS = "problems"
@@ -180,21 +181,23 @@ def batched_start(robot, ik_config, objective, orientation, prob: ProblemArrays,
 def batched_advance(robot, ik_config, objective, orientation, n_iters: int, prob: ProblemArrays, eps: EntryPoints,
                     idx, i, ks, state: OrientationState):
     """At most ``n_iters`` (static) more Stage-2 iterations of both probes of the problems
-    ``idx (B,)`` int32 only (see :func:`_rows`; :func:`advance_probes`); returns
+    ``idx (B,)`` int32 only (see :func:`_rows`; :func:`probes_step`); returns
     ``(state (P, 2, ...) with those rows replaced, done (P, 2) bool)``.
 
-    The vmapped ``while_loop`` runs every gathered lane until the slowest is done or
-    ``n_iters``: gathering the running problems keeps the finished ones (a sweep's tail)
-    off the lanes, and a short chunk bounds what lanes done early waste on the slowest."""
+    The loop runs every gathered lane until the slowest is done or ``n_iters``: gathering
+    the running problems keeps the finished ones (a sweep's tail) off the lanes, and a
+    short chunk bounds what lanes done early waste on the slowest.  It is one
+    ``while_loop`` over the ``(B, 2)`` states (:func:`orientation_run`) around the step
+    vmapped over problems, never a vmapped loop (see there)."""
     take, put, real = _rows(idx, eps.k.shape[0])
-
-    def one(p, e, i, k, s, r):
-        # a padding lane enters as done: the batched loop holds it
-        s_in = s._replace(it=jnp.where(r, s.it, jnp.maximum(s.it, orientation.max_iters)))
-        return advance_probes(robot, ik_config, objective, orientation, p, e, i, k, s_in, n_iters)
-
-    state = jax.tree.map(put, state, jax.vmap(one)(*jax.tree.map(take, (prob, eps, i, ks, state)), real))
-    return state, jax.vmap(jax.vmap(lambda x: orientation_done(x, orientation)))(state)
+    prob_b, eps_b, i_b, ks_b, s_b = jax.tree.map(take, (prob, eps, i, ks, state))
+    # a padding lane enters as done: the loop holds it
+    s_b = s_b._replace(it=jnp.where(real[:, None], s_b.it, jnp.maximum(s_b.it, orientation.max_iters)))
+    nbrs, window, _ = jax.vmap(functools.partial(probe_setup, objective, orientation))(prob_b, eps_b, i_b)
+    step = jax.vmap(functools.partial(probes_step, robot, ik_config, objective, orientation))
+    s_b = orientation_run(lambda s: step(prob_b, nbrs, window, i_b, ks_b, s), s_b, orientation, n_iters)
+    state = jax.tree.map(put, state, s_b)
+    return state, orientation_done(state, orientation)
 
 
 def _buckets(P_pad: int, n_devices: int) -> list:

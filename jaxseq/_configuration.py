@@ -1,4 +1,4 @@
-"""Stage 3 (paper Alg. 4, OptimizeConfiguration): the IK branch of one probe.
+"""Stage 3 (paper Alg. 4, OptimizeConfiguration): the IK branch of a probe.
 
 For a probe ``(k, a, b, c)`` of entry point ``i``: its goal pose, every IK solution of
 it (warm-started from known branches, or full discovery), and the solution with the
@@ -55,52 +55,63 @@ def probe_goal(prob: ProblemArrays, i, k, abc):
 
 def optimize_configuration(robot, ik_config, pair_cost, prob: ProblemArrays, nbrs: Neighbours,
                            i, k, abc, warm=None) -> Choice:
-    """Stage 3 for one probe.  ``warm = (branches (K_base, 6), valid (K_base,))`` or None.
+    """Stage 3 for the probes ``(k (*b), abc (*b, 3) rad)`` of entry point ``i`` (``k``
+    broadcast against ``abc``'s leading axes; one probe: ``*b = ()``), every field of the
+    returned :class:`Choice` with leading ``(*b)``.  ``warm = (branches (*w, K_base, 6),
+    valid (*w, K_base))`` with ``*w`` broadcast to ``*b`` (a warm start the probes share), or
+    None.
 
-    Pure and traceable; ``robot``/``ik_config`` static, ``pair_cost`` a closure from
+    Probes are independent: a probe's choice is the one it gets alone.  Natively batched
+    rather than vmapped over probes, because each ``vmap`` level re-batches every inner
+    kernel when the batched kernels of :mod:`jaxseq._batch` are traced.  Pure and
+    traceable; ``robot``/``ik_config`` static, ``pair_cost`` a closure from
     :meth:`jaxseq._objective.Objective.pair_cost`.
     """
     p_goal, R_goal = probe_goal(prob, i, k, abc)
+    batch = p_goal.shape[:-1]
     base_cfg = base_config(ik_config)
     outside = ik_config.warm_outside
     if warm is None:
         base = _ik.ik_solve(robot, p_goal, R_goal, base_cfg, outside=outside)
     else:
-        base = _ik.ik_refine(robot, p_goal, R_goal, warm[0], warm[1],
+        q_warm, v_warm = (jnp.broadcast_to(w, batch + w.shape[w.ndim - n:]) for w, n in zip(warm, (2, 1)))
+        base = _ik.ik_refine(robot, p_goal, R_goal, q_warm, v_warm,
                              base_cfg._replace(refine_iters=ik_config.warm_iters), outside=outside,
                              early_stop=ik_config.warm_early_stop)
     # the tracked set may hold branches outside the limits (IKConfig.warm_outside): they stay in
     # the warm start, the choice is among the usable ones
     usable = base.valid & _ik.in_limits(robot, base.q) if outside else base.valid
     q_all, valid, n_removed = candidate_set(robot, ik_config, prob.collision, base.q, usable)
-    edge = pair_cost(nbrs.q_prev, q_all, nbrs.p_prev, p_goal) + pair_cost(q_all, nbrs.q_next, p_goal, nbrs.p_next)
+    p_cand = p_goal[..., None, :]  # (*b, 1, 3): one goal for the M joint vectors of a probe
+    edge = pair_cost(nbrs.q_prev, q_all, nbrs.p_prev, p_cand) + pair_cost(q_all, nbrs.q_next, p_cand, nbrs.p_next)
     edge = jnp.where(valid, edge, jnp.inf)
     j = choose_solution(nbrs.others + edge, q_all, nbrs.q_prev, nbrs.q_next)
     return Choice(
-        cost=nbrs.others + edge[j],
-        q=q_all[j],
+        cost=nbrs.others + jnp.take_along_axis(edge, j[..., None], axis=-1)[..., 0],
+        q=jnp.take_along_axis(q_all, j[..., None, None], axis=-2)[..., 0, :],
         p=p_goal,
         branches=base.q,
         branch_valid=base.valid,
-        n_solutions=jnp.sum(valid),
+        n_solutions=jnp.sum(valid, axis=-1),
         n_removed=n_removed,
     )
 
 
 def choose_solution(cost, q, q_prev, q_next):
-    """Index of Stage 3's choice among ``M`` joint vectors ``q (M, 6)`` rad with whole-tour
-    costs ``cost (M,)`` (``inf``: invalid): among those within :data:`IMPROVE_RTOL` of the least
+    """Index ``(*b)`` of Stage 3's choice among ``M`` joint vectors ``q (*b, M, 6)`` rad with
+    whole-tour costs ``cost (*b, M)`` (``inf``: invalid), ``q_prev``, ``q_next`` ``(6,)`` or
+    ``(*b, 1, 6)``: among those within :data:`IMPROVE_RTOL` of the least
     (the best does not :func:`improves` on them), the least C-space detour ``|q - q_prev| +
     |q_next - q|``, then the first.  Why: with the time metric whole sets of branches tie (a move
     lasts as long as its slowest joint; T-space ties every branch of a pose), and a plain argmin
     would give the tie to the IK solver's slot order, which differs between solvers (the closed
     form of :mod:`jaxseq.reference`) and which float32 rounding reorders.  For the pure C-space
     metric the rule is the argmin.  Traceable."""
-    best = jnp.min(cost)
+    best = jnp.min(cost, axis=-1, keepdims=True)
     near = jnp.isfinite(cost) & ~improves(best, cost)
     cspace = lambda a, b: _metrics.pair_cost("cspace", a, b, None, None, None, None)  # noqa: E731
     detour = cspace(q_prev, q) + cspace(q, q_next)
-    return jnp.argmin(jnp.where(near, detour, jnp.inf))
+    return jnp.argmin(jnp.where(near, detour, jnp.inf), axis=-1)
 
 
 def candidate_set(robot, ik_config, collision, q_base, valid_base):

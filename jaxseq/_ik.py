@@ -479,24 +479,38 @@ _WARM_STOP = {"float32": 0.25, "float64": 1e-4}
 
 
 def _iterate_until_converged(chain, st: _Static, n_iter: int, q_cols, goal_cols, active, config: IKConfig):
-    """Like :func:`_iterate` with :func:`_full_step`, for at most ``n_iter`` steps, stopping
-    after the step at whose start every ``active (B,)`` row (the tracked branches of ONE pose:
-    the caller maps poses with ``vmap``, whose batched loop keeps each pose's own count) was
-    within :data:`_WARM_STOP` of the tolerances.  Returns the final ``(6, B)``."""
+    """Like :func:`_iterate` with :func:`_full_step`, for at most ``n_iter`` steps per pose,
+    each pose of the ``B = P * M`` rows (``M`` tracked branches per pose, ``active (P, M)``)
+    stopping after the step at whose start its every active row was within
+    :data:`_WARM_STOP` of the tolerances.  Returns the final ``(6, B)``.
+
+    One loop over every pose with a per-pose count and mask, the semantics of a ``vmap`` of
+    the one-pose loop over poses (run while a pose runs, update the running poses only; a
+    pose's result does not depend on the others), without batching a ``while_loop``: under
+    the callers' own ``vmap`` levels (Stage 3 in :mod:`jaxseq._batch`'s kernels) every level
+    re-runs the batching rule's fixpoint over a vmapped loop's body, which cost most of
+    their trace time."""
     step = functools.partial(_full_step, chain, st.lower, st.upper, with_error=True)
     dtype = q_cols[0].dtype
+    P, M = active.shape
     frac = _WARM_STOP[jnp.dtype(dtype).name]
     tol_p = jnp.asarray((frac * config.tol_pos) ** 2, dtype)
     tol_r = jnp.asarray((frac * config.tol_rot) ** 2, dtype)
 
-    def body(c):
-        it, qs, _ = c
-        out = fused_outputs(step, [qs[i] for i in range(6)] + list(goal_cols))
-        near = (out[6] <= tol_p) & (out[7] <= tol_r)
-        return it + 1, out[:6], jnp.all(near | ~active)
+    def running(c):
+        it, _, done = c
+        return (it < n_iter) & ~done  # (P,)
 
-    c0 = (jnp.zeros((), jnp.int32), jnp.stack(q_cols), jnp.zeros((), bool))
-    return jax.lax.while_loop(lambda c: (c[0] < n_iter) & ~c[2], body, c0)[1]
+    def body(c):
+        it, qs, done = c
+        run = running(c)
+        out = fused_outputs(step, [qs[i] for i in range(6)] + list(goal_cols))
+        near = ((out[6] <= tol_p) & (out[7] <= tol_r)).reshape(P, M)
+        qs = jnp.where(jnp.repeat(run, M), out[:6], qs)
+        return it + run, qs, jnp.where(run, jnp.all(near | ~active, axis=-1), done)
+
+    c0 = (jnp.zeros(P, jnp.int32), jnp.stack(q_cols), jnp.zeros(P, bool))
+    return jax.lax.while_loop(lambda c: jnp.any(running(c)), body, c0)[1]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -573,7 +587,7 @@ def _check_config(config: IKConfig):
 def _polish_and_check(robot: Robot, st: _Static, q, valid, p_goal, R_goal, n_iter: int, config: IKConfig,
                       until_converged: bool = False):
     """``n_iter`` 6-DOF DLS steps on ``q (B, M, 6)`` then the FK / limit re-check;
-    ``until_converged`` (one pose, ``B = 1``): fewer once the valid rows have converged
+    ``until_converged``: fewer for a pose once its valid rows have converged
     (:func:`_iterate_until_converged`)."""
     B, M = q.shape[:2]
     qf = q.reshape(B * M, 6)
@@ -584,7 +598,7 @@ def _polish_and_check(robot: Robot, st: _Static, q, valid, p_goal, R_goal, n_ite
     if n_iter <= 0:
         qs = jnp.stack(q_cols)
     elif until_converged:
-        qs = _iterate_until_converged(robot.chain, st, n_iter, q_cols, goal_cols, valid.reshape(B * M), config)
+        qs = _iterate_until_converged(robot.chain, st, n_iter, q_cols, goal_cols, valid, config)
     else:
         qs = _iterate(step, n_iter, q_cols, goal_cols)
     res = fused_outputs(functools.partial(_full_residual, robot.chain), [qs[i] for i in range(6)] + goal_cols)
@@ -792,13 +806,7 @@ def ik_refine(robot: Robot, p_goal, R_goal, q_init, valid_init, config: IKConfig
     q0 = jnp.where(valid[..., None], q_init.reshape(-1, M, 6), _filler(st, p_goal.dtype))
     q0 = jnp.where(jnp.isfinite(q0), q0, _filler(st, p_goal.dtype))
     q0 = jnp.clip(q0, st.lower, st.upper)
-    if early_stop:  # one pose per lane: the vmapped while_loop keeps each pose's own step count
-        q, ok, pe, re = jax.vmap(lambda q1, v1, p1, R1: tuple(x[0] for x in _polish_and_check(
-            robot, st, q1[None], v1[None], p1[None], R1[None], config.refine_iters, config, until_converged=True)))(
-            q0, valid, p_goal.reshape(-1, 3), R_goal.reshape(-1, 3, 3))
-    else:
-        q, ok, pe, re = _polish_and_check(
-            robot, st, q0, valid, p_goal.reshape(-1, 3), R_goal.reshape(-1, 3, 3), config.refine_iters, config
-        )
+    q, ok, pe, re = _polish_and_check(robot, st, q0, valid, p_goal.reshape(-1, 3), R_goal.reshape(-1, 3, 3),
+                                      config.refine_iters, config, until_converged=early_stop)
     out = _finish(st, q, ok, pe, re)
     return IKSolutions(*(x.reshape(*batch, M, *x.shape[2:]) for x in out))

@@ -1,7 +1,7 @@
 """Stage 2 (paper Alg. 3, OptimizeOrientation): pattern search on ``(a, b, c)``.
 
 From a start orientation, each iteration probes the six moves ``+-Delta`` on one angle
-at a time, all six evaluated together by Stage 3 (one vmapped call), and moves to the
+at a time, all six evaluated together by Stage 3 (one batched call), and moves to the
 best probe if it beats the current cost by more than the rounding tolerance
 (:func:`jaxseq._objective.improves`; near-equal probes go to the first in the order
 a-, a+, b-, b+, c-, c+).  A probe outside the window is not evaluated
@@ -109,16 +109,15 @@ def orientation_init(start_choice: Choice, abc0, window) -> OrientationState:
 
 
 def orientation_done(s: OrientationState, settings: OrientationSettings):
-    """``()`` bool: the search has stopped (every step below ``tol`` or ``max_iters``)."""
+    """``(*b)`` bool: the search of each state has stopped (every step below ``tol`` or
+    ``max_iters``)."""
     tol = jnp.asarray(np.radians(settings.tol_deg), s.abc.dtype)
     # zero-width windows have zero steps and are never probed
-    return ~((s.it < settings.max_iters) & jnp.any(s.steps > tol))
+    return ~((s.it < settings.max_iters) & jnp.any(s.steps > tol, axis=-1))
 
 
-def orientation_step(evaluate: Callable, s: OrientationState, window, settings: OrientationSettings
-                     ) -> OrientationState:
-    """One iteration of Alg. 3 (six probes); ``evaluate`` and ``window`` as in
-    :func:`optimize_orientation`.  Traceable."""
+def _propose(s: OrientationState, window, settings: OrientationSettings):
+    """The six probes of one state: ``(cand (6, 3) rad, inside (6,), active (6,))``."""
     dtype = s.abc.dtype
     moves = jnp.asarray(_MOVES, dtype)
     axis = jnp.asarray(_AXIS)
@@ -128,10 +127,13 @@ def orientation_step(evaluate: Callable, s: OrientationState, window, settings: 
     ax_val = cand[jnp.arange(6), axis]
     inside = (ax_val >= window[axis, 0] - WINDOW_ATOL) & (ax_val <= window[axis, 1] + WINDOW_ATOL)
     cand = jnp.clip(cand, window[:, 0], window[:, 1])  # moves only a probe within WINDOW_ATOL of a bound
-    active = inside & (delta > tol)
-    probes = evaluate(cand, (s.choice.branches, s.choice.branch_valid))
-    if settings.check_warm:  # a finished state runs the body too (batched while_loop): not counted
-        _check_warm(evaluate, cand, probes, active & ~orientation_done(s, settings))
+    return cand, inside, inside & (delta > tol)
+
+
+def _accept(s: OrientationState, cand, inside, active, probes: Choice) -> OrientationState:
+    """One state after its six probes were evaluated (``probes`` with leading axis 6)."""
+    dtype = s.abc.dtype
+    axis = jnp.asarray(_AXIS)
     cost = jnp.where(active, probes.cost, jnp.inf)
     j = best_index(cost)  # near-ties go to the earlier move, not to rounding
     improved = improves(cost[j], s.choice.cost)
@@ -145,19 +147,55 @@ def orientation_step(evaluate: Callable, s: OrientationState, window, settings: 
     return OrientationState(best, abc, steps, s.it + 1, removed)
 
 
-def orientation_run(evaluate: Callable, s: OrientationState, window, settings: OrientationSettings,
-                    n_iters=None) -> OrientationState:
-    """Iterate from ``s`` until done, or for at most ``n_iters`` (static int) more
-    iterations, so that a batch can carry the search across calls.  Traceable: a
-    ``lax.while_loop``; a finished state is returned unchanged."""
-    def step(x):
-        return orientation_step(evaluate, x, window, settings)
+def _each(f, n: int):
+    """``f`` of one state mapped over ``n`` leading axes."""
+    for _ in range(n):
+        f = jax.vmap(f)
+    return f
 
-    if n_iters is None:
-        return jax.lax.while_loop(lambda x: ~orientation_done(x, settings), step, s)
-    s, _ = jax.lax.while_loop(lambda c: (c[1] < n_iters) & ~orientation_done(c[0], settings),
-                              lambda c: (step(c[0]), c[1] + 1), (s, jnp.zeros((), jnp.int32)))
-    return s
+
+def orientation_step(evaluate: Callable, s: OrientationState, window, settings: OrientationSettings
+                     ) -> OrientationState:
+    """One iteration of Alg. 3 (six probes) of states ``s`` with leading axes ``(*b)``
+    (``()``: one search); ``evaluate`` as in :func:`optimize_orientation`, called ONCE on
+    every state's probes ``(*b, 6, 3)`` with the warm start ``(*b, 1, K_base, ...)`` (each
+    state's own, shared by its six probes); ``window (3, 2)`` or ``(*b, 3, 2)`` rad.
+
+    Only the cheap proposal and acceptance are vmapped over states: Stage 3 batches its
+    probes natively (:func:`jaxseq._configuration.optimize_configuration`).  Traceable."""
+    nb = s.abc.ndim - 1
+    window = jnp.broadcast_to(window, s.abc.shape[:-1] + (3, 2))
+    cand, inside, active = _each(lambda x, w: _propose(x, w, settings), nb)(s, window)
+    warm = (s.choice.branches[..., None, :, :], s.choice.branch_valid[..., None, :])
+    probes = evaluate(cand, warm)
+    if settings.check_warm:  # a finished state runs the body too (a masked loop): not counted
+        _check_warm(evaluate, cand, probes, active & ~orientation_done(s, settings)[..., None])
+    return _each(_accept, nb)(s, cand, inside, active, probes)
+
+
+def orientation_run(step: Callable, s: OrientationState, settings: OrientationSettings,
+                    n_iters=None) -> OrientationState:
+    """``step`` (one iteration of every state, e.g. :func:`orientation_step`) on states
+    ``s`` with any leading axes, until every state is done, or for at most ``n_iters``
+    (static int) more iterations, so that a batch can carry the search across calls.
+
+    Traceable: ONE ``lax.while_loop`` that runs while a state runs and updates the running
+    states only, a done state returned unchanged: the semantics of a ``vmap`` of the
+    one-state loop (each state iterates as it would alone), without vmapping a
+    ``while_loop``, whose batching rule re-traces the body to a fixpoint at every
+    ``vmap`` level around it."""
+    def running(c):
+        x, t = c
+        run = ~orientation_done(x, settings)
+        return run if n_iters is None else run & (t < n_iters)
+
+    def body(c):
+        x, t = c
+        run = running(c)
+        hold = lambda new, old: jnp.where(run.reshape(run.shape + (1,) * (new.ndim - run.ndim)), new, old)  # noqa: E731
+        return jax.tree.map(hold, step(x), x), t + 1
+
+    return jax.lax.while_loop(lambda c: jnp.any(running(c)), body, (s, jnp.zeros((), jnp.int32)))[0]
 
 
 def orientation_result(s: OrientationState) -> OrientationResult:
@@ -169,8 +207,9 @@ def optimize_orientation(evaluate: Callable, start_choice: Choice, abc0, window,
     """Pattern search from ``abc0 (3,)`` (rad) whose Stage-3 result is ``start_choice``.
 
     ``evaluate(abc (6, 3), warm) -> Choice`` with a leading axis of 6 runs Stage 3 for
-    the six probes, warm-started from ``warm = (branches, valid)`` of the current best.
-    ``window (3, 2)`` rad.  Traceable: a ``lax.while_loop`` over :func:`orientation_step`.
+    the six probes, warm-started from ``warm = (branches (1, K_base, 6), valid (1, K_base))``
+    of the current best (broadcast over the six).  ``window (3, 2)`` rad.  Traceable: a
+    ``lax.while_loop`` over :func:`orientation_step`.
     """
-    return orientation_result(orientation_run(evaluate, orientation_init(start_choice, abc0, window), window,
-                                              settings))
+    return orientation_result(orientation_run(lambda x: orientation_step(evaluate, x, window, settings),
+                                              orientation_init(start_choice, abc0, window), settings))

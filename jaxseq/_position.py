@@ -3,8 +3,9 @@
 One step tries ``k - dk`` and ``k + dk``; each probe runs a whole Stage 2 search from
 its start orientation.  Both probes, with their nested Stage 2 and Stage 3 work, are
 traceable pieces here (:func:`start_probes`: the probes' IK discovery,
-:func:`advance_probes`: their Stage 2), which :mod:`jaxseq._batch` vmaps over problems
-and jits; a single run is a batch of one.  The decision after a step is host Python
+:func:`probes_step`: one iteration of their Stage 2), which :mod:`jaxseq._batch` vmaps
+over problems and jits; a single run is a batch of one.  Stage 3 runs the probes of a
+step together, natively batched over them.  The decision after a step is host Python
 (:func:`decide`): accept the better probe as soon as one beats the current cost, else
 halve ``dk``; when the probes' costs stop changing (or ``dk`` falls below ``dk_min``)
 roll back to the entry point we started from.
@@ -18,9 +19,9 @@ import jax
 import jax.numpy as jnp
 
 from ._configuration import optimize_configuration
-from ._entry_points import EntryPoints, ProblemArrays, neighbours, replace_entry
+from ._entry_points import EntryPoints, Neighbours, ProblemArrays, neighbours, replace_entry
 from ._objective import IMPROVE_RTOL, improves
-from ._orientation import OrientationResult, OrientationSettings, OrientationState, orientation_init, orientation_run
+from ._orientation import OrientationResult, OrientationSettings, OrientationState, orientation_init, orientation_step
 
 
 class PositionSettings(NamedTuple):
@@ -40,20 +41,21 @@ class Probes(NamedTuple):
     result: OrientationResult  # choice (2, ...), abc (2, 3), iterations (2,)
 
 
-def _probe_setup(robot, ik_config, objective, orientation: OrientationSettings, prob: ProblemArrays,
-                 eps: EntryPoints, i):
-    """What both probes of entry point ``i`` share: ``(stage3(k, abc, warm) -> Choice,
-    window (3, 2) rad, abc0 (3,) rad, the Stage-2 start)``."""
-    pair = objective.pair_cost(prob)
-    nbrs = neighbours(prob, eps, i, pair)
+def probe_setup(objective, orientation: OrientationSettings, prob: ProblemArrays, eps: EntryPoints, i):
+    """What both probes of entry point ``i`` share: ``(nbrs, window (3, 2) rad, abc0 (3,) rad,
+    the Stage-2 start)``.  Traceable; computed once per Stage-1 step, outside Stage 2's loop."""
+    nbrs = neighbours(prob, eps, i, objective.pair_cost(prob))
     window = prob.tasks.window[i]  # (3, 2) rad
     middle = 0.5 * (window[:, 0] + window[:, 1])
     abc0 = middle if orientation.start == "middle" else eps.abc[i]
+    return nbrs, window, abc0
 
-    def stage3(k, abc, warm):
-        return optimize_configuration(robot, ik_config, pair, prob, nbrs, i, k, abc, warm)
 
-    return stage3, window, abc0
+def _stage3(robot, ik_config, objective, prob: ProblemArrays, nbrs: Neighbours, i):
+    """``stage3(k, abc, warm) -> Choice`` of entry point ``i``, batched over the probes as
+    :func:`optimize_configuration`."""
+    pair = objective.pair_cost(prob)
+    return lambda k, abc, warm: optimize_configuration(robot, ik_config, pair, prob, nbrs, i, k, abc, warm)
 
 
 def start_probes(robot, ik_config, objective, orientation: OrientationSettings, prob: ProblemArrays,
@@ -63,22 +65,20 @@ def start_probes(robot, ik_config, objective, orientation: OrientationSettings, 
     The start orientation gets a full IK discovery (k moved, the branches may differ):
     the expensive part of a Stage-1 step.  Traceable; ``i``, ``dk`` traced.
     """
-    stage3, window, abc0 = _probe_setup(robot, ik_config, objective, orientation, prob, eps, i)
+    nbrs, window, abc0 = probe_setup(objective, orientation, prob, eps, i)
     ks = jnp.mod(eps.k[i] + jnp.stack([-dk, dk]), 1.0)
-    return ks, jax.vmap(lambda k: orientation_init(stage3(k, abc0, None), abc0, window))(ks)
+    choice = _stage3(robot, ik_config, objective, prob, nbrs, i)(ks, jnp.broadcast_to(abc0, (2, 3)), None)
+    return ks, jax.vmap(orientation_init, in_axes=(0, None, None))(choice, abc0, window)
 
 
-def advance_probes(robot, ik_config, objective, orientation: OrientationSettings, prob: ProblemArrays,
-                   eps: EntryPoints, i, ks, state: OrientationState, n_iters=None) -> OrientationState:
-    """Stage 2 of both probes from ``state``: until done, or at most ``n_iters`` (static)
-    more iterations.  Traceable."""
-    stage3, window, _ = _probe_setup(robot, ik_config, objective, orientation, prob, eps, i)
-
-    def one(k, s):
-        evaluate = jax.vmap(lambda abc, warm: stage3(k, abc, warm), in_axes=(0, None))
-        return orientation_run(evaluate, s, window, orientation, n_iters)
-
-    return jax.vmap(one)(ks, state)
+def probes_step(robot, ik_config, objective, orientation: OrientationSettings, prob: ProblemArrays,
+                nbrs: Neighbours, window, i, ks, state: OrientationState) -> OrientationState:
+    """One Stage-2 iteration of both probes ``ks (2,)`` (``state (2, ...)``; ``nbrs``,
+    ``window`` from :func:`probe_setup`): their twelve Stage-3 probes in one batched call.
+    Traceable; :mod:`jaxseq._batch` iterates it with
+    :func:`jaxseq._orientation.orientation_run`, the loop outside its ``vmap`` over problems."""
+    stage3 = _stage3(robot, ik_config, objective, prob, nbrs, i)
+    return orientation_step(lambda abc, warm: stage3(ks[:, None], abc, warm), state, window, orientation)
 
 
 def accept_probe(eps: EntryPoints, i, probes: Probes, j) -> EntryPoints:
