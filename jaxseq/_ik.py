@@ -507,7 +507,7 @@ def _iterate_until_converged(chain, st: _Static, n_iter: int, q_cols, goal_cols,
         out = fused_outputs(step, [qs[i] for i in range(6)] + list(goal_cols))
         near = ((out[6] <= tol_p) & (out[7] <= tol_r)).reshape(P, M)
         qs = jnp.where(jnp.repeat(run, M), out[:6], qs)
-        return it + run, qs, jnp.where(run, jnp.all(near | ~active, axis=-1), done)
+        return it + run.astype(it.dtype), qs, jnp.where(run, jnp.all(near | ~active, axis=-1), done)
 
     c0 = (jnp.zeros(P, jnp.int32), jnp.stack(q_cols), jnp.zeros(P, bool))
     return jax.lax.while_loop(lambda c: jnp.any(running(c)), body, c0)[1]
