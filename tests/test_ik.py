@@ -260,6 +260,25 @@ def test_refine_under_vmap_matches_batched(robot, cases, base):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-12)
 
 
+def test_early_stop_pose_ends_as_alone(robot, cases, base):
+    """``early_stop``: one loop over the batch with a per-pose count; each pose's steps and
+    result are the ones it gets alone (the per-pose ``vmap`` of the one-pose loop).  In
+    float32, the product's precision: there a step past a pose's stop still moves ``q`` by
+    ulps (in float64 DLS has converged far below the test's resolution by then)."""
+    P, R = _perturbed(cases, 16)
+    with jax.enable_x64(False):
+        P, R, q0 = (jnp.asarray(np.asarray(x), jnp.float32) for x in (P, R, base.q[:16]))
+        v0 = jnp.asarray(base.valid[:16])
+        cfg = IKConfig(refine_iters=10)
+        batched = ik_refine(robot, P, R, q0, v0, cfg, early_stop=True)
+        alone = jax.jit(jax.vmap(lambda p, r, q, v: ik_refine(robot, p, r, q, v, cfg, early_stop=True)))(
+            P, R, q0, v0)
+        full = ik_refine(robot, P, R, q0, v0, cfg)  # every pose all 10 steps
+    np.testing.assert_array_equal(np.asarray(batched.q), np.asarray(alone.q))
+    np.testing.assert_array_equal(np.asarray(batched.valid), np.asarray(alone.valid))
+    assert not np.array_equal(np.asarray(batched.q), np.asarray(full.q))  # some pose did stop early
+
+
 def test_solve_under_vmap_matches_batched(robot, cases, base):
     P, R = cases["P"][:4], cases["R"][:4]
     mapped = jax.vmap(lambda p, r: ik_solve(robot, p, r))(P, R)
