@@ -30,7 +30,8 @@ the tolerance :data:`jaxseq._objective.IMPROVE_RTOL` that such rounding cannot c
 so each problem's sequence of tasks, decisions and results is the one it gets alone;
 problems only drift apart in how many iterations they have done at a given moment.
 
-Padding: problems with fewer tasks (or spline pieces) are padded by repeating their
+Padding: every problem is padded to the stack's task count rounded up to a bucket (as a
+single run is, :mod:`jaxseq._buckets`), and to its spline-piece count, by repeating its
 last real task; ``ProblemArrays.n_tasks`` keeps the real count, so padded tasks add
 exactly zero to every tour cost and are never stepped.  The problem count is padded to
 a multiple of the device count with copies of problem 0 that are never active.
@@ -52,7 +53,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _aot
-from ._buckets import repeat_last as _repeat_last
+from ._buckets import bucket, pad_problem
 from ._collision import pad_env
 from ._entry_points import EntryPoints, ProblemArrays
 from ._objective import exact_costs
@@ -67,30 +68,12 @@ AXIS = "problems"
 
 # ----------------------------------------------------------------------------- stacking
 
-@functools.partial(_aot.jit, static_argnames=("n", "n_pieces"))  # one kernel, not an eager op per array
-def pad_problem(prob: ProblemArrays, eps: EntryPoints, n: int, n_pieces: int):
-    """``(prob, eps)`` padded to ``n`` tasks and ``n_pieces`` spline pieces per task.
-
-    Padded tasks repeat the last real task (finite geometry, a valid entry point);
-    ``prob.n_tasks`` stays the real count, which gives them zero weight.  Padded pieces
-    repeat the last piece with the padding knot, which the segment search never picks.
-    """
-    from ._contour import _PAD_KNOT
-
-    t = prob.tasks
-    extra = n_pieces - t.coeffs.shape[1]
-    if extra > 0:
-        t = t._replace(coeffs=_repeat_last(t.coeffs, n_pieces, 1), normals=_repeat_last(t.normals, n_pieces, 1),
-                       knots=jnp.concatenate([t.knots, jnp.full((t.knots.shape[0], extra), _PAD_KNOT,
-                                                                t.knots.dtype)], axis=1))
-    t = jax.tree.map(lambda x: _repeat_last(x, n), t)
-    return prob._replace(tasks=t), jax.tree.map(lambda x: _repeat_last(x, n), eps)
-
-
 def stack_sizes(probs: Sequence[ProblemArrays]) -> tuple:
-    """``(tasks, pieces, box slots, cylinder slots)``: the padded sizes of a stack of ``probs``."""
+    """``(tasks, pieces, box slots, cylinder slots)``: the padded sizes of a stack of ``probs``;
+    the task count rounded up to a bucket (:func:`jaxseq._buckets.bucket`), as a single run's,
+    so that sweeps of instances of other sizes share the kernels."""
     env = [p.collision.env for p in probs if p.collision is not None]
-    return (max(int(p.tasks.coeffs.shape[0]) for p in probs), max(int(p.tasks.coeffs.shape[1]) for p in probs),
+    return (bucket(max(int(p.tasks.coeffs.shape[0]) for p in probs)), max(int(p.tasks.coeffs.shape[1]) for p in probs),
             *(max((int(getattr(e, f).shape[0]) for e in env), default=0) for f in ("box_p", "cyl_p")))
 
 
