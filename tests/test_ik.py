@@ -4,6 +4,11 @@ Every ``ik_solve`` configuration is compiled once per module (fixtures) on one b
 the random reachable poses and the special poses, so the whole file stays well under a minute.
 """
 
+import json
+import os
+import subprocess
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -260,23 +265,41 @@ def test_refine_under_vmap_matches_batched(robot, cases, base):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-12)
 
 
-def test_early_stop_pose_ends_as_alone(robot, cases, base):
+_EARLY_STOP_SCRIPT = r"""
+import json
+import jax, jax.numpy as jnp, numpy as np
+import jaxseq
+from jaxseq._ik import IKConfig, ik_refine, ik_solve, _static
+assert not jax.config.jax_enable_x64
+robot = jaxseq.load_robot()
+st = _static(robot)
+rng = np.random.default_rng(5)
+q = rng.uniform(st.lower, st.upper, (16, 6)).astype(np.float32)
+P, R = jaxseq.fk(robot, jnp.asarray(q))
+base = ik_solve(robot, P, R, IKConfig())
+P = P + jnp.asarray(rng.normal(size=(16, 3)) * 2e-3, jnp.float32)  # a few DLS steps away, more for some
+cfg = IKConfig(refine_iters=10)
+batched = ik_refine(robot, P, R, base.q, base.valid, cfg, early_stop=True)
+alone = jax.jit(jax.vmap(lambda p, r, q, v: ik_refine(robot, p, r, q, v, cfg, early_stop=True)))(P, R, base.q, base.valid)
+full = ik_refine(robot, P, R, base.q, base.valid, cfg)  # every pose all 10 steps
+eq = lambda a, b: bool(np.array_equal(np.asarray(a), np.asarray(b)))
+print(json.dumps(dict(q=eq(batched.q, alone.q), valid=eq(batched.valid, alone.valid), n_valid=int(batched.valid.sum()),
+                      stopped_early=not eq(batched.q, full.q))))
+"""
+
+
+def test_early_stop_pose_ends_as_alone():
     """``early_stop``: one loop over the batch with a per-pose count; each pose's steps and
     result are the ones it gets alone (the per-pose ``vmap`` of the one-pose loop).  In
-    float32, the product's precision: there a step past a pose's stop still moves ``q`` by
-    ulps (in float64 DLS has converged far below the test's resolution by then)."""
-    P, R = _perturbed(cases, 16)
-    with jax.enable_x64(False):
-        P, R, q0 = (jnp.asarray(np.asarray(x), jnp.float32) for x in (P, R, base.q[:16]))
-        v0 = jnp.asarray(base.valid[:16])
-        cfg = IKConfig(refine_iters=10)
-        batched = ik_refine(robot, P, R, q0, v0, cfg, early_stop=True)
-        alone = jax.jit(jax.vmap(lambda p, r, q, v: ik_refine(robot, p, r, q, v, cfg, early_stop=True)))(
-            P, R, q0, v0)
-        full = ik_refine(robot, P, R, q0, v0, cfg)  # every pose all 10 steps
-    np.testing.assert_array_equal(np.asarray(batched.q), np.asarray(alone.q))
-    np.testing.assert_array_equal(np.asarray(batched.valid), np.asarray(alone.valid))
-    assert not np.array_equal(np.asarray(batched.q), np.asarray(full.q))  # some pose did stop early
+    float32, the product's precision, in a process of its own (x64 is process-wide): there a
+    step past a pose's stop still moves ``q`` by ulps, where float64 DLS has converged far
+    below any resolution."""
+    env = {**os.environ, "JAX_ENABLE_X64": "0", "TF_CPP_MIN_LOG_LEVEL": "3"}
+    proc = subprocess.run([sys.executable, "-c", _EARLY_STOP_SCRIPT], env=env, capture_output=True, text=True,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["q"] and out["valid"] and out["n_valid"] > 16 and out["stopped_early"], out
 
 
 def test_solve_under_vmap_matches_batched(robot, cases, base):
