@@ -280,7 +280,8 @@ base = ik_solve(robot, P, R, IKConfig())
 P = P + jnp.asarray(rng.normal(size=(16, 3)) * 2e-3, jnp.float32)  # a few DLS steps away, more for some
 cfg = IKConfig(refine_iters=10)
 batched = ik_refine(robot, P, R, base.q, base.valid, cfg, early_stop=True)
-alone = jax.jit(jax.vmap(lambda p, r, q, v: ik_refine(robot, p, r, q, v, cfg, early_stop=True)))(P, R, base.q, base.valid)
+one = lambda p, r, q, v: ik_refine(robot, p, r, q, v, cfg, early_stop=True)
+alone = jax.jit(jax.vmap(one))(P, R, base.q, base.valid)
 full = ik_refine(robot, P, R, base.q, base.valid, cfg)  # every pose all 10 steps
 eq = lambda a, b: bool(np.array_equal(np.asarray(a), np.asarray(b)))
 print(json.dumps(dict(q=eq(batched.q, alone.q), valid=eq(batched.valid, alone.valid), n_valid=int(batched.valid.sum()),
