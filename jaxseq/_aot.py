@@ -314,12 +314,15 @@ class AotJit:
 # and the partitioner's annotations (no code behind them).  Any other target is a host library
 # whose set-up this module does not know, so such an executable stays in its own process.
 _KNOWN_CALLS = re.compile(r"lapack_\w+|Sharding|SPMDFullToShardShape|SPMDShardToFullShape")
-_CUSTOM_CALL = re.compile(r"stablehlo\.custom_call\s+@([\w.]+)")
+# every custom call of the module text, in its pretty form (`custom_call @target(`, a quoted
+# `@"target"` too) or its generic form (`"stablehlo.custom_call"(`, no name read: refused)
+_CUSTOM_CALL = re.compile(r'custom_call"?\s*(?:\(|@("[^"]*"|[^\s(]+))')
 
 
 def _storable(lowered) -> bool:
-    """Whether a fresh process can run this executable after :func:`_prepare_process`."""
-    return all(_KNOWN_CALLS.fullmatch(t) for t in _CUSTOM_CALL.findall(lowered.as_text()))
+    """Whether a fresh process can run this executable after :func:`_prepare_process`:
+    every custom call is a known one (a call whose target is not read is not)."""
+    return all(t and _KNOWN_CALLS.fullmatch(t) for t in _CUSTOM_CALL.findall(lowered.as_text()))
 
 
 @functools.lru_cache(maxsize=1)
@@ -331,7 +334,8 @@ def _prepare_process() -> None:
     import jax.numpy as jnp
 
     a = jax.ShapeDtypeStruct((2, 2), jnp.float32)
-    jax.jit(jnp.linalg.solve).lower(a, jax.ShapeDtypeStruct((2,), jnp.float32))
+    # for the CPU whatever the default backend: only the CPU lowering fills the table
+    jax.jit(jnp.linalg.solve).trace(a, jax.ShapeDtypeStruct((2,), jnp.float32)).lower(lowering_platforms=("cpu",))
 
 
 def _fresh_compile(lowered):

@@ -67,7 +67,7 @@ def pad_problem(prob: "ProblemArrays", eps: "EntryPoints", n: int, n_pieces: int
         t = t._replace(coeffs=device_array(pieces(t.coeffs)), normals=device_array(pieces(t.normals)),
                        knots=device_array(np.concatenate([knots, np.full((knots.shape[0], extra), _PAD_KNOT,
                                                                          knots.dtype)], axis=1)))
-    return prob._replace(tasks=pad_rows(t, n)), pad_rows(eps, n)
+    return prob._replace(tasks=with_rows(t, n)), with_rows(eps, n)
 
 
 def device_array(x, dtype=None) -> jax.Array:
@@ -91,9 +91,9 @@ def _host_rows(x, n: int):
     return device_array(_np_rows(np.asarray(x), n))
 
 
-def pad_rows(tree, n: int):
-    """Every array of ``tree`` padded along axis 0 to ``n`` rows by repeating its last row
-    (host arrays, see :func:`_host_rows`)."""
+def with_rows(tree, n: int):
+    """Every array of ``tree`` with exactly ``n`` rows along axis 0: cut, or padded by
+    repeating its last row (on the host, see :func:`_host_rows`)."""
     return jax.tree.map(lambda x: _host_rows(x, n), tree)
 
 
@@ -105,5 +105,4 @@ def on_task_rows(f, n: int, *trees):
     nb = bucket(n)
     if nb == n:
         return f(*trees)
-    out = f(*(pad_rows(t, nb) for t in trees))
-    return jax.tree.map(lambda x: _host_rows(x, n), out)
+    return with_rows(f(*(with_rows(t, nb) for t in trees)), n)

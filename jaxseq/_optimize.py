@@ -16,7 +16,7 @@ from typing import Callable, Optional
 import jax
 
 from ._batch import compile_batch
-from ._buckets import bucket, pad_problem, pad_rows
+from ._buckets import bucket, pad_problem, with_rows
 from ._objective import improves
 from ._phases import Phases
 from ._pipeline import start
@@ -80,7 +80,7 @@ def optimize(problem: Problem, config=None, *, robot=None, rba: Optional[RubberB
 
     with timed("rubber band", _iterations_detail(rba.max_iterations)):
         run_state = rba.run(robot, prob_b, eps0_b, callback=callback)
-    final = run_state._replace(eps=jax.tree.map(lambda x: x[:n], run_state.eps))
+    final = run_state._replace(eps=with_rows(run_state.eps, n))  # on the host: no kernel per task count
     polish_infos = ()
     if settings.polish and iterate and final.status not in (Status.INTERRUPTED, Status.TIME_LIMIT):
         final, polish_infos = _polish_rounds(robot, rba, settings, prob, prob_b, final, phases)
@@ -101,8 +101,8 @@ def _polish_rounds(robot, rba: RubberBand, settings: OptimizerSettings, prob, pr
     from ._polish import polish
 
     n = int(state.eps.k.shape[0])
-    padded = lambda e: pad_rows(e, bucket(n))
-    real = lambda e: jax.tree.map(lambda x: x[:n], e)
+    padded = lambda e: with_rows(e, bucket(n))
+    real = lambda e: with_rows(e, n)
     hist, status, iterations = state.history, state.status, state.iteration
     evaluations, eps, removed_stage3 = state.evaluations, state.eps, state.removed
     polish_infos = []

@@ -45,7 +45,7 @@ import numpy as np
 import optax
 
 from . import _aot, _ik
-from ._buckets import bucket, pad_problem
+from ._buckets import bucket, pad_problem, with_rows
 from ._configuration import base_config
 from ._collision import robot_collision_free
 from ._contour import frame_terms, gather_pieces
@@ -216,6 +216,12 @@ def _tour(prob, eps, k, abc, q, p):
     return eps._replace(k=k, abc=abc, q=q, p=p)
 
 
+def _padding(prob: ProblemArrays, k):
+    """``(n,)`` bool: the padded tasks (bucket rows past ``prob.n_tasks``), which weigh zero and
+    never move: their validity is not the tour's."""
+    return jnp.arange(k.shape[-1], dtype=prob.n_tasks.dtype) >= prob.n_tasks
+
+
 def _one_cost(robot, ik_config, smooth: Objective, exact: Objective, prob, eps, z, q_warm):
     """Smooth cost (scalar) of one restart's ``z (n, 4)`` and aux ``(q, exact, valid)``."""
     window = prob.tasks.window
@@ -226,7 +232,7 @@ def _one_cost(robot, ik_config, smooth: Objective, exact: Objective, prob, eps, 
     cost = tour_cost(prob, tour, smooth.pair_cost(prob))
     q_s, p_s, R_s = jax.lax.stop_gradient((q, p, R))
     exact_cost = tour_cost(prob, _tour(prob, eps, k, abc, q_s, p_s), exact.pair_cost(prob))
-    valid = jnp.all(reached(robot, ik_config, q_s, p_s, R_s, prob.collision))
+    valid = jnp.all(reached(robot, ik_config, q_s, p_s, R_s, prob.collision) | _padding(prob, k))
     return cost, (q_s, jax.lax.stop_gradient(exact_cost), valid)
 
 
@@ -286,7 +292,7 @@ def _finish(robot, ik_config, prob, eps, k, abc, q):
     k = k - jnp.floor(k)
     p, R = probe_goal(prob, jnp.arange(n, dtype=jnp.int32), k, abc)
     base = _ik.ik_refine(robot, p, R, eps.branches, eps.branch_valid, base_config(ik_config))
-    ok = jnp.all(reached(robot, ik_config, q, p, R, prob.collision))
+    ok = jnp.all(reached(robot, ik_config, q, p, R, prob.collision) | _padding(prob, k))
     return EntryPoints(k, abc, q, p, base.q, base.valid), ok
 
 
@@ -351,7 +357,7 @@ def polish(robot, prob: ProblemArrays, eps: EntryPoints, objective: Objective, i
         cand, ok = _finish(robot, ik_config, prob, eps, k, abc, carry.best_q[r])
         cost = float(tour_objective(exact, prob, cand))
         if bool(ok) and cost < cost_in:  # the fused kernel's goal agrees: accept
-            out, info = jax.tree.map(lambda x: x[:n], cand), PolishInfo(True, cost_in, cost, int(r), steps, 0.0)
+            out, info = with_rows(cand, n), PolishInfo(True, cost_in, cost, int(r), steps, 0.0)
             break
     compile_s = compile_excess(chunk_s[0], chunk_s[1] if len(chunk_s) > 1 else 0.0, compiled)
     info = info._replace(wall_s=time.perf_counter() - t0 - compile_s, compile_s=compile_s)
