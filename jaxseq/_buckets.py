@@ -59,14 +59,13 @@ def pad_problem(prob: "ProblemArrays", eps: "EntryPoints", n: int, n_pieces: int
     """
     from ._contour import _PAD_KNOT  # local: _contour imports this module
 
-    t = prob.tasks
+    t = jax.tree.map(np.asarray, prob.tasks)  # one copy to the device per field, in with_rows
     extra = n_pieces - t.coeffs.shape[1]
     if extra > 0:
-        pieces = lambda x: np.swapaxes(_np_rows(np.swapaxes(np.asarray(x), 0, 1), n_pieces), 0, 1)
-        knots = np.asarray(t.knots)
-        t = t._replace(coeffs=device_array(pieces(t.coeffs)), normals=device_array(pieces(t.normals)),
-                       knots=device_array(np.concatenate([knots, np.full((knots.shape[0], extra), _PAD_KNOT,
-                                                                         knots.dtype)], axis=1)))
+        pieces = lambda a: np.swapaxes(_np_rows(np.swapaxes(a, 0, 1), n_pieces), 0, 1)
+        t = t._replace(coeffs=pieces(t.coeffs), normals=pieces(t.normals),
+                       knots=np.concatenate([t.knots, np.full((t.knots.shape[0], extra), _PAD_KNOT, t.knots.dtype)],
+                                            axis=1))
     return prob._replace(tasks=with_rows(t, n)), with_rows(eps, n)
 
 

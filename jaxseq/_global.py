@@ -249,19 +249,19 @@ def _one_round(robot, prob, ik_config, objective, grid, k_centre, abc_centre, r:
     if bool(prob.has_home):
         home = jnp.concatenate([prob.home_q, prob.home_p]).astype(dtype)
     t0 = time.perf_counter()
-    res = cyclic_layered_dp(jnp.asarray(feats, dtype), node_ok, FeatureCost(pair), home=home,
+    res = cyclic_layered_dp(device_array(feats, dtype), node_ok, FeatureCost(pair), home=home,
                             method=grid.method)
     choice = np.asarray(res.choice)
     dp_s = time.perf_counter() - t0
     t = np.arange(n)
     g = goal_of[t, choice]
     eps = EntryPoints(
-        k=jnp.asarray(k[t, g], dtype),
-        abc=jnp.asarray(abc[t, g], dtype),
-        q=jnp.asarray(feats[t, choice, :6], dtype),
-        p=jnp.asarray(p_goal[t, g], dtype),
-        branches=jnp.asarray(base_q.reshape(n, G, -1, 6)[t, g], dtype),
-        branch_valid=jnp.asarray(base_valid.reshape(n, G, -1)[t, g]),
+        k=device_array(k[t, g], dtype),
+        abc=device_array(abc[t, g], dtype),
+        q=device_array(feats[t, choice, :6], dtype),
+        p=device_array(p_goal[t, g], dtype),
+        branches=device_array(base_q.reshape(n, G, -1, 6)[t, g], dtype),
+        branch_valid=device_array(base_valid.reshape(n, G, -1)[t, g]),
     )
     return _Round(float(res.cost), eps, counts, G, ik_s, dp_s)
 

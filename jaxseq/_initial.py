@@ -138,9 +138,9 @@ def initial_solution(robot, problem: Problem, rba, samples: int = 64,
     dtype = problem.tasks.coeffs.dtype
     coll = None if collision is None else collision_arrays(problem, collision, dtype)
     feas = task_feasibility(robot, problem, rba.ik, collision, coll, samples, ik_chunk)
-    k_row = jnp.asarray(feas.k, dtype)[None, :]
+    k_row = device_array(feas.k[None, :], dtype)
     pts = np.asarray(on_task_rows(lambda tasks, ti: _positions(tasks, ti, k_row), problem.n_tasks, problem.tasks,
-                                  jnp.arange(problem.n_tasks)[:, None]))
+                                  np.arange(problem.n_tasks, dtype=np.int32)[:, None]))
     # CIH sees the k with a feasible middle; only a task without one sees its other feasible k
     cand_ok = np.where(feas.middle.any(1, keepdims=True), feas.middle, feas.feasible)
     idx = [np.flatnonzero(cand_ok[t]) for t in range(problem.n_tasks)]
@@ -149,8 +149,8 @@ def initial_solution(robot, problem: Problem, rba, samples: int = 64,
     s = np.array([idx[t][cih.entry_idx[t]] for t in order])
     abc = feas.abc[order, s]
     prob = problem_arrays(problem, robot, order)._replace(collision=coll)  # coll: built once, above
-    eps, removed = initial_entry_points(robot, rba.ik, rba.objective, prob, jnp.asarray(feas.k[s], dtype),
-                                        jnp.asarray(abc, dtype))
+    eps, removed = initial_entry_points(robot, rba.ik, rba.objective, prob, device_array(feas.k[s], dtype),
+                                        device_array(abc, dtype))
     mid = np.degrees(np.asarray(window_middle(problem.tasks), np.float64))
     deviations = tuple(
         StartDeviation(problem.task_names[t], float(feas.k[si]), tuple(np.degrees(abc[i]).tolist()),

@@ -537,7 +537,8 @@ def _finish(perm, idx, choice_c, cost):
 def _prune(pair_cost, features, valid_np):
     n = valid_np.shape[0]
     perm = _rotation(valid_np.sum(axis=1))
-    feats = device_array(np.asarray(features)[perm])
+    feats_np = np.asarray(features)[perm]
+    feats = device_array(feats_np)
     v = valid_np[perm]
     vj = device_array(v)
     F, F_close, relaxed_min, ub_choice, ub = _jit_forward_bound(pair_cost, feats, vj)
@@ -561,7 +562,7 @@ def _prune(pair_cost, features, valid_np):
     # rotate the pruned graph so its smallest layer is the cut layer
     perm2 = _rotation(np.array([k.size for k in keep]))
     keep2 = [keep[i] for i in perm2]
-    feats2, v2, idx2 = _compact(np.asarray(feats)[perm2], keep2)
+    feats2, v2, idx2 = _compact(feats_np[perm2], keep2)
     lb_start = LB[perm2[0]][keep2[0]]
     order = np.argsort(lb_start, kind="stable")
     # the UB tour, in pruned coordinates, seeds the incumbent
