@@ -368,6 +368,10 @@ def test_run_without_config_uses_the_working_directory_default(tmp_path, capsys,
 
 
 CHILD = """
+import signal
+# Ctrl-C as in a terminal: a suite started as a shell's background job (`pytest &`) runs with
+# SIGINT ignored, and its children inherit that; Python then keeps it ignored
+signal.signal(signal.SIGINT, signal.default_int_handler)
 import json, sys
 import jax
 from jax import monitoring
