@@ -92,7 +92,7 @@ def test_entry_points_valid(robot, case, small):
     np.testing.assert_allclose(np.asarray(eps.p), goal[:, :3, 3], atol=FK_TOL)
     np.testing.assert_allclose(np.asarray(R), goal[:, :3, :3], atol=FK_TOL)
     # the warm-start branches are IK solutions of the same goal
-    bq, bv = np.asarray(eps.branches), np.asarray(eps.branch_valid)
+    bv = np.asarray(eps.branch_valid)
     assert bv.any(axis=1).all()
     pb, _ = jaxseq.fk(robot, eps.branches)
     err = np.linalg.norm(np.asarray(pb) - goal[:, None, :3, 3], axis=-1)
