@@ -15,12 +15,10 @@ one and two rows) the test's cost.
 """
 
 import json
-import os
-import subprocess
-import sys
 
 import numpy as np
 
+from float32_process import run_float32
 from random_instances import random_instance, write_instance
 
 N_ITER = 5  # more than one sweep over the 4-task cell: a decision at every task, and a wrap-around
@@ -68,11 +66,7 @@ print(json.dumps(out))
 def test_cell_ends_where_it_ends_alone(tmp_path):
     write_instance(tmp_path / "i4.json", random_instance(21, n_tasks=4))
     write_instance(tmp_path / "i3.json", random_instance(22, n_tasks=3))
-    env = {**os.environ, "JAX_ENABLE_X64": "0", "TF_CPP_MIN_LOG_LEVEL": "3"}
-    proc = subprocess.run([sys.executable, "-c", _SCRIPT, str(tmp_path), str(N_ITER), json.dumps(SETTINGS)], env=env,
-                          capture_output=True, text=True, timeout=3000)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    cases = json.loads(proc.stdout.strip().splitlines()[-1])
+    cases = json.loads(run_float32(_SCRIPT, tmp_path, N_ITER, json.dumps(SETTINGS)).strip().splitlines()[-1])
     assert [[c["metric"], c["collision"]] for c in cases] == [list(x) for x in SETTINGS]
     for c in cases:
         alone = np.array(c["alone"])

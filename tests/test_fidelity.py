@@ -13,10 +13,7 @@ The suite runs in float64 (conftest.py); the product runs float32, so the float3
 """
 
 import json
-import os
 import statistics
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -26,6 +23,8 @@ from jaxseq import reference
 from jaxseq import CollisionSettings
 from jaxseq import OptimizerSettings
 from jaxseq._random_instances import fidelity_instance, write_instance
+
+from float32_process import run_float32
 
 N_TASKS = 6
 N_INSTANCES = 12
@@ -113,10 +112,7 @@ def test_float32_optimize_and_batch_agree_with_reference(tmp_path):
     """float32, as shipped: monotone cost of record, valid entry points, the reference's
     quality within the same bounds, and ``run_batch`` ending where ``optimize`` ends."""
     n_inst = 4
-    env = {**os.environ, "JAX_ENABLE_X64": "0", "TF_CPP_MIN_LOG_LEVEL": "3"}
-    proc = subprocess.run([sys.executable, "-c", _F32_SCRIPT, str(tmp_path), str(N_TASKS), str(N_ITER), str(n_inst)],
-                          check=True, env=env, capture_output=True, text=True)
-    out = json.loads(proc.stdout)
+    out = json.loads(run_float32(_F32_SCRIPT, tmp_path, N_TASKS, N_ITER, n_inst))
     ratios = []
     for run in out["optimize"]:
         cost = np.array(run["cost"])

@@ -5,9 +5,6 @@ the random reachable poses and the special poses, so the whole file stays well u
 """
 
 import json
-import os
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -15,6 +12,7 @@ import numpy as np
 import pytest
 
 import closed_form_ik as cf
+from float32_process import run_float32
 from jaxseq import fk
 from jaxseq._ik import IKConfig, IKSolutions, add_2pi_variants, ik_refine, ik_solve
 
@@ -295,11 +293,7 @@ def test_early_stop_pose_ends_as_alone():
     float32, the product's precision, in a process of its own (x64 is process-wide): there a
     step past a pose's stop still moves ``q`` by ulps, where float64 DLS has converged far
     below any resolution."""
-    env = {**os.environ, "JAX_ENABLE_X64": "0", "TF_CPP_MIN_LOG_LEVEL": "3"}
-    proc = subprocess.run([sys.executable, "-c", _EARLY_STOP_SCRIPT], env=env, capture_output=True, text=True,
-                          timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    out = json.loads(run_float32(_EARLY_STOP_SCRIPT, timeout=600).strip().splitlines()[-1])
     assert out["q"] and out["valid"] and out["n_valid"] > 16 and out["stopped_early"], out
 
 
@@ -351,12 +345,8 @@ def test_float32_discovery(cases, tmp_path):
     and every solution it accepts must reach its goal in float64 (the oracle's DH FK).
 
     Runs in a subprocess: x64 is a process-wide setting, and this suite runs with it on."""
-    import subprocess
-    import sys
-
     np.savez(tmp_path / "in.npz", P=cases["P"][:F32_N], R=cases["R"][:F32_N])
-    subprocess.run([sys.executable, "-c", _F32_SCRIPT, str(tmp_path / "in.npz"), str(tmp_path / "out.npz")],
-                   check=True, env={**__import__("os").environ, "JAX_ENABLE_X64": "0", "TF_CPP_MIN_LOG_LEVEL": "3"})
+    run_float32(_F32_SCRIPT, tmp_path / "in.npz", tmp_path / "out.npz")
     out = np.load(tmp_path / "out.npz")
     q_out, valid = out["q"].astype(np.float64), out["valid"]
     found = total = 0
