@@ -18,15 +18,20 @@ dictionary look-up more than ``jax.jit``); a new key loads it from
 form back and runs that, and only then writes it there (an executable XLA:CPU loaded from the
 persistent compile cache serializes without its functions, so this compilation bypasses
 that cache).  The store is on wherever jax's persistent cache is
-(:func:`jaxseq.app._cache.setup_compile_cache`) in a single-process run; ``JAXSEQ_AOT=0``
-turns it off.  A deserialized executable runs XLA's compiled code only: what jax's lowering
-would have set up in the process first is done here (:func:`_prepare_process`: LAPACK's
+(:func:`jaxseq.app._cache.setup_compile_cache`); ``JAXSEQ_AOT=0`` turns it off.  It serves
+a sharded call too (a sweep over several devices; the key holds the mesh and the partition
+spec) and every process of a multi-process run (the key holds the process index: each
+process loads what it wrote).  That matters there: jax's persistent cache is written by
+process 0 only, and the other processes' keys differ (their own devices), so without the
+store every process but the first compiled every kernel in every run.  A deserialized
+executable runs XLA's compiled code only: what jax's lowering would have set up in the
+process first is done here (:func:`_prepare_process`: LAPACK's
 function table, without which a stored linear solve crashed the fresh process that ran it),
 and an executable that calls any other host library (a custom call outside
 :data:`_KNOWN_CALLS`) is not stored.  Calls
-inside another trace, with arguments spread over several devices, or whose executable
-cannot be serialized go to the plain ``jax.jit``; results are the same executable's either
-way.
+inside another trace, with arguments spread over devices other than by a mesh, or whose
+executable cannot be serialized go to the plain ``jax.jit``; results are the same
+executable's either way.
 """
 
 from __future__ import annotations
@@ -94,8 +99,9 @@ def environment() -> str:
         except metadata.PackageNotFoundError:
             versions.append((lib, None))
     dev = jax.devices()[0]
+    # the process index too: a multi-process executable is loaded by the process that wrote it only
     parts = (_FORMAT, sys.version, versions, dev.platform, dev.client.platform_version, dev.device_kind,
-             jax.device_count(), [(k, str(getattr(jax.config, k, None))) for k in _CONFIG],
+             jax.device_count(), jax.process_index(), [(k, str(getattr(jax.config, k, None))) for k in _CONFIG],
              os.environ.get("XLA_FLAGS", ""), _cpu_flags(), _source_hash())
     return hashlib.sha256(repr(parts).encode()).hexdigest()
 
@@ -133,9 +139,7 @@ def store_dir() -> Optional[pathlib.Path]:
     persistent cache folder, read on the first call of a kernel (:func:`reset` reads again)."""
     if not _STORE:
         d = jax.config.jax_compilation_cache_dir
-        # one process's executables only: an entry keys and compiles for this process's devices
-        # (a multi-process sweep's stored executables failed to run across processes)
-        on = d and os.environ.get("JAXSEQ_AOT", "1") != "0" and jax.process_count() == 1
+        on = d and os.environ.get("JAXSEQ_AOT", "1") != "0"
         _STORE.append(pathlib.Path(d) / "aot" if on else None)
     return _STORE[0]
 
@@ -148,16 +152,38 @@ def reset() -> None:
 
 
 def _aval(x):
-    """``(shape, dtype, weak_type, device id)`` of one argument for the stored key."""
+    """``(shape, dtype, weak_type, placement)`` of one argument for the stored key: its device
+    id, or for an array spread over several devices its sharding (mesh device ids, axis
+    names, partition spec)."""
     if isinstance(x, jax.Array):
-        devs = x.sharding.device_set
-        # spread over devices, or a typed PRNG key (no weak type; its executable's calling
-        # convention is jax's own): the plain jax.jit
-        if len(devs) != 1 or not hasattr(x, "weak_type"):
+        if not hasattr(x, "weak_type"):  # a typed PRNG key: its calling convention is jax's own
             raise _Plain
-        return (x.shape, x.dtype, x.weak_type, next(iter(devs)).id)
+        devs = x.sharding.device_set
+        if len(devs) == 1:
+            return (x.shape, x.dtype, x.weak_type, next(iter(devs)).id)
+        mesh = getattr(x.sharding, "mesh", None)
+        if mesh is None:  # a sharding other than a mesh's: the plain jax.jit
+            raise _Plain
+        return (x.shape, x.dtype, x.weak_type, ([d.id for d in mesh.devices.flat], mesh.axis_names, str(x.sharding.spec)))
     a = jax.api_util.shaped_abstractify(x)
     return (a.shape, a.dtype, a.weak_type, None)
+
+
+def _devices(leaves) -> list:
+    """The devices an executable of these arguments runs on, in its device-assignment order:
+    the mesh of the first argument spread over several devices, else the one device of
+    the first committed array, else the default device.  A deserialized executable must
+    be given them: the default is every device of the backend, all processes' in a
+    multi-process run, which a one-device executable refuses."""
+    single = None
+    for x in leaves:
+        if isinstance(x, jax.Array):
+            mesh = getattr(x.sharding, "mesh", None)
+            if len(x.sharding.device_set) > 1 and mesh is not None:
+                return list(mesh.devices.flat)
+            if single is None and len(x.sharding.device_set) == 1:
+                single = next(iter(x.sharding.device_set))
+    return [single if single is not None else jax.local_devices()[0]]
 
 
 _ARRAY: list = []  # the concrete jax.Array type, found on the first call (not at import: no backend yet)
@@ -256,7 +282,7 @@ class AotJit:
             self._memo[memo_key] = _NO_KEY
             _stats["plain"] += 1
             return self._jit(*args, **kwargs)
-        compiled, out = self._first_call(store_dir() / f"{key}.bin", bound, pos, kw)
+        compiled, out = self._first_call(store_dir() / f"{key}.bin", bound, pos, kw, _devices(leaves))
         self._memo[memo_key] = compiled
         return out
 
@@ -270,7 +296,7 @@ class AotJit:
         parts = (environment(), self._name, static, str(tree), avals)
         return hashlib.sha256(repr(parts).encode()).hexdigest()
 
-    def _first_call(self, path: pathlib.Path, bound, pos, kw):
+    def _first_call(self, path: pathlib.Path, bound, pos, kw, devices):
         """``(executable, its output)`` for a key new to this process: the stored entry at
         ``path``, else a fresh compilation, stored only once its serialized form has been
         loaded back and has run this call (so a stored entry is always a whole one)."""
@@ -282,7 +308,7 @@ class AotJit:
                 with open(path, "rb") as f:
                     name, blob, in_tree, out_tree = pickle.load(f)
                 if name == self._name:
-                    compiled = se.deserialize_and_load(blob, in_tree, out_tree)
+                    compiled = se.deserialize_and_load(blob, in_tree, out_tree, execution_devices=devices)
                     out = compiled(*pos, **kw)
                     _stats["loaded"] += 1
                     return compiled, out
@@ -294,7 +320,7 @@ class AotJit:
             return compiled, compiled(*pos, **kw)
         try:
             blob, in_tree, out_tree = se.serialize(compiled)
-            loaded = se.deserialize_and_load(blob, in_tree, out_tree)
+            loaded = se.deserialize_and_load(blob, in_tree, out_tree, execution_devices=devices)
             out = loaded(*pos, **kw)
         except Exception:  # not serializable, or its reload does not run: this process only
             return compiled, compiled(*pos, **kw)

@@ -205,6 +205,8 @@ jax.config.update("jax_numpy_dtype_promotion", "strict")
 assert jax.device_count() == 2, jax.devices()
 from jaxseq import _batch
 from jaxseq.app import _sweep
+from jaxseq.app._cache import setup_compile_cache
+setup_compile_cache()  # the suite's persistent cache and executable store (conftest.py): a second run loads
 seen = []  # how each Stage-2 call's problem-axis arrays (inputs and result) are laid out over the devices
 
 def layout(tree):
