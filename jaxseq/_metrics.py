@@ -40,16 +40,43 @@ def joint_move_time(d, v_max, a_max):
     return jnp.where(triangle, jnp.where(moving, t_tri, 0.0), t_trap)
 
 
+def _fold_columns(op, column, m: int):
+    """``op(...op(op(column(0), column(1)), column(2))..., column(m - 1))``: a reduction over a
+    small last axis written column by column, each ``column(j)`` computed from its own slices.
+
+    Why not ``jnp.max(x, -1)`` / ``jnp.sum``: XLA:CPU turns a reduce over a minor axis of 6
+    into a scalar loop per output, in a fusion of its own whose ``(*b)`` result goes through
+    memory, and it vectorises an element-wise chain on ``(*b, 6)`` shapes sliced at the end
+    badly too; the layered DP evaluates its pair cost on rows of ``K`` destinations about a
+    billion times, and at ``K = 8448`` the reduce form cost 18-29 ns a pair against 5 ns column
+    by column (docs/benchmarks.md, "Grid DP").  Left to right, the order XLA:CPU's reduce
+    takes in a kernel of its own: the same bits there (tests/test_metrics.py); fused into a
+    larger kernel a reduce may be reordered, so values there can move by an ulp.
+    """
+    acc = column(0)
+    for j in range(1, m):
+        acc = op(acc, column(j))
+    return acc
+
+
 def move_time(q_from, q_to, v_max, a_max):
     """Synchronous PTP time ``(*b)`` s from ``q_from`` to ``q_to`` ``(*b, 6)`` rad.
 
     ``v_max, a_max``: ``(6,)`` rad/s, rad/s² (or broadcastable to ``(*b, 6)``).
     """
-    return jnp.max(joint_move_time(q_to - q_from, v_max, a_max), axis=-1)
+    v_max, a_max = jnp.asarray(v_max), jnp.asarray(a_max)
+    return _fold_columns(jnp.maximum, lambda j: joint_move_time(
+        q_to[..., j] - q_from[..., j], v_max[..., j], a_max[..., j]), q_to.shape[-1])
 
 
-def _norm(x):
-    return jnp.sqrt(jnp.sum(x * x, axis=-1))
+def sum_squares(x):
+    """``sum_j x[..., j]^2`` ``(*b)`` of ``(*b, m)``, column by column (:func:`_fold_columns`)."""
+    return _fold_columns(jnp.add, lambda j: x[..., j] * x[..., j], x.shape[-1])
+
+
+def distance(x_from, x_to):
+    """Euclidean distance ``(*b)`` between ``(*b, m)`` points, column by column."""
+    return jnp.sqrt(_fold_columns(jnp.add, lambda j: (x_to[..., j] - x_from[..., j]) ** 2, x_to.shape[-1]))
 
 
 def pair_cost(metric: str, q_from, q_to, p_from, p_to, v_max, a_max):
@@ -60,7 +87,7 @@ def pair_cost(metric: str, q_from, q_to, p_from, p_to, v_max, a_max):
     """
     check_metric(metric)
     if metric == "tspace":
-        return _norm(p_to - p_from)
+        return distance(p_from, p_to)
     if metric == "cspace":
-        return _norm(q_to - q_from)
+        return distance(q_from, q_to)
     return move_time(q_from, q_to, v_max, a_max)

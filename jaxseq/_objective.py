@@ -130,7 +130,7 @@ _NORM_EPS = 1e-9
 
 
 def _smooth_norm(x):
-    return jnp.sqrt(jnp.sum(x * x, axis=-1) + _NORM_EPS**2) - _NORM_EPS
+    return jnp.sqrt(_metrics.sum_squares(x) + _NORM_EPS**2) - _NORM_EPS
 
 
 def smooth_move_time(q_from, q_to, v_max, a_max, temperature: float):

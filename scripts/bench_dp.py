@@ -127,6 +127,27 @@ for K in (48,):
     bench(f"n=15 K={K} closed  prune       time(6 sqrt)", 15, K, time_cost_6sqrt, False, "prune")
     bench(f"n=15 K={K} home    open        time(6 sqrt)", 15, K, time_cost_6sqrt, True, "auto")
 
+
+
+def library_row_kernel(K, reps=3):
+    """The library's own pair cost (the jaxseq pipeline's: time + 0.01 C-space, the DP's 9
+    features) in the DP's one-row kernel: ns per pair, warm, against K destinations."""
+    from jaxseq import Objective
+    from jaxseq._initial import FeatureCost
+
+    cost = FeatureCost(Objective("time", cspace_weight=0.01).static_pair_cost(V_MAX, A_MAX))
+    rng = np.random.default_rng(4)
+    x_src, x_dst = (jnp.asarray(rng.uniform(-3, 3, (K, 9)).astype(DT)) for _ in range(2))
+    V = jnp.asarray(rng.uniform(0, 1, K).astype(DT))
+    row = jax.jit(lambda V, a, b: dp._minplus_row(cost, V, a, b, True))
+    _, first, warm = timed(lambda: row(V, x_src, x_dst), reps)
+    print(f"library pair cost, one-row min-plus, K={K:5d}: first {first:6.3f} s, warm {warm:6.3f} s "
+          f"({warm / K / K * 1e9:5.2f} ns a pair, wall)")
+
+
+for K in (4096, 8448):
+    library_row_kernel(K)
+
 qa, qb = jnp.asarray(np.random.default_rng(2).uniform(-3, 3, (2, 100000, 6)).astype(DT))
 print(f"time(1 sqrt) - time(6 sqrt), max |diff| over 1e5 random moves: "
       f"{float(jnp.max(jnp.abs(time_cost_1sqrt(qa, qb) - time_cost_6sqrt(qa, qb)))):.2e} s")

@@ -87,6 +87,26 @@ def test_sync_ptp_is_the_slowest_joint():
     assert float(move_time(q0, q2, V, A)) == pytest.approx(90 / 80 + 0.1, abs=TOL)
 
 
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_column_folds_equal_the_reduce_forms_bit_for_bit(dtype):
+    """``move_time`` and the distances fold their last axis column by column (fast in the
+    layered DP, jaxseq/_metrics.py); standalone they give the same bits as the plain
+    ``max``/``sum`` reduces they replaced, batched or not, with shared or per-row limits."""
+    rng = np.random.default_rng(3)
+    q0 = jnp.asarray(rng.uniform(-3, 3, (4099, 6)), dtype)
+    moves = rng.uniform(size=(4099, 1)) < 0.9
+    q1 = jnp.asarray(np.where(moves, rng.uniform(-3, 3, (4099, 6)), np.asarray(q0)), dtype)  # a tenth do not move
+    rows_v = jnp.asarray(V * rng.uniform(0.5, 1.5, (4099, 6)), dtype)
+    for v, a in ((jnp.asarray(V, dtype), jnp.asarray(A, dtype)), (rows_v, rows_v / 0.1)):
+        want = jax.jit(lambda q0, q1: jnp.max(joint_move_time(q1 - q0, v, a), axis=-1))(q0, q1)
+        got = jax.jit(lambda q0, q1: move_time(q0, q1, v, a))(q0, q1)
+        assert got.dtype == dtype and bool(jnp.all(got == want))
+    want = jax.jit(lambda q0, q1: jnp.sqrt(jnp.sum((q1 - q0) ** 2, axis=-1)))(q0, q1)
+    got = jax.jit(lambda q0, q1: pair_cost("cspace", q0, q1, None, None, None, None))(q0, q1)
+    assert bool(jnp.all(got == want))
+
+
 def test_pair_cost_each_metric():
     q0, q1 = np.zeros(6), np.array([0.3, -0.4, 0.0, 0.0, 0.0, 1.2])
     p0, p1 = np.array([1.0, 0.0, 0.5]), np.array([1.0, 0.3, 0.9])
