@@ -17,9 +17,10 @@ every shipped bucket ahead of time.
 Padding, cutting and host-to-device copies run on the host (:func:`device_array`): an
 eager jnp op, ``jnp.asarray`` of a NumPy array included, compiles a small kernel per input
 shape, so host code on arrays of the instance's own sizes would compile once per size.
-Not bucketed: the layered DPs' layer count (the initial solution's DP over IK solutions and the jaxseq
-pipeline's grid DP run on the real task count; their node axes are padded by
-:mod:`jaxseq._layered_dp`) and the sweeps' problem axis (:mod:`jaxseq._batch`).
+The layered DPs' layer count goes to the task bucket too, with pass-through layers
+(:mod:`jaxseq._layered_dp`); their node axes are padded to multiples of 256 (the grid
+DP's) or 16 (a pruned graph's), so the grid DP's shapes still follow an instance's IK
+solution counts.  Not bucketed: the sweeps' problem axis (:mod:`jaxseq._batch`).
 
 A bigger bucket costs a little work on padded rows; the buckets are few so that a
 warm cache covers 6-64 contours of up to 128 points with a handful of executables.

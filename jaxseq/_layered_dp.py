@@ -43,6 +43,12 @@ blocks (see :func:`_step`), ~1 ns per pair and start.
 
 With ``home`` the path is open and one forward pass, ``O(sum_i K_i K_{i+1})``, is exact.
 
+The host wrapper pads the layer count to its task bucket (:func:`jaxseq._buckets.bucket`)
+so that tours of 17-24 tasks share one compilation: the padding layers, after the last,
+are copies of it marked not ``real``, and every kernel passes values through them
+(``lax.cond``: no work) and leaves them out of tour costs, so the result is the
+unpadded graph's for any pair cost.
+
 :func:`layered_dp` is the pure, jit- and vmap-able form (``"all_starts"`` on the padded
 shapes, status in the result, no exceptions); :func:`cyclic_layered_dp` is the wrapper
 that validates inputs on the host, raises a one-line error naming the empty layer, and
@@ -59,7 +65,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _aot
-from ._buckets import device_array
+from ._buckets import bucket, device_array
 
 PairCost = Callable[[jax.Array, jax.Array], jax.Array]
 
@@ -174,58 +180,62 @@ def _step(pair_cost: PairCost, V: jax.Array, x_from: jax.Array, x_to: jax.Array,
     return jnp.where(valid_to[None, :], Vn, jnp.inf)
 
 
-def _forward(pair_cost, V0, feats, valid):
+def _forward(pair_cost, V0, feats, valid, real):
     """Scan :func:`_step` over ``feats[0] -> feats[1] -> ...``.
 
-    V0: (S, K) values at layer ``feats[0]``; feats (m, K, D); valid (m, K).
+    V0: (S, K) values at layer ``feats[0]``; feats (m, K, D); valid (m, K); real (m,) bool,
+    False for a pass-through layer (:func:`_pad_layers`), whose values are its
+    predecessor's: its step is skipped, not computed.
     Returns Vs (m, S, K): the values at every layer (Vs[0] = V0).
     """
 
     def body(V, layer):
-        x_from, x_to, valid_to = layer
-        Vn = _step(pair_cost, V, x_from, x_to, valid_to)
+        x_from, x_to, valid_to, real_to = layer
+        Vn = jax.lax.cond(real_to, lambda V: _step(pair_cost, V, x_from, x_to, valid_to), lambda V: V, V)
         return Vn, Vn
 
-    _, Vrest = jax.lax.scan(body, V0, (feats[:-1], feats[1:], valid[1:]))
+    _, Vrest = jax.lax.scan(body, V0, (feats[:-1], feats[1:], valid[1:], real[1:]))
     return jnp.concatenate([V0[None], Vrest], axis=0)
 
 
-def _backtrack(pair_cost, V, feats, last_choice):
+def _backtrack(pair_cost, V, feats, last_choice, real):
     """Recover the argmin path from stored values.
 
     V: (m, K) values of one DP row at each layer; feats (m, K, D); ``last_choice`` the
-    node picked in layer m-1.  Returns (m,) choices, recomputing one cost row per layer.
+    node picked in layer m-1; real (m,) as in :func:`_forward` (a pass-through layer's
+    node is its successor's).  Returns (m,) choices, recomputing one cost row per layer.
     """
 
     def body(nxt, layer):
-        V_i, x_i, x_next = layer
+        V_i, x_i, x_next, real_next = layer
         c = _sanitize(pair_cost(x_i, x_next[nxt][None, :]))
-        k = jnp.argmin(V_i + c).astype(jnp.int32)
+        k = jnp.where(real_next, jnp.argmin(V_i + c).astype(jnp.int32), nxt)
         return k, k
 
     m = feats.shape[0]
     if m == 1:
         return jnp.reshape(last_choice, (1,)).astype(jnp.int32)
     _, ks = jax.lax.scan(
-        body, last_choice.astype(jnp.int32), (V[:-1], feats[:-1], feats[1:]), reverse=True
+        body, last_choice.astype(jnp.int32), (V[:-1], feats[:-1], feats[1:], real[1:]), reverse=True
     )
     return jnp.concatenate([ks, jnp.reshape(last_choice, (1,)).astype(jnp.int32)])
 
 
-def _open_dp(pair_cost, feats, valid, home):
+def _open_dp(pair_cost, feats, valid, home, real):
     """home -> layer 0 -> ... -> layer n-1 -> home.  Returns (choice (n,), cost)."""
     V0 = _sanitize(pair_cost(home[None, :], feats[0]))
     V0 = jnp.where(valid[0], V0, jnp.inf)[None, :]
-    Vs = _forward(pair_cost, V0, feats, valid)[:, 0, :]  # (n, K)
+    Vs = _forward(pair_cost, V0, feats, valid, real)[:, 0, :]  # (n, K)
     total = Vs[-1] + _sanitize(pair_cost(feats[-1], home[None, :]))
     last = jnp.argmin(total).astype(jnp.int32)
-    return _backtrack(pair_cost, Vs, feats, last), total[last]
+    return _backtrack(pair_cost, Vs, feats, last, real), total[last]
 
 
-def _cycles_from_starts(pair_cost, starts, feats, valid):
+def _cycles_from_starts(pair_cost, starts, feats, valid, real):
     """Exact closed tours through layer 0's nodes ``starts``, batched.
 
-    starts: (S,) int indices into layer 0; feats (n, K, D), valid (n, K), n >= 2.
+    starts: (S,) int indices into layer 0; feats (n, K, D), valid (n, K), n >= 2; real
+    (n,) as in :func:`_forward` (layers 0 and 1 real).
     Returns (cost (S,), Vs (n-1, S, K)) where Vs are the values at layers 1..n-1
     (for backtracking) and cost[s] = +inf where the start is invalid.
     """
@@ -233,17 +243,17 @@ def _cycles_from_starts(pair_cost, starts, feats, valid):
     ok = valid[0][starts]
     V1 = _sanitize(pair_cost(x_start[:, None, :], feats[1][None, :, :]))  # (S, K)
     V1 = jnp.where(valid[1][None, :] & ok[:, None], V1, jnp.inf)
-    Vs = _forward(pair_cost, V1, feats[1:], valid[1:])  # (n-1, S, K)
+    Vs = _forward(pair_cost, V1, feats[1:], valid[1:], real[1:])  # (n-1, S, K)
     close = _sanitize(pair_cost(feats[-1][None, :, :], x_start[:, None, :]))  # (S, K)
     cost = jnp.min(Vs[-1] + close, axis=-1)
     return cost, Vs
 
 
-def _cycle_choice(pair_cost, start, Vs_row, feats):
+def _cycle_choice(pair_cost, start, Vs_row, feats, real):
     """Choices (n,) of the best tour from ``start`` given its stored values (n-1, K)."""
     close = _sanitize(pair_cost(feats[-1], feats[0][start][None, :]))
     last = jnp.argmin(Vs_row[-1] + close).astype(jnp.int32)
-    rest = _backtrack(pair_cost, Vs_row, feats[1:], last)
+    rest = _backtrack(pair_cost, Vs_row, feats[1:], last, real[1:])
     return jnp.concatenate([jnp.reshape(start, (1,)).astype(jnp.int32), rest])
 
 
@@ -256,9 +266,10 @@ def _closed_all_starts(pair_cost, feats, valid):
         k = jnp.argmin(c).astype(jnp.int32)
         return k[None], c[k]
     starts = jnp.arange(K, dtype=jnp.int32)
-    cost, Vs = _cycles_from_starts(pair_cost, starts, feats, valid)
+    real = jnp.ones((n,), bool)
+    cost, Vs = _cycles_from_starts(pair_cost, starts, feats, valid, real)
     best = jnp.argmin(cost)
-    return _cycle_choice(pair_cost, starts[best], Vs[:, best, :], feats), cost[best]
+    return _cycle_choice(pair_cost, starts[best], Vs[:, best, :], feats, real), cost[best]
 
 
 def _status(valid, cost):
@@ -288,7 +299,7 @@ def layered_dp(
     valid = jnp.asarray(valid, bool)
     n = valid.shape[0]
     if home is not None:
-        choice, cost = _open_dp(pair_cost, features, valid, jnp.asarray(home, features.dtype))
+        choice, cost = _open_dp(pair_cost, features, valid, jnp.asarray(home, features.dtype), jnp.ones((n,), bool))
         return DPResult(choice, cost, _status(valid, cost))
     r = jnp.argmin(jnp.sum(valid, axis=1)).astype(jnp.int32)
     perm = (jnp.arange(n, dtype=jnp.int32) + r) % n
@@ -300,7 +311,7 @@ def layered_dp(
 # ----------------------------------------------------------------- prune (relaxed bounds)
 
 
-def _relaxed_forward(pair_cost, feats, valid):
+def _relaxed_forward(pair_cost, feats, valid, real):
     """Relaxed forward pass of a closed tour cut at layer 0 (the tour may end at another
     node of layer 0 than it starts from).
 
@@ -309,27 +320,32 @@ def _relaxed_forward(pair_cost, feats, valid):
     path (n,): the relaxed optimum's nodes at layers 0..n-1 (its start at layer 0).
     """
     V0 = jnp.where(valid[0], 0.0, jnp.inf).astype(feats.dtype)[None, :]
-    F = _forward(pair_cost, V0, feats, valid)[:, 0, :]  # (n, K)
+    F = _forward(pair_cost, V0, feats, valid, real)[:, 0, :]  # (n, K)
     F_close = _step(pair_cost, F[-1][None, :], feats[-1], feats[0], valid[0])[0]
     e0 = jnp.argmin(F_close).astype(jnp.int32)
-    path = _backtrack(pair_cost, F, feats, _argmin_to(pair_cost, F[-1], feats[-1], feats[0][e0]))
+    path = _backtrack(pair_cost, F, feats, _argmin_to(pair_cost, F[-1], feats[-1], feats[0][e0]), real)
     return F, F_close, path
 
 
-def _relaxed_lower_bounds(pair_cost, feats, valid, F, F_close):
+def _relaxed_lower_bounds(pair_cost, feats, valid, F, F_close, real):
     """LB (n, K): cost of the cheapest relaxed tour through each node (+inf if invalid),
     from F and a backward pass G (cheapest relaxed suffix to layer 0's copy).  At
-    layer 0 a true tour both starts and ends at its node: LB = max(G, F_close)."""
+    layer 0 a true tour both starts and ends at its node: LB = max(G, F_close).  A real
+    layer followed by a pass-through one takes its values (``real`` as in :func:`_forward`)."""
 
     def back(G_next, layer):
-        x_i, x_next, valid_i = layer
-        G = _minplus_row(pair_cost, G_next, x_next, x_i, False)  # min over next nodes
-        G = jnp.where(valid_i, G, jnp.inf)
+        x_i, x_next, valid_i, real_next = layer
+
+        def row(G_next):  # min over next nodes
+            return jnp.where(valid_i, _minplus_row(pair_cost, G_next, x_next, x_i, False), jnp.inf)
+
+        G = jax.lax.cond(real_next, row, lambda G_next: G_next, G_next)
         return G, G
 
     G_end = jnp.where(valid[0], 0.0, jnp.inf).astype(feats.dtype)
     nxt = jnp.concatenate([feats[1:], feats[:1]], axis=0)
-    _, G = jax.lax.scan(back, G_end, (feats, nxt, valid), reverse=True)  # (n, K)
+    real_nxt = jnp.concatenate([real[1:], real[:1]])
+    _, G = jax.lax.scan(back, G_end, (feats, nxt, valid, real_nxt), reverse=True)  # (n, K)
     LB = F + G
     return LB.at[0].set(jnp.maximum(G[0], F_close))
 
@@ -341,17 +357,20 @@ def _argmin_to(pair_cost, V, x, target):
 _SWEEPS = 4  # neighbour-wise re-choice sweeps that tighten the upper bound
 
 
-def _upper_bound(pair_cost, feats, valid, path):
+def _upper_bound(pair_cost, feats, valid, path, real):
     """A feasible closed tour near the relaxed optimum, and its cost.
 
-    Each layer's node is re-chosen to minimise the cost to its two tour neighbours'
+    Each real layer's node is re-chosen to minimise the cost to its two tour neighbours'
     nodes (layer 0 first, which repairs the relaxed path's open end), ``_SWEEPS`` times.
+    The tour is the real layers' (pass-through layers, last, are skipped).
     """
     n, K = valid.shape
+    n_real = jnp.sum(real).astype(jnp.int32)
 
     def rechoose(i, ch):
-        x_prev = feats[(i - 1) % n][ch[(i - 1) % n]]
-        x_next = feats[(i + 1) % n][ch[(i + 1) % n]]
+        prev, nxt = (i - 1) % n_real, (i + 1) % n_real
+        x_prev = feats[prev][ch[prev]]
+        x_next = feats[nxt][ch[nxt]]
         c = _sanitize(pair_cost(x_prev[None, :], feats[i])) + _sanitize(
             pair_cost(feats[i], x_next[None, :])
         )
@@ -360,40 +379,44 @@ def _upper_bound(pair_cost, feats, valid, path):
         # keep the current node on ties/no finite option, so a sweep never worsens the tour
         return ch.at[i].set(jnp.where(c[k] < c[ch[i]], k, ch[i]))
 
-    choice = jax.lax.fori_loop(0, _SWEEPS * n, lambda t, ch: rechoose(t % n, ch), path)
-    return choice, _tour_cost(pair_cost, feats, choice)
+    choice = jax.lax.fori_loop(0, _SWEEPS * n_real, lambda t, ch: rechoose(t % n_real, ch), path)
+    return choice, _tour_cost(pair_cost, feats, choice, real)
 
 
-def _tour_cost(pair_cost, feats, choice):
+def _tour_cost(pair_cost, feats, choice, real):
+    """Cost () of the closed tour over the real layers (``real`` as in :func:`_forward`)."""
     n = feats.shape[0]
     x = feats[jnp.arange(n), choice]  # (n, D)
-    return jnp.sum(_sanitize(pair_cost(x, jnp.roll(x, -1, axis=0))))
+    i = jnp.arange(n)
+    nxt = jnp.where(i + 1 < jnp.sum(real), i + 1, 0)
+    return jnp.sum(jnp.where(real, _sanitize(pair_cost(x, x[nxt])), 0.0))
 
 
 @functools.partial(_aot.jit, static_argnums=0)
-def _jit_forward_bound(pair_cost, feats, valid):
+def _jit_forward_bound(pair_cost, feats, valid, real):
     """Relaxed forward pass + repaired tour: (F, F_close, relaxed min, UB tour, UB)."""
-    F, F_close, path = _relaxed_forward(pair_cost, feats, valid)
-    choice, ub = _upper_bound(pair_cost, feats, valid, path)
+    F, F_close, path = _relaxed_forward(pair_cost, feats, valid, real)
+    choice, ub = _upper_bound(pair_cost, feats, valid, path, real)
     return F, F_close, jnp.min(F_close), choice, ub
 
 
 @functools.partial(_aot.jit, static_argnums=0)
-def _jit_lower_bounds(pair_cost, feats, valid, F, F_close):
-    return _relaxed_lower_bounds(pair_cost, feats, valid, F, F_close)
+def _jit_lower_bounds(pair_cost, feats, valid, F, F_close, real):
+    return _relaxed_lower_bounds(pair_cost, feats, valid, F, F_close, real)
 
 
 @functools.partial(_aot.jit, static_argnums=0)
-def _jit_starts(pair_cost, starts, feats, valid):
-    cost, Vs = _cycles_from_starts(pair_cost, starts, feats, valid)
+def _jit_starts(pair_cost, starts, feats, valid, real):
+    cost, Vs = _cycles_from_starts(pair_cost, starts, feats, valid, real)
     best = jnp.argmin(cost)
-    choice = _cycle_choice(pair_cost, starts[best], Vs[:, best, :], feats)
+    choice = _cycle_choice(pair_cost, starts[best], Vs[:, best, :], feats, real)
     return cost[best], choice
 
 
 @functools.partial(_aot.jit, static_argnums=0)
-def _jit_layered_dp(pair_cost, feats, valid, home):
-    return layered_dp(feats, valid, pair_cost, home)
+def _jit_open(pair_cost, feats, valid, home, real):
+    choice, cost = _open_dp(pair_cost, feats, valid, home, real)
+    return DPResult(choice, cost, _status(valid, cost))
 
 
 @functools.partial(_aot.jit, static_argnums=0)
@@ -408,9 +431,26 @@ def _pad_to(m: int, bucket: int) -> int:
     return max(bucket, -(-m // bucket) * bucket)
 
 
+def _pad_layers(feats: np.ndarray, valid: np.ndarray):
+    """``(feats (m, K, D), valid (m, K), real (m,))`` with the layer count rounded up to its
+    task bucket (:func:`jaxseq._buckets.bucket`), so one compilation serves every tour of
+    a bucket's task counts.  The padding layers, after the last, are copies of it marked
+    not ``real``: the kernels pass values through them without computing a step, so the
+    result is the unpadded graph's, whatever the pair cost (an equal copy costs no work
+    and needs no triangle inequality)."""
+    n = feats.shape[0]
+    m = bucket(n)
+    real = np.arange(m) < n
+    last = np.minimum(np.arange(m), n - 1)
+    return device_array(np.asarray(feats)[last]), device_array(valid[last]), device_array(real)
+
+
 def _exact_from_starts(pair_cost, feats, valid, start_order, start_lb, best_cost, best_choice):
     """Exact tours from layer-0 nodes ``start_order`` (sorted by their lower bound
-    ``start_lb``), in batches, stopping when no remaining start can beat the best."""
+    ``start_lb``), in batches, stopping when no remaining start can beat the best.
+    ``feats (n, K, D)`` and ``valid (n, K)`` on the host; returns the choices of the n layers."""
+    n = valid.shape[0]
+    feats, valid, real = _pad_layers(feats, valid)
     order = np.asarray(start_order, np.int32)
     for lo in range(0, order.size, _START_CHUNK):
         if start_lb is not None and start_lb[lo] >= best_cost:
@@ -419,10 +459,10 @@ def _exact_from_starts(pair_cost, feats, valid, start_order, start_lb, best_cost
         # pad a short last chunk only to a multiple of 8 starts (few distinct compilations)
         size = min(_START_CHUNK, _pad_to(chunk.size, 8))
         chunk = np.concatenate([chunk, np.full(size - chunk.size, chunk[0], np.int32)])
-        cost, choice = _jit_starts(pair_cost, device_array(chunk), feats, valid)
+        cost, choice = _jit_starts(pair_cost, device_array(chunk), feats, valid, real)
         cost = float(cost)
         if cost < best_cost:
-            best_cost, best_choice = cost, np.asarray(choice)
+            best_cost, best_choice = cost, np.asarray(choice)[:n]
     return best_cost, best_choice
 
 
@@ -476,8 +516,9 @@ def cyclic_layered_dp(
         home = jnp.asarray(home, features.dtype)
         if home.shape != (D,):
             raise ValueError(f"layered DP: home must be ({D},), got shape {home.shape}")
-        res = _jit_layered_dp(pair_cost, features, device_array(valid_np), home)
-        return _checked(res)
+        feats, v, real = _pad_layers(np.asarray(features), valid_np)
+        res = _checked(_jit_open(pair_cost, feats, v, home, real))
+        return res._replace(choice=res.choice[:n])
 
     pairs = float(np.sum(counts * np.roll(counts, -1)))
     if method == "auto":
@@ -505,7 +546,7 @@ def _compact(features, keep):
         idx[i, : k.size] = k
         idx[i, k.size :] = k[0]
         v[i, : k.size] = True
-    feats = device_array(np.take_along_axis(np.asarray(features), idx[:, :, None], axis=1))
+    feats = np.take_along_axis(np.asarray(features), idx[:, :, None], axis=1)
     return feats, v, idx
 
 
@@ -516,12 +557,10 @@ def _all_starts_compact(pair_cost, features, valid_np):
     keep = [np.flatnonzero(valid_np[i]) for i in perm]
     feats, v, idx = _compact(np.asarray(features)[perm], keep)
     if n == 1:
-        res = _jit_layered_dp_closed(pair_cost, feats, device_array(v))
+        res = _jit_layered_dp_closed(pair_cost, device_array(feats), device_array(v))
         choice_c, cost = np.asarray(res.choice), float(res.cost)
     else:
-        cost, choice_c = _exact_from_starts(
-            pair_cost, feats, device_array(v), np.arange(keep[0].size), None, np.inf, None
-        )
+        cost, choice_c = _exact_from_starts(pair_cost, feats, v, np.arange(keep[0].size), None, np.inf, None)
     return _finish(perm, idx, choice_c, cost)
 
 
@@ -531,18 +570,17 @@ def _finish(perm, idx, choice_c, cost):
     n = perm.size
     choice = np.zeros(n, np.int32)
     choice[perm] = idx[np.arange(n), np.asarray(choice_c)]
-    return DPResult(jnp.asarray(choice), jnp.asarray(cost), jnp.asarray(STATUS_OK, jnp.int32))
+    return DPResult(device_array(choice), jnp.asarray(cost), jnp.asarray(STATUS_OK, jnp.int32))
 
 
 def _prune(pair_cost, features, valid_np):
     n = valid_np.shape[0]
     perm = _rotation(valid_np.sum(axis=1))
     feats_np = np.asarray(features)[perm]
-    feats = device_array(feats_np)
     v = valid_np[perm]
-    vj = device_array(v)
-    F, F_close, relaxed_min, ub_choice, ub = _jit_forward_bound(pair_cost, feats, vj)
-    ub, relaxed_min = float(ub), float(relaxed_min)
+    feats, vj, real = _pad_layers(feats_np, v)
+    F, F_close, relaxed_min, ub_choice, ub = _jit_forward_bound(pair_cost, feats, vj, real)
+    ub, relaxed_min, ub_choice = float(ub), float(relaxed_min), np.asarray(ub_choice)[:n]
     if not np.isfinite(relaxed_min):
         raise ValueError("layered DP: every tour has an infinite or NaN cost")
     # Rounding: bounds and tours sum the same edge costs in different orders.
@@ -551,7 +589,7 @@ def _prune(pair_cost, features, valid_np):
     all_nodes = np.tile(np.arange(v.shape[1]), (n, 1))
     if ub <= relaxed_min + tol:  # the repaired relaxed optimum is optimal: one pass
         return _finish(perm, all_nodes, np.asarray(ub_choice), ub)
-    LB = np.asarray(_jit_lower_bounds(pair_cost, feats, vj, F, F_close))
+    LB = np.asarray(_jit_lower_bounds(pair_cost, feats, vj, F, F_close, real))[:n]
     if ub <= float(np.min(LB[0])) + tol:
         return _finish(perm, all_nodes, np.asarray(ub_choice), ub)
     keep = []
@@ -567,9 +605,7 @@ def _prune(pair_cost, features, valid_np):
     order = np.argsort(lb_start, kind="stable")
     # the UB tour, in pruned coordinates, seeds the incumbent
     ub_c = np.array([int(np.searchsorted(keep2[j], int(ub_choice[perm2[j]]))) for j in range(n)])
-    cost, choice_c = _exact_from_starts(
-        pair_cost, feats2, device_array(v2), order, lb_start[order] - tol, ub, ub_c
-    )
+    cost, choice_c = _exact_from_starts(pair_cost, feats2, v2, order, lb_start[order] - tol, ub, ub_c)
     # compose: pruned -> rotated -> original
     choice_rot = np.zeros(n, np.int64)
     choice_rot[perm2] = idx2[ident, choice_c]

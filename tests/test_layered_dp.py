@@ -135,6 +135,34 @@ def test_prune_on_larger_graph_matches_all_starts(monkeypatch):
     assert abs(tour_cost(feats, b.choice, euclid) - float(a.cost)) < COST_TOL
 
 
+
+def squared_plus_one(x_from, x_to):
+    """No triangle inequality and a cost of 1 for staying put: a padding layer that copied
+    its predecessor and were stepped through would change the optimum."""
+    return 1.0 + sum((x_to[..., d] - x_from[..., d]) ** 2 for d in range(x_to.shape[-1]))
+
+
+@pytest.mark.parametrize("method", ["all_starts", "prune"])
+@pytest.mark.parametrize("home", [False, True])
+def test_layer_count_bucket_shares_kernels_and_keeps_the_optimum(method, home):
+    """The layer count is padded to its task bucket with pass-through layers (5 and 7
+    layers both run on 8): one compilation serves both, and the optimum is the unpadded
+    graph's under a cost for which stepping through a copied layer would not be."""
+    rng = np.random.default_rng(11)
+    kernels = (dp._jit_open,) if home else (dp._jit_starts, dp._jit_forward_bound)
+    sizes = None
+    for n in (5, 7):
+        feats, valid = random_graph(rng, n, 3)
+        h = rng.uniform(-1.0, 1.0, 3) if home else None
+        ref, _ = brute_force(feats, valid, squared_plus_one, h)
+        res = cyclic_layered_dp(feats, valid, squared_plus_one, home=h, method=method)
+        assert res.choice.shape == (n,) and abs(float(res.cost) - ref) < COST_TOL
+        assert abs(tour_cost(feats, res.choice, squared_plus_one, h) - ref) < COST_TOL
+        if sizes is None:
+            sizes = [k._cache_size() for k in kernels]
+    assert [k._cache_size() for k in kernels] == sizes
+
+
 @pytest.mark.parametrize("home", [False, True])
 @pytest.mark.parametrize("n", [1, 2])
 def test_one_and_two_layers(n, home):

@@ -7,9 +7,9 @@ of a seeded random instance whose contours fall in the first point bucket
 the initial solution's IK batches, the rubber band's Stage-1 step, its metrics and the
 validation.  Every kernel's executable also goes to the store of :mod:`jaxseq._aot`, so
 a later ``jaxseq run`` on an instance in those buckets loads them without tracing or
-compiling.  The polish runs on the task bucket too; the initial solution's layered DP and
-the grid DP of the jaxseq pipeline are shaped by the exact task count, so an instance of
-another size traces and compiles those.
+compiling.  The polish and the layered DPs run on the task bucket too; the grid DP of the
+jaxseq pipeline is also shaped by its node count (valid IK solutions of a task's grid, in
+steps of 256), so an instance with another count compiles that.
 """
 
 from __future__ import annotations
