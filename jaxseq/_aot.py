@@ -99,9 +99,11 @@ def environment() -> str:
         except metadata.PackageNotFoundError:
             versions.append((lib, None))
     dev = jax.devices()[0]
-    # the process index too: a multi-process executable is loaded by the process that wrote it only
+    # the topology too (process count and index, this process's devices): a multi-process
+    # executable is loaded by the process that wrote it only, in a run of the same shape
+    topology = (jax.device_count(), jax.process_count(), jax.process_index(), [d.id for d in jax.local_devices()])
     parts = (_FORMAT, sys.version, versions, dev.platform, dev.client.platform_version, dev.device_kind,
-             jax.device_count(), jax.process_index(), [(k, str(getattr(jax.config, k, None))) for k in _CONFIG],
+             topology, [(k, str(getattr(jax.config, k, None))) for k in _CONFIG],
              os.environ.get("XLA_FLAGS", ""), _cpu_flags(), _source_hash())
     return hashlib.sha256(repr(parts).encode()).hexdigest()
 
@@ -164,7 +166,8 @@ def _aval(x):
         mesh = getattr(x.sharding, "mesh", None)
         if mesh is None:  # a sharding other than a mesh's: the plain jax.jit
             raise _Plain
-        return (x.shape, x.dtype, x.weak_type, ([d.id for d in mesh.devices.flat], mesh.axis_names, str(x.sharding.spec)))
+        return (x.shape, x.dtype, x.weak_type,
+                ([d.id for d in mesh.devices.flat], mesh.devices.shape, mesh.axis_names, str(x.sharding.spec)))
     a = jax.api_util.shaped_abstractify(x)
     return (a.shape, a.dtype, a.weak_type, None)
 
@@ -191,13 +194,17 @@ _ARRAY: list = []  # the concrete jax.Array type, found on the first call (not a
 
 def _signature(leaves) -> tuple:
     """What the in-process memo tells calls apart by: per leaf its abstract value (shape,
-    dtype, weak type); raises :class:`_Plain` for a tracer."""
+    dtype, weak type); raises :class:`_Plain` for a tracer.  Placement needs no entry (it
+    would double this look-up's cost): an array spread over a mesh has another abstract
+    value than a one-device array of its shape (jax's aval carries the mesh), and an
+    executable refuses committed arguments placed elsewhere (``ValueError``, see
+    :meth:`AotJit.__call__`); tests/test_startup.py checks a sharded call."""
     if not _ARRAY:
         _ARRAY.append(type(jax.numpy.zeros(())))
     array = _ARRAY[0]
     out = []
     for x in leaves:
-        if type(x) is array:  # its placement is checked by the executable's call (see __call__)
+        if type(x) is array:
             out.append(x.aval)
         elif isinstance(x, jax.core.Tracer):
             raise _Plain

@@ -19,8 +19,8 @@ eager jnp op, ``jnp.asarray`` of a NumPy array included, compiles a small kernel
 shape, so host code on arrays of the instance's own sizes would compile once per size.
 The layered DPs' layer count goes to the task bucket too, with pass-through layers
 (:mod:`jaxseq._layered_dp`); their node axes are padded to multiples of 256 (the grid
-DP's) or 16 (a pruned graph's), so the grid DP's shapes still follow an instance's IK
-solution counts.  Not bucketed: the sweeps' problem axis (:mod:`jaxseq._batch`).
+DP's) or 16 (a compacted or pruned graph's), so the grid DP's shapes still follow an
+instance's IK solution counts.  Not bucketed: the sweeps' problem axis (:mod:`jaxseq._batch`).
 
 A bigger bucket costs a little work on padded rows; the buckets are few so that a
 warm cache covers 6-64 contours of up to 128 points with a handful of executables.

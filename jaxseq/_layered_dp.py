@@ -222,7 +222,7 @@ def _backtrack(pair_cost, V, feats, last_choice, real):
 
 
 def _open_dp(pair_cost, feats, valid, home, real):
-    """home -> layer 0 -> ... -> layer n-1 -> home.  Returns (choice (n,), cost)."""
+    """home -> layer 0 -> ... -> layer m-1 -> home.  Returns (choice (m,), cost)."""
     V0 = _sanitize(pair_cost(home[None, :], feats[0]))
     V0 = jnp.where(valid[0], V0, jnp.inf)[None, :]
     Vs = _forward(pair_cost, V0, feats, valid, real)[:, 0, :]  # (n, K)
@@ -236,7 +236,7 @@ def _cycles_from_starts(pair_cost, starts, feats, valid, real):
 
     starts: (S,) int indices into layer 0; feats (n, K, D), valid (n, K), n >= 2; real
     (n,) as in :func:`_forward` (layers 0 and 1 real).
-    Returns (cost (S,), Vs (n-1, S, K)) where Vs are the values at layers 1..n-1
+    Returns (cost (S,), Vs (n-1, S, K)) where Vs are the values at layers 1..n-1 (padding included)
     (for backtracking) and cost[s] = +inf where the start is invalid.
     """
     x_start = feats[0][starts]  # (S, D)
@@ -330,8 +330,9 @@ def _relaxed_forward(pair_cost, feats, valid, real):
 def _relaxed_lower_bounds(pair_cost, feats, valid, F, F_close, real):
     """LB (n, K): cost of the cheapest relaxed tour through each node (+inf if invalid),
     from F and a backward pass G (cheapest relaxed suffix to layer 0's copy).  At
-    layer 0 a true tour both starts and ends at its node: LB = max(G, F_close).  A real
-    layer followed by a pass-through one takes its values (``real`` as in :func:`_forward`)."""
+    layer 0 a true tour both starts and ends at its node: LB = max(G, F_close).  The
+    closing edge (last real layer -> layer 0) is stepped at the last padding layer, a copy of
+    the last real one, and passed down through the others (``real`` as in :func:`_forward`)."""
 
     def back(G_next, layer):
         x_i, x_next, valid_i, real_next = layer
@@ -364,8 +365,7 @@ def _upper_bound(pair_cost, feats, valid, path, real):
     nodes (layer 0 first, which repairs the relaxed path's open end), ``_SWEEPS`` times.
     The tour is the real layers' (pass-through layers, last, are skipped).
     """
-    n, K = valid.shape
-    n_real = jnp.sum(real).astype(jnp.int32)
+    n_real = jnp.sum(real).astype(jnp.int32)  # the real layers are a prefix (_pad_layers)
 
     def rechoose(i, ch):
         prev, nxt = (i - 1) % n_real, (i + 1) % n_real
@@ -437,7 +437,7 @@ def _pad_layers(feats: np.ndarray, valid: np.ndarray):
     a bucket's task counts.  The padding layers, after the last, are copies of it marked
     not ``real``: the kernels pass values through them without computing a step, so the
     result is the unpadded graph's, whatever the pair cost (an equal copy costs no work
-    and needs no triangle inequality)."""
+    and needs no triangle inequality).  The kernels rely on the real layers being a prefix."""
     n = feats.shape[0]
     m = bucket(n)
     real = np.arange(m) < n
@@ -497,7 +497,8 @@ def cyclic_layered_dp(
       ValueError: bad shapes, an unknown method, a layer without valid nodes (named),
         or no tour of finite cost.
     """
-    features = jnp.asarray(features)
+    features = np.asarray(features)
+    features = features.astype(jax.dtypes.canonicalize_dtype(features.dtype), copy=False)  # float32 without x64
     valid_np = np.asarray(valid, bool)
     if features.ndim != 3:
         raise ValueError(f"layered DP: features must be (n, K, D), got shape {features.shape}")
@@ -516,9 +517,9 @@ def cyclic_layered_dp(
         home = jnp.asarray(home, features.dtype)
         if home.shape != (D,):
             raise ValueError(f"layered DP: home must be ({D},), got shape {home.shape}")
-        feats, v, real = _pad_layers(np.asarray(features), valid_np)
+        feats, v, real = _pad_layers(features, valid_np)
         res = _checked(_jit_open(pair_cost, feats, v, home, real))
-        return res._replace(choice=res.choice[:n])
+        return res._replace(choice=device_array(np.asarray(res.choice)[:n]))
 
     pairs = float(np.sum(counts * np.roll(counts, -1)))
     if method == "auto":

@@ -51,7 +51,9 @@ def _fold_columns(op, column, m: int):
     billion times, and at ``K = 8448`` the reduce form cost 18-29 ns a pair against 5 ns column
     by column (docs/benchmarks.md, "Grid DP").  Left to right, the order XLA:CPU's reduce
     takes in a kernel of its own: the same bits there (tests/test_metrics.py); fused into a
-    larger kernel a reduce may be reordered, so values there can move by an ulp.
+    larger kernel a reduce may be reordered, so values there can move by an ulp.  Values
+    only: at a tie ``jnp.maximum`` splits the gradient 1/2, 1/4, ... where ``jnp.max``
+    shares it equally (both subgradients; nothing differentiates the exact time).
     """
     acc = column(0)
     for j in range(1, m):
@@ -64,9 +66,11 @@ def move_time(q_from, q_to, v_max, a_max):
 
     ``v_max, a_max``: ``(6,)`` rad/s, rad/s² (or broadcastable to ``(*b, 6)``).
     """
-    v_max, a_max = jnp.asarray(v_max), jnp.asarray(a_max)
+    q_from, q_to = jnp.broadcast_arrays(q_from, q_to)
+    m = q_to.shape[-1]
+    v_max, a_max = (jnp.broadcast_to(x, jnp.shape(x)[:-1] + (m,)) for x in (v_max, a_max))
     return _fold_columns(jnp.maximum, lambda j: joint_move_time(
-        q_to[..., j] - q_from[..., j], v_max[..., j], a_max[..., j]), q_to.shape[-1])
+        q_to[..., j] - q_from[..., j], v_max[..., j], a_max[..., j]), m)
 
 
 def sum_squares(x):
@@ -75,7 +79,8 @@ def sum_squares(x):
 
 
 def distance(x_from, x_to):
-    """Euclidean distance ``(*b)`` between ``(*b, m)`` points, column by column."""
+    """Euclidean distance ``(*b)`` between ``(*b, m)`` points (broadcast), column by column."""
+    x_from, x_to = jnp.broadcast_arrays(x_from, x_to)
     return jnp.sqrt(_fold_columns(jnp.add, lambda j: (x_to[..., j] - x_from[..., j]) ** 2, x_to.shape[-1]))
 
 

@@ -80,8 +80,11 @@ def ik_like_layers(rng, n, K):
 
 def _bounds(pair_cost, feats, valid):
     """(LB (n, K), UB tour (n,), UB) of the prune method (both relaxed passes)."""
-    F, F_close, _, choice, ub = dp._jit_forward_bound(pair_cost, feats, valid)
-    return dp._jit_lower_bounds(pair_cost, feats, valid, F, F_close), choice, ub
+    n = feats.shape[0]
+    feats, valid, real = dp._pad_layers(np.asarray(feats), np.asarray(valid))  # as the DP runs it
+    F, F_close, _, choice, ub = dp._jit_forward_bound(pair_cost, feats, valid, real)
+    LB = dp._jit_lower_bounds(pair_cost, feats, valid, F, F_close, real)
+    return np.asarray(LB)[:n], np.asarray(choice)[:n], ub
 
 
 def timed(fn, reps=3):

@@ -149,8 +149,9 @@ def test_layer_count_bucket_shares_kernels_and_keeps_the_optimum(method, home):
     layers both run on 8): one compilation serves both, and the optimum is the unpadded
     graph's under a cost for which stepping through a copied layer would not be."""
     rng = np.random.default_rng(11)
-    kernels = (dp._jit_open,) if home else (dp._jit_starts, dp._jit_forward_bound)
-    sizes = None
+    # the kernel each method always calls (prune may stop after its forward bound)
+    kernel = dp._jit_open if home else dp._jit_starts if method == "all_starts" else dp._jit_forward_bound
+    sizes = []
     for n in (5, 7):
         feats, valid = random_graph(rng, n, 3)
         h = rng.uniform(-1.0, 1.0, 3) if home else None
@@ -158,9 +159,8 @@ def test_layer_count_bucket_shares_kernels_and_keeps_the_optimum(method, home):
         res = cyclic_layered_dp(feats, valid, squared_plus_one, home=h, method=method)
         assert res.choice.shape == (n,) and abs(float(res.cost) - ref) < COST_TOL
         assert abs(tour_cost(feats, res.choice, squared_plus_one, h) - ref) < COST_TOL
-        if sizes is None:
-            sizes = [k._cache_size() for k in kernels]
-    assert [k._cache_size() for k in kernels] == sizes
+        sizes.append(kernel._cache_size())
+    assert sizes[0] >= 1 and sizes[1] == sizes[0]  # called, and compiled once for both
 
 
 @pytest.mark.parametrize("home", [False, True])

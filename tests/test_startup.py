@@ -153,6 +153,39 @@ def test_stored_linear_solve_runs_in_a_fresh_process(tmp_path):
     assert run() == ["0", "1"]
 
 
+_SHARDED_KERNEL = """
+import sys, json, pathlib, jax, jax.numpy as jnp, numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jaxseq import _aot
+_aot._STORE[:] = [pathlib.Path(sys.argv[1])]
+assert jax.device_count() == 2, jax.devices()
+mesh = Mesh(np.array(jax.devices()), ("problems",))
+x = jax.device_put(np.arange(8.0), NamedSharding(mesh, PartitionSpec("problems")))
+scale = _aot.jit(lambda x: 3.0 * x)
+y = scale(x)
+z = scale(np.arange(8.0))  # the same shapes, uncommitted: not the sharded executable
+print(json.dumps(dict(y=np.asarray(y).tolist(), y_devices=len(y.sharding.device_set),
+                      z=np.asarray(z).tolist(), z_devices=len(z.sharding.device_set), **_aot.stats())))
+"""
+
+
+def test_sharded_executable_is_stored_and_guarded(tmp_path):
+    """A call on arguments spread over a 2-device mesh is stored by one process and loaded by
+    the next (which neither traces nor compiles it), runs sharded in both, and a later call of
+    the same shapes on an uncommitted array is not handed to that sharded executable."""
+    env = dict(__import__("os").environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+               JAX_PLATFORMS="cpu")
+    run = lambda: __import__("json").loads(subprocess.run(
+        [sys.executable, "-c", _SHARDED_KERNEL, str(tmp_path)], env=env, check=True, capture_output=True,
+        text=True, timeout=300).stdout.strip().splitlines()[-1])
+    first, second = run(), run()
+    for out in (first, second):
+        assert out["y"] == out["z"] == [3.0 * i for i in range(8)]
+        assert out["y_devices"] == 2 and out["z_devices"] == 1
+    assert first["stored"] >= 1 and first["loaded"] == 0
+    assert second["loaded"] >= 1 and second["stored"] == 0
+
+
 def test_host_callbacks_are_not_stored(tmp_path, monkeypatch):
     """An executable that calls back into this process's Python (a custom call the store does
     not know) runs, and is never written for another process to load."""
