@@ -174,8 +174,8 @@ def _aval(x):
 
 def _devices(leaves) -> list:
     """The devices an executable of these arguments runs on, in its device-assignment order:
-    the mesh of the first argument spread over several devices, else the one device of
-    the first committed array, else the default device.  A deserialized executable must
+    the mesh of the first argument spread over several devices, else the device of the
+    first one-device array, else the default device.  A deserialized executable must
     be given them: the default is every device of the backend, all processes' in a
     multi-process run, which a one-device executable refuses."""
     single = None
