@@ -18,9 +18,13 @@ Padding, cutting and host-to-device copies run on the host (:func:`device_array`
 eager jnp op, ``jnp.asarray`` of a NumPy array included, compiles a small kernel per input
 shape, so host code on arrays of the instance's own sizes would compile once per size.
 The layered DPs' layer count goes to the task bucket too, with pass-through layers
-(:mod:`jaxseq._layered_dp`); their node axes are padded to multiples of 256 (the grid
-DP's) or 16 (a compacted or pruned graph's), so the grid DP's shapes still follow an
-instance's IK solution counts.  Not bucketed: the sweeps' problem axis (:mod:`jaxseq._batch`).
+(:mod:`jaxseq._layered_dp`).  The grid DP's node axis is every IK slot of a task's grid:
+goals per task on a :func:`geometric_bucket` times the IK slots per goal, a size set by
+the grid and IK settings (512 x 64 = 32,768 with the defaults), not by how many of the
+slots an instance's IK fills; its loops stop at each layer's last valid node, so the
+padding costs no pair costs.  A compacted or pruned graph's layers go to a
+:func:`geometric_bucket` of 16 and up, its batches of start nodes to a power of two.
+Not bucketed: the sweeps' problem axis (:mod:`jaxseq._batch`).
 
 A bigger bucket costs a little work on padded rows; the buckets are few so that a
 warm cache covers 6-64 contours of up to 128 points with a handful of executables.
@@ -48,6 +52,24 @@ def bucket(m: int, sizes: tuple = TASK_BUCKETS) -> int:
             return s
     step = sizes[-1] - sizes[-2]
     return sizes[-1] + -(-(m - sizes[-1]) // step) * step
+
+
+def geometric_bucket(m: int, base: int = 16) -> int:
+    """The smallest of ``base * 2**j`` and ``1.5 * base * 2**j`` (``j >= 0``) that holds ``m``:
+    sizes at most 1.5 times apart, so that a handful of buckets covers sizes that follow the
+    instance over a wide range (the grid DP's goals per task, a pruned graph's nodes per layer).
+    ``base`` is even, so every bucket is a multiple of ``base / 2``."""
+    s = base
+    while m > s:
+        if m <= s * 3 // 2:
+            return s * 3 // 2
+        s *= 2
+    return s
+
+
+def round_up(m: int, step: int) -> int:
+    """``m`` rounded up to a multiple of ``step``, at least ``step``."""
+    return max(step, -(-m // step) * step)
 
 
 def pad_problem(prob: "ProblemArrays", eps: "EntryPoints", n: int, n_pieces: int):
@@ -101,8 +123,20 @@ def on_task_rows(f, n: int, *trees):
     """``f(*trees)`` with every array of ``trees`` padded along axis 0 from ``n`` rows (tasks)
     to ``bucket(n)`` rows, the outputs cut back to ``n`` rows.  For kernels that work row
     by row (IK of a batch of goals, goal construction, collision checks), where padding
-    changes no real row."""
+    changes no real row.  The inputs go through :func:`with_rows` even when ``n`` is a
+    bucket, so that ``f`` sees the same kind of arguments (device arrays) for every ``n``
+    and a stored executable of the bucket serves them all."""
     nb = bucket(n)
-    if nb == n:
-        return f(*trees)
-    return with_rows(f(*(with_rows(t, nb) for t in trees)), n)
+    out = f(*(with_rows(t, nb) for t in trees))
+    return out if nb == n else with_rows(out, n)
+
+
+def on_task_bucket(prob: "ProblemArrays", eps: "EntryPoints"):
+    """``(prob, eps)`` with their task rows padded to their bucket (:func:`pad_problem`; as
+    they are when they already have a bucket's rows), for the kernels in which padded tasks
+    weigh zero (``prob.n_tasks``): their shapes are then the bucket's, whatever the
+    instance's task count."""
+    n = eps.q.shape[0]
+    if bucket(n) == n:
+        return prob, eps
+    return pad_problem(prob, eps, bucket(n), prob.tasks.coeffs.shape[1])

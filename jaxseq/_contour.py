@@ -230,10 +230,19 @@ def positions(tasks: Tasks, task_idx, k):
     return jnp.stack(p, axis=-1).reshape(*batch, 3)
 
 
+def _middle(w):
+    return 0.5 * (w[..., 0] + w[..., 1])
+
+
 def window_middle(tasks: Tasks, task_idx=None) -> jax.Array:
     """Window middles ``(*b, 3)`` rad ``(a, b, c)`` of the given (default: all) tasks."""
-    w = tasks.window if task_idx is None else tasks.window[jnp.asarray(task_idx)]
-    return 0.5 * (w[..., 0] + w[..., 1])
+    return _middle(tasks.window if task_idx is None else tasks.window[jnp.asarray(task_idx)])
+
+
+def window_middle_host(tasks: Tasks) -> np.ndarray:
+    """:func:`window_middle` of all tasks in NumPy, in the windows' dtype (the same bits),
+    for host code: an eager op would compile once per task count."""
+    return _middle(np.asarray(tasks.window))
 
 
 def take_tasks(tasks: Tasks, idx) -> Tasks:

@@ -38,7 +38,7 @@ from . import _aot, _ik
 from ._buckets import on_task_rows
 from ._collision import CollisionArrays, robot_collision_free
 from ._configuration import base_config
-from ._contour import Tasks, take_tasks, window_middle
+from ._contour import Tasks, take_tasks, window_middle, window_middle_host
 from ._global import GridSettings, _grid, _grid_goals, _solve_all
 from ._goal import entry_goal
 from ._problem import Problem, ProblemError
@@ -211,7 +211,7 @@ def task_feasibility(robot, problem: Problem, ik_config: Optional[_ik.IKConfig] 
     free = valid if collision is None else valid & np.asarray(on_task_rows(
         lambda q: free_of_collision(robot, q, coll_arrays), n, sols.q))
     middle = free.any(-1)
-    mid = np.asarray(window_middle(problem.tasks), np.float64)
+    mid = window_middle_host(problem.tasks).astype(np.float64)
     abc = np.where(middle[..., None], mid[:, None, :], np.nan)
     feasible = middle.copy()
     for t, feasible_t, abc_t in _window_search(robot, problem, ik_config, collision, coll_arrays,

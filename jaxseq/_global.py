@@ -18,8 +18,12 @@ Grid of one task (round 0), :class:`GridSettings`:
   infeasible), so the paper's initial goal (paper k and orientation) is a grid
   goal;
 * nodes: every valid IK solution of every grid goal, features ``(q (6), p_flange (3))``.
-  Unreachable goals and out-of-limit variants are dropped before the DP (each layer's
-  valid nodes are packed to the front, so the DP's work scales with valid nodes only).
+  Unreachable goals and out-of-limit variants are dropped before the DP: each layer's
+  valid nodes are packed to the front of a node axis of every IK slot of the grid (goals
+  per task on a :func:`jaxseq._buckets.geometric_bucket`, times the IK slots per goal),
+  and the DP's loops stop at a layer's last valid node.  So the DP's work scales with
+  valid nodes only, and its shapes follow the settings, not the instance: one compiled
+  kernel serves every instance of a task bucket.
 
 ``coarse_to_fine`` extra rounds re-grid around each task's chosen node: k spacing and
 angle spacing halve every round, the angle values are shifted (not clipped) to stay
@@ -46,17 +50,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _aot, _ik
-from ._buckets import device_array, on_task_rows
+from ._buckets import device_array, geometric_bucket, on_task_rows
 from ._configuration import base_config, candidate_set
 from ._entry_points import EntryPoints, ProblemArrays
 from ._goal import entry_goal
 from ._initial import FeatureCost
-from ._layered_dp import cyclic_layered_dp
+from ._layered_dp import cyclic_layered_dp, warm_prune_kernels
 from ._objective import Objective, tour_objective
 
-# Node count bucket of a packed layer: repeated problems of similar size reuse the DP's
-# compilations (its jit cache is keyed on shapes).
-_NODE_BUCKET = 256
 _SAME_ANGLE = 1e-6  # rad: orientations this close are one grid goal (float32 rounding of an angle)
 
 
@@ -143,11 +144,14 @@ def _task_grid(window: np.ndarray, n_k: int, n_abc, k_centre: float, abc_centre,
 
 
 def _grid(windows: np.ndarray, grid: GridSettings, k_centre, abc_centre, r: int):
-    """Every task's goals: ``k (n, G)``, ``abc (n, G, 3)``, ``goal_valid (n, G)`` (padding)."""
+    """Every task's goals: ``k (n, G)``, ``abc (n, G, 3)``, ``goal_valid (n, G)`` (False on
+    padding; ``G`` a :func:`jaxseq._buckets.geometric_bucket`)."""
     n = windows.shape[0]
     n_abc = (grid.n_a, grid.n_b, grid.n_c)
     per = [_task_grid(windows[t], grid.n_k, n_abc, k_centre[t], abc_centre[t], r) for t in range(n)]
-    G = max(ks.size * o.shape[0] for ks, o in per)
+    # goals per task on a geometric bucket: the goal kernel's and the DP's shapes follow
+    # the settings, not the instance's windows (jaxseq._buckets)
+    G = geometric_bucket(max(ks.size * o.shape[0] for ks, o in per))
     k = np.zeros((n, G))
     abc = np.zeros((n, G, 3))
     ok = np.zeros((n, G), bool)
@@ -209,10 +213,6 @@ class _Round(NamedTuple):
     dp_s: float
 
 
-def _pad_to(m: int, bucket: int) -> int:
-    return max(bucket, -(-m // bucket) * bucket)
-
-
 def _one_round(robot, prob, ik_config, objective, grid, k_centre, abc_centre, r: int) -> _Round:
     windows = np.asarray(prob.tasks.window, np.float64)
     n = windows.shape[0]
@@ -224,17 +224,24 @@ def _one_round(robot, prob, ik_config, objective, grid, k_centre, abc_centre, r:
     p_goal, R_goal = (np.asarray(x) for x in on_task_rows(
         lambda t, k, abc: _grid_goals(t, prob.tool_length, k, abc), n, prob.tasks, np.asarray(k, dtype),
         np.asarray(abc, dtype)))
-    base_q, base_valid, q, valid = _solve_all(
-        robot, ik_config, p_goal.reshape(-1, 3), R_goal.reshape(-1, 3, 3), grid.ik_chunk, prob.collision)
+    # IK of the real goals only; a padded goal has no valid joint vector
+    real = np.flatnonzero(goal_ok.reshape(-1))
+    solved = _solve_all(robot, ik_config, p_goal.reshape(-1, 3)[real], R_goal.reshape(-1, 3, 3)[real],
+                        grid.ik_chunk, prob.collision)
+    base_q, base_valid, q, valid = (np.zeros((n * G, *x.shape[1:]), x.dtype) for x in solved)
+    for full, part in zip((base_q, base_valid, q, valid), solved):
+        full[real] = part
     ik_s = time.perf_counter() - t0
     M = q.shape[1]
     q = q.reshape(n, G * M, 6)
-    valid = (valid.reshape(n, G, M) & goal_ok[:, :, None]).reshape(n, G * M)
+    valid = valid.reshape(n, G * M)
     counts = valid.sum(axis=1)
     for t in np.flatnonzero(counts == 0):
         raise ValueError(f"global initialiser: task {int(t)} (tour position): no grid goal is reachable")
-    # pack each layer's valid joint vectors to the front: the DP works on valid nodes only
-    K = _pad_to(int(counts.max()), _NODE_BUCKET)
+    # pack each layer's valid joint vectors to the front: the DP's loops stop at a layer's
+    # last valid node, so its node axis can be every slot of the grid (a shape fixed by the
+    # settings and G's bucket, not by the instance's IK solution counts)
+    K = G * M
     node = np.zeros((n, K), np.int64)
     node_ok = np.zeros((n, K), bool)
     for t in range(n):
@@ -263,7 +270,21 @@ def _one_round(robot, prob, ik_config, objective, grid, k_centre, abc_centre, r:
         branches=device_array(base_q.reshape(n, G, -1, 6)[t, g], dtype),
         branch_valid=device_array(base_valid.reshape(n, G, -1)[t, g]),
     )
-    return _Round(float(res.cost), eps, counts, G, ik_s, dp_s)
+    return _Round(float(res.cost), eps, counts, int(goal_ok.sum(axis=1).max()), ik_s, dp_s)
+
+
+def warm_grid_dp(robot, prob: ProblemArrays, objective: Objective, ik_config: _ik.IKConfig,
+                 grid: GridSettings = GridSettings()) -> None:
+    """Compile (and store) the grid DP's kernels for ``prob``'s task bucket and the node axis
+    of round 0's grid, those a run needs only where its forward bound pass does not settle
+    the tour included (:func:`jaxseq._layered_dp.warm_prune_kernels`; ``jaxseq warmup``)."""
+    windows = np.asarray(prob.tasks.window, np.float64)
+    n = windows.shape[0]
+    mid = 0.5 * (windows[..., 0] + windows[..., 1])
+    G = _grid(windows, grid.check(), np.zeros(n), mid, 0)[0].shape[1]
+    M = base_config(ik_config).max_branches * (_ik.variant_slots(robot) if ik_config.include_2pi else 1)
+    pair = FeatureCost(objective.static_pair_cost(prob.v_max, prob.a_max))
+    warm_prune_kernels(pair, n, G * M, 9, np.dtype(prob.tasks.coeffs.dtype))
 
 
 def global_initial_solution(robot, prob: ProblemArrays, eps_paper: EntryPoints, objective: Objective,

@@ -639,6 +639,12 @@ def _variant_candidates(robot: Robot, q, valid):
     return qv, valid[:, None, :] & in_lim
 
 
+def variant_slots(robot: Robot) -> int:
+    """``V``: the slots per branch of :func:`enumerate_2pi_variants` (one per combination of
+    the wrapping joints' ``+-2 pi`` alternatives, the canonical vector included)."""
+    return 2 ** int(sum(bool(w) for w in _static(robot).wrapping))
+
+
 def enumerate_2pi_variants(robot: Robot, q, valid):
     """All in-limit joint vectors of the branches ``q (*batch, K, 6)``, without sorting.
 

@@ -20,7 +20,7 @@ from ._arrays import collision_arrays, problem_arrays
 from ._buckets import device_array, on_task_rows
 from ._cih import CIHResult, cih_tour
 from ._configuration import base_config, probe_goal
-from ._contour import positions, window_middle
+from ._contour import positions, window_middle_host
 from ._entry_points import EntryPoints, ProblemArrays
 from ._layered_dp import DPResult, cyclic_layered_dp
 from ._problem import Problem, ProblemError
@@ -151,7 +151,7 @@ def initial_solution(robot, problem: Problem, rba, samples: int = 64,
     prob = problem_arrays(problem, robot, order)._replace(collision=coll)  # coll: built once, above
     eps, removed = initial_entry_points(robot, rba.ik, rba.objective, prob, device_array(feas.k[s], dtype),
                                         device_array(abc, dtype))
-    mid = np.degrees(np.asarray(window_middle(problem.tasks), np.float64))
+    mid = np.degrees(window_middle_host(problem.tasks).astype(np.float64))
     deviations = tuple(
         StartDeviation(problem.task_names[t], float(feas.k[si]), tuple(np.degrees(abc[i]).tolist()),
                        tuple(mid[t].tolist()), middle_reason(robot, problem, collision, feas, t, si))
@@ -184,9 +184,10 @@ def initial_entry_points(robot, ik_config, objective, prob: ProblemArrays, k, ab
         free = on_task_rows(lambda q: free_of_collision(robot, q, prob.collision), n, base.q)
         checked = base._replace(valid=base.valid & free)
     sols = variants(checked)
-    removed = 0 if prob.collision is None else int(jnp.sum(variants(base).valid)) - int(jnp.sum(sols.valid))
-    if not bool(jnp.all(jnp.any(sols.valid, axis=-1))):
-        raise ProblemError(f"initial solution: entry point {int(jnp.argmin(jnp.any(sols.valid, -1)))} "
+    removed = 0 if prob.collision is None else int(np.sum(variants(base).valid)) - int(np.sum(sols.valid))
+    has_solution = np.asarray(sols.valid).any(axis=-1)  # on the host: an eager op compiles per task count
+    if not has_solution.all():
+        raise ProblemError(f"initial solution: entry point {int(np.argmin(has_solution))} "
                            "has no collision-free IK solution")
     pair = objective.static_pair_cost(prob.v_max, prob.a_max)
     home = prob.home_q if bool(prob.has_home) else None

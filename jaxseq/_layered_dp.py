@@ -43,6 +43,10 @@ blocks (see :func:`_step`), ~1 ns per pair and start.
 
 With ``home`` the path is open and one forward pass, ``O(sum_i K_i K_{i+1})``, is exact.
 
+The one-row passes work in tiles of ``_DST_TILE`` destinations and stop at the tile of
+a layer's last valid node and after the last source with a finite value, so a node axis
+padded far past the valid nodes (the grid initialiser's) costs no pair costs.
+
 The host wrapper pads the layer count to its task bucket (:func:`jaxseq._buckets.bucket`)
 so that tours of 17-24 tasks share one compilation: the padding layers, after the last,
 are copies of it marked not ``real``, and every kernel passes values through them
@@ -65,7 +69,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _aot
-from ._buckets import bucket, device_array
+from ._buckets import bucket, device_array, geometric_bucket
 
 PairCost = Callable[[jax.Array, jax.Array], jax.Array]
 
@@ -80,7 +84,9 @@ _AUTO_DIRECT_PAIRS = 3.0e7
 _AUTO_DIRECT_KMIN = 8
 # Start nodes per batched call of the exact per-start DP on a (pruned) graph.
 _START_CHUNK = 64
-# Node-count bucket for padded pruned layers, so repeated calls reuse compilations.
+# Smallest node-count bucket of a compacted (pruned) graph's layers; the buckets grow
+# geometrically (jaxseq._buckets.geometric_bucket), so calls on graphs of similar size
+# reuse compilations.
 _PAD_BUCKET = 16
 
 
@@ -108,19 +114,32 @@ _BLOCK = 8  # from-nodes per block of the multi-row min-plus
 
 
 _ROWS = 8  # source nodes per loop iteration of _minplus_row (unrolled)
+# Destinations per tile of _minplus_row: the tiles past a layer's last valid node are
+# skipped, so a node axis padded far beyond the valid nodes costs no pair costs.
+_DST_TILE = 2048
 
 
-def _minplus_row(pair_cost: PairCost, V, x_src, x_dst, forward: bool):
+def _n_used(mask: jax.Array) -> jax.Array:
+    """() int32: one past the last True of ``mask (K,)`` (0 if none)."""
+    return jnp.max(jnp.where(mask, jnp.arange(mask.shape[0], dtype=jnp.int32) + 1, 0))
+
+
+def _minplus_row(pair_cost: PairCost, V, x_src, x_dst, forward: bool, valid_dst=None, tile: int = _DST_TILE):
     """``out[j] = min_i V[i] + cost(i, j)`` for ONE row of values: ``V (K_src,)``,
     ``x_src (K_src, D)``, ``x_dst (K_dst, D)``; ``cost = pair_cost(x_src[i], x_dst[j])``
     when ``forward``, else ``pair_cost(x_dst[j], x_src[i])`` (a backward pass).
+    ``valid_dst (K_dst,)``: where given, the tiles of ``tile`` destinations (static) past
+    the one holding its last True are not computed (their ``out`` is +inf); callers mask
+    invalid destinations themselves.
 
-    A loop over source nodes, each one's costs to every destination an element-wise
-    vector kernel folded into a running minimum over ``(K_dst,)``.  The obvious form, a
+    A loop over source nodes, each one's costs to a tile of destinations an element-wise
+    vector kernel folded into a running minimum over the tile.  The obvious form, a
     fused broadcast min-reduced over the source axis, makes XLA:CPU emit a scalar
     reduction loop per output, several times slower; 8 sources per unrolled iteration
-    were best of 8, 16, 32 (docs/benchmarks.md, "Grid DP").  The loop stops after the
-    last source with a finite value.
+    were best of 8, 16, 32 (docs/benchmarks.md, "Grid DP").  The source loop stops after
+    the last source with a finite value and the tile loop after the last valid
+    destination (layers packed to the front, as the grid initialiser's are, skip their
+    padding on both sides).
     """
     K = x_src.shape[0]
     pad = (-K) % _ROWS
@@ -130,19 +149,33 @@ def _minplus_row(pair_cost: PairCost, V, x_src, x_dst, forward: bool):
     nb = (K + pad) // _ROWS
     Vb = V.reshape(nb, _ROWS)
     xb = x_src.reshape(nb, _ROWS, x_src.shape[-1])
+    n_src = (_n_used(V < jnp.inf) + _ROWS - 1) // _ROWS
 
-    def block(b, acc):
-        for r in range(_ROWS):
-            x = xb[b, r][None, :]
-            c = pair_cost(x, x_dst) if forward else pair_cost(x_dst, x)
-            acc = jnp.minimum(acc, Vb[b, r] + _sanitize(c))
-        return acc
+    def over_sources(x_tile):
+        def block(b, acc):
+            for r in range(_ROWS):
+                x = xb[b, r][None, :]
+                c = pair_cost(x, x_tile) if forward else pair_cost(x_tile, x)
+                acc = jnp.minimum(acc, Vb[b, r] + _sanitize(c))
+            return acc
 
-    # sources past the last finite value add nothing: stop there (layers packed to the
-    # front, as the grid initialiser's are, skip their padding)
-    last = jnp.max(jnp.where(V < jnp.inf, jnp.arange(V.shape[0], dtype=jnp.int32) + 1, 0))
-    n_used = (last + _ROWS - 1) // _ROWS
-    return jax.lax.fori_loop(0, n_used, block, jnp.full((x_dst.shape[0],), jnp.inf, V.dtype))
+        return jax.lax.fori_loop(0, n_src, block, jnp.full((x_tile.shape[0],), jnp.inf, V.dtype))
+
+    K_dst = x_dst.shape[0]
+    if K_dst <= tile:
+        return over_sources(x_dst)
+    pad_d = (-K_dst) % tile
+    if pad_d:
+        x_dst = jnp.pad(x_dst, ((0, pad_d), (0, 0)), mode="edge")
+    used = K_dst if valid_dst is None else _n_used(valid_dst)
+    n_tiles = (used + tile - 1) // tile
+
+    def one_tile(t, out):
+        x_tile = jax.lax.dynamic_slice_in_dim(x_dst, t * tile, tile)
+        return jax.lax.dynamic_update_slice_in_dim(out, over_sources(x_tile), t * tile, 0)
+
+    out = jax.lax.fori_loop(0, n_tiles, one_tile, jnp.full((K_dst + pad_d,), jnp.inf, V.dtype))
+    return out[:K_dst]
 
 
 def _step(pair_cost: PairCost, V: jax.Array, x_from: jax.Array, x_to: jax.Array, valid_to):
@@ -160,7 +193,7 @@ def _step(pair_cost: PairCost, V: jax.Array, x_from: jax.Array, x_to: jax.Array,
     """
     S = V.shape[0]
     if S == 1:
-        Vn = _minplus_row(pair_cost, V[0], x_from, x_to, True)[None, :]
+        Vn = _minplus_row(pair_cost, V[0], x_from, x_to, True, valid_to)[None, :]
         return jnp.where(valid_to[None, :], Vn, jnp.inf)
     C = _sanitize(pair_cost(x_from[:, None, :], x_to[None, :, :]))  # (K_from, K_to)
     C = jax.lax.optimization_barrier(C)
@@ -176,7 +209,9 @@ def _step(pair_cost: PairCost, V: jax.Array, x_from: jax.Array, x_to: jax.Array,
     def block(b, acc):
         return jnp.minimum(acc, jnp.min(VB[:, b, :, None] + CB[b][None, :, :], axis=1))
 
-    Vn = jax.lax.fori_loop(0, nb, block, jnp.full((S, K_to), jnp.inf, V.dtype))
+    # from-nodes past the last finite value of every row add nothing (a padded node bucket)
+    n_used = (_n_used(jnp.any(V < jnp.inf, axis=0)) + _BLOCK - 1) // _BLOCK
+    Vn = jax.lax.fori_loop(0, n_used, block, jnp.full((S, K_to), jnp.inf, V.dtype))
     return jnp.where(valid_to[None, :], Vn, jnp.inf)
 
 
@@ -338,7 +373,7 @@ def _relaxed_lower_bounds(pair_cost, feats, valid, F, F_close, real):
         x_i, x_next, valid_i, real_next = layer
 
         def row(G_next):  # min over next nodes
-            return jnp.where(valid_i, _minplus_row(pair_cost, G_next, x_next, x_i, False), jnp.inf)
+            return jnp.where(valid_i, _minplus_row(pair_cost, G_next, x_next, x_i, False, valid_i), jnp.inf)
 
         G = jax.lax.cond(real_next, row, lambda G_next: G_next, G_next)
         return G, G
@@ -427,10 +462,6 @@ def _jit_layered_dp_closed(pair_cost, feats, valid):
 # ------------------------------------------------------------------------ host wrapper
 
 
-def _pad_to(m: int, bucket: int) -> int:
-    return max(bucket, -(-m // bucket) * bucket)
-
-
 def _pad_layers(feats: np.ndarray, valid: np.ndarray):
     """``(feats (m, K, D), valid (m, K), real (m,))`` with the layer count rounded up to its
     task bucket (:func:`jaxseq._buckets.bucket`), so one compilation serves every tour of
@@ -456,14 +487,34 @@ def _exact_from_starts(pair_cost, feats, valid, start_order, start_lb, best_cost
         if start_lb is not None and start_lb[lo] >= best_cost:
             break
         chunk = order[lo : lo + _START_CHUNK]
-        # pad a short last chunk only to a multiple of 8 starts (few distinct compilations)
-        size = min(_START_CHUNK, _pad_to(chunk.size, 8))
+        # pad a short chunk to a power of two starts, at least 8 (few distinct compilations)
+        size = min(_START_CHUNK, max(8, 1 << (chunk.size - 1).bit_length()))
         chunk = np.concatenate([chunk, np.full(size - chunk.size, chunk[0], np.int32)])
         cost, choice = _jit_starts(pair_cost, device_array(chunk), feats, valid, real)
         cost = float(cost)
         if cost < best_cost:
             best_cost, best_choice = cost, np.asarray(choice)[:n]
     return best_cost, best_choice
+
+
+def warm_prune_kernels(pair_cost: PairCost, n: int, K: int, D: int, dtype, pruned_sizes=(192, 256)) -> None:
+    """Run the ``"prune"`` method's kernels once on trivial graphs (one valid node per
+    layer, so every loop stops at once) of ``n`` layers and ``K`` nodes, and its exact stage
+    on pruned graphs of ``pruned_sizes`` nodes per layer (a full batch of starts), so that
+    the compile cache and the executable store hold them (``jaxseq warmup``): which of them
+    a graph needs depends on its values, so a short real run may not reach them all."""
+
+    def graph(k):
+        valid = np.zeros((n, k), bool)
+        valid[:, 0] = True
+        return _pad_layers(np.zeros((n, k, D), dtype), valid)
+
+    feats, valid, real = graph(K)
+    F, F_close, *_ = _jit_forward_bound(pair_cost, feats, valid, real)
+    jax.block_until_ready(_jit_lower_bounds(pair_cost, feats, valid, F, F_close, real))
+    for k in pruned_sizes:
+        feats, valid, real = graph(geometric_bucket(k, _PAD_BUCKET))
+        jax.block_until_ready(_jit_starts(pair_cost, device_array(np.zeros(_START_CHUNK, np.int32)), feats, valid, real))
 
 
 def _rotation(counts: np.ndarray) -> np.ndarray:
@@ -540,7 +591,7 @@ def _checked(res: DPResult) -> DPResult:
 def _compact(features, keep):
     """Pack each layer's kept nodes (list of index arrays) to the front of a padded array."""
     n = len(keep)
-    Kp = _pad_to(max(k.size for k in keep), _PAD_BUCKET)
+    Kp = geometric_bucket(max(k.size for k in keep), _PAD_BUCKET)
     idx = np.zeros((n, Kp), np.int64)
     v = np.zeros((n, Kp), bool)
     for i, k in enumerate(keep):

@@ -159,19 +159,35 @@ def exact_costs(objective: Objective, prob, eps):
 
 
 # The jitted tour costs every host loop calls (the one home: the global DP's fallback, the
-# polish's accept, the start's metrics of record).
+# polish's accept, the start's metrics of record).  Called from the host, they run on the
+# task bucket (padded tasks weigh zero and add exact zeros, so the values are the unpadded
+# tour's), so that a stored executable serves every task count of a bucket.
 @functools.partial(_aot.jit, static_argnames=("objective",))
-def tour_objective(objective: Objective, prob, eps) -> jax.Array:
-    """``()``: the tour's cost under ``objective`` (its pair cost, surrogate included)."""
+def _tour_objective(objective: Objective, prob, eps) -> jax.Array:
     from ._entry_points import tour_cost
 
     return tour_cost(prob, eps, objective.pair_cost(prob))
 
 
 @_aot.jit
-def exact_metrics(prob, eps):
-    """:func:`tour_metrics`, jitted."""
+def _exact_metrics(prob, eps):
     return tour_metrics(prob, eps)
+
+
+def _on_bucket(prob, eps):
+    from ._buckets import on_task_bucket
+
+    return (prob, eps) if isinstance(eps.q, jax.core.Tracer) else on_task_bucket(prob, eps)
+
+
+def tour_objective(objective: Objective, prob, eps) -> jax.Array:
+    """``()``: the tour's cost under ``objective`` (its pair cost, surrogate included), jitted."""
+    return _tour_objective(objective, *_on_bucket(prob, eps))
+
+
+def exact_metrics(prob, eps):
+    """:func:`tour_metrics`, jitted: ``(tspace, cspace, time)``, each ``()``."""
+    return _exact_metrics(*_on_bucket(prob, eps))
 
 
 class _Limits(NamedTuple):

@@ -214,3 +214,17 @@ def test_grid_dp_drops_colliding_joint_vectors(robot, case, small, tmp_path):
     eps, info = global_initial_solution(robot, prob_c, eps_paper_c, OBJ, IK, SMALL, return_info=True)
     clear = min_clearances(robot, problem.environment, np.asarray(eps.q))
     assert np.all(clear >= margin - CLEARANCE_TOL), (info.source, clear)
+
+
+def test_host_tour_costs_run_on_the_task_bucket_exactly(case):
+    """The host loops' tour costs (the fallback check here, the polish's accept, the start's
+    metrics) pad the tour to its task bucket, so one executable serves every task count of a
+    bucket; padded tasks weigh zero and add exact zeros, so the values are the unpadded
+    kernel's bit for bit."""
+    from jaxseq._buckets import on_task_bucket
+    from jaxseq._objective import _exact_metrics, _tour_objective, exact_metrics, tour_objective
+
+    prob, eps = case
+    assert eps.q.shape[0] == 4 and on_task_bucket(prob, eps)[1].q.shape[0] == 8
+    assert float(tour_objective(OBJ, prob, eps)) == float(_tour_objective(OBJ, prob, eps))
+    assert [float(x) for x in exact_metrics(prob, eps)] == [float(x) for x in _exact_metrics(prob, eps)]

@@ -224,3 +224,69 @@ def test_traced_form_vmaps_over_problems():
     for b in range(3):
         assert abs(float(closed.cost[b]) - brute_force(F[b], V[b], euclid)[0]) < COST_TOL
         assert abs(float(anchored.cost[b]) - brute_force(F[b], V[b], euclid, H[b])[0]) < COST_TOL
+
+
+def dense_minplus(V, x_src, x_dst, cost, forward):
+    """``min_i V[i] + cost(i, j)`` by the full (K_src, K_dst) matrix, in NumPy."""
+    C = cost(x_src[:, None], x_dst[None]) if forward else cost(x_dst[None], x_src[:, None])
+    return np.min(V[:, None] + C, axis=0)
+
+
+@pytest.mark.parametrize("forward", [True, False])
+def test_row_kernel_tiles_and_skips_padding_exactly(forward):
+    """The one-row kernel in destination tiles (5 of them, the last one partial), its source
+    loop stopped at the last finite value and its tile loop at the tile of the last valid
+    destination: the same values as the dense matrix, bit for bit (the same sums, minima in
+    another order), and +inf in the tiles past it."""
+    rng = np.random.default_rng(3)
+    K_src, K_dst, used, tile = 45, 37, 29, 8
+    x_src, x_dst = rng.uniform(-1.0, 1.0, (K_src, 3)), rng.uniform(-1.0, 1.0, (K_dst, 3))
+    V = rng.uniform(0.0, 1.0, K_src)
+    V[[3, 17]] = np.inf  # an unreachable node among the sources
+    V[31:] = np.inf  # padding: the loop stops after source 30
+    valid_dst = np.arange(K_dst) < used
+    valid_dst[5] = False  # an invalid node before the last valid one is still computed
+    row = jax.jit(lambda V, a, b, v: dp._minplus_row(max_abs, V, a, b, forward, v, tile=tile))
+    out = np.asarray(row(V, x_src, x_dst, valid_dst))
+    ref = dense_minplus(V, x_src, x_dst, max_abs, forward)
+    computed = -(-used // tile) * tile  # whole tiles, up to the one holding the last valid node
+    np.testing.assert_array_equal(out[:computed], ref[:computed])
+    assert computed < K_dst and np.all(out[computed:] == np.inf)
+
+
+def test_multi_row_step_skips_padded_sources_exactly():
+    """The batched step (S > 1 rows, the exact stage's) stops its source blocks after the
+    last source any row can start from: the dense values, bit for bit."""
+    rng = np.random.default_rng(4)
+    S, K_from, K_to = 3, 29, 11
+    x_from, x_to = rng.uniform(-1.0, 1.0, (K_from, 3)), rng.uniform(-1.0, 1.0, (K_to, 3))
+    V = rng.uniform(0.0, 1.0, (S, K_from))
+    V[:, 13:] = np.inf  # padding: blocks past the second are skipped
+    V[1, 2] = np.inf
+    valid_to = rng.uniform(size=K_to) < 0.8
+    out = np.asarray(jax.jit(lambda V: dp._step(max_abs, V, x_from, x_to, valid_to))(V))
+    ref = np.stack([dense_minplus(V[s], x_from, x_to, max_abs, True) for s in range(S)])
+    np.testing.assert_array_equal(out, np.where(valid_to[None], ref, np.inf))
+
+
+def test_warm_prune_kernels_compile_what_a_prune_run_needs(monkeypatch):
+    """``jaxseq warmup``'s call runs the prune method's bound kernels on a graph's shapes,
+    so that a later prune on a real graph of those shapes, which needs both bound passes,
+    compiles neither (its exact stage's pruned size follows the graph's values)."""
+    rng = np.random.default_rng(0)
+    n, K = 6, 40  # distinct from the other tests' shapes, so the warm call compiles
+    feats = rng.uniform(-1.0, 1.0, (n, K, 2))
+    valid = rng.uniform(size=(n, K)) < 0.8
+    kernels = (dp._jit_forward_bound, dp._jit_lower_bounds, dp._jit_starts)
+    before = [k._cache_size() for k in kernels]
+    dp.warm_prune_kernels(euclid, n, K, 2, feats.dtype, pruned_sizes=(20,))
+    warmed = [k._cache_size() for k in kernels]
+    assert all(w > b for w, b in zip(warmed, before))  # each compiled (or loaded) a new shape
+    calls = []
+    real = dp._jit_lower_bounds
+    monkeypatch.setattr(dp, "_jit_lower_bounds", lambda *a: calls.append(1) or real(*a))
+    res = cyclic_layered_dp(feats, valid, euclid, method="prune")
+    assert calls  # the graph needed the backward pass
+    assert [k._cache_size() for k in kernels[:2]] == warmed[:2]
+    ref = cyclic_layered_dp(feats, valid, euclid, method="all_starts")
+    assert abs(float(res.cost) - float(ref.cost)) < COST_TOL

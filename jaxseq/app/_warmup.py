@@ -5,11 +5,15 @@ contours), pipeline and collision setting, one short run (one sweep of the rubbe
 of a seeded random instance whose contours fall in the first point bucket
 (:data:`jaxseq._buckets.PIECE_BUCKETS`) compiles every kernel a run of that shape needs:
 the initial solution's IK batches, the rubber band's Stage-1 step, its metrics and the
-validation.  Every kernel's executable also goes to the store of :mod:`jaxseq._aot`, so
-a later ``jaxseq run`` on an instance in those buckets loads them without tracing or
-compiling.  The polish and the layered DPs run on the task bucket too; the grid DP of the
-jaxseq pipeline is also shaped by its node count (valid IK solutions of a task's grid, in
-steps of 256), so an instance with another count compiles that.
+validation and outputs (written to a temporary folder, as ``jaxseq run`` writes them).
+Every kernel's executable also goes to the store of :mod:`jaxseq._aot`, so a later
+``jaxseq run`` on an instance in those buckets loads them without tracing or compiling.
+The polish and the layered DPs run on the task bucket too, and the grid DP's node axis
+is fixed by the grid and IK settings (:mod:`jaxseq._buckets`).  What a warmup cannot
+foresee: which of the grid DP's kernels an instance needs (the prune method's backward
+bound pass and its exact stage run only where the forward pass does not settle the
+tour, the exact stage on a pruned graph whose size follows the instance), and settings
+other than the defaults.
 """
 
 from __future__ import annotations
@@ -59,6 +63,8 @@ def run_cli(args) -> int:
     from ._cache import cache_dir
     from ._config import load_config
     from .._optimize import optimize
+    from .._global import warm_grid_dp
+    from ._report import write_run
     from .._random_instances import random_instance, write_instance
 
     t0 = time.perf_counter()
@@ -75,7 +81,14 @@ def run_cli(args) -> int:
                         cfg = load_config(cfg_path)
                         robot = robot or cfg.load_robot()
                         t = time.perf_counter()
-                        optimize(cfg.load_problem(), cfg, robot=robot)
+                        res = optimize(cfg.load_problem(), cfg, robot=robot)
+                        # the outputs too, as `jaxseq run` writes them: the report's float64
+                        # frames and checks are kernels of the task bucket as well
+                        write_run(res, pathlib.Path(tmp) / "out" / cfg_path.stem, robot, "warmup")
+                        if pipeline == "jaxseq":  # the grid DP's kernels this run's values did not need
+                            settings = cfg.settings()
+                            rba = cfg.rubber_band(settings)
+                            warm_grid_dp(robot, res.prob, rba.objective, rba.ik, settings.grid())
                         if not args.quiet:
                             print(f"warmup: {n} tasks, {points} points, {pipeline} pipeline, collision {coll}: "
                                   f"{time.perf_counter() - t:.1f} s", file=sys.stderr)
