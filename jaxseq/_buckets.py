@@ -67,11 +67,6 @@ def geometric_bucket(m: int, base: int = 16) -> int:
     return s
 
 
-def round_up(m: int, step: int) -> int:
-    """``m`` rounded up to a multiple of ``step``, at least ``step``."""
-    return max(step, -(-m // step) * step)
-
-
 def pad_problem(prob: "ProblemArrays", eps: "EntryPoints", n: int, n_pieces: int):
     """``(prob, eps)`` padded to ``n`` tasks and ``n_pieces`` spline pieces per task (on the
     host, see :func:`_host_rows`).

@@ -52,6 +52,7 @@ import numpy as np
 from . import _aot, _ik
 from ._buckets import device_array, geometric_bucket, on_task_rows
 from ._configuration import base_config, candidate_set
+from ._contour import window_middle_host
 from ._entry_points import EntryPoints, ProblemArrays
 from ._goal import entry_goal
 from ._initial import FeatureCost
@@ -280,8 +281,7 @@ def warm_grid_dp(robot, prob: ProblemArrays, objective: Objective, ik_config: _i
     the tour included (:func:`jaxseq._layered_dp.warm_prune_kernels`; ``jaxseq warmup``)."""
     windows = np.asarray(prob.tasks.window, np.float64)
     n = windows.shape[0]
-    mid = 0.5 * (windows[..., 0] + windows[..., 1])
-    G = _grid(windows, grid.check(), np.zeros(n), mid, 0)[0].shape[1]
+    G = _grid(windows, grid.check(), np.zeros(n), window_middle_host(prob.tasks).astype(np.float64), 0)[0].shape[1]
     M = base_config(ik_config).max_branches * (_ik.variant_slots(robot) if ik_config.include_2pi else 1)
     pair = FeatureCost(objective.static_pair_cost(prob.v_max, prob.a_max))
     warm_prune_kernels(pair, n, G * M, 9, np.dtype(prob.tasks.coeffs.dtype))

@@ -220,6 +220,26 @@ def table_compare(title: str, initial: dict, paper, jaxseq, timing: str) -> str:
     return "\n".join(lines)
 
 
+def prefetch_plotting() -> None:
+    """Import matplotlib (Agg) and its 3-D axes in a daemon thread, while the run computes:
+    the plots at its end then find them imported (about 1 s of the 2-core CPU's wall).  The
+    optimiser's time is mostly XLA's, which releases the GIL; a plot that comes first waits
+    on the import lock, as any import would, and a failed import is raised there again."""
+    import threading
+
+    def load():
+        try:
+            import matplotlib
+
+            matplotlib.use("Agg")
+            import matplotlib.pyplot  # noqa: F401
+            import mpl_toolkits.mplot3d  # noqa: F401
+        except Exception:  # the plot's own import raises it where it is handled
+            pass
+
+    threading.Thread(target=load, name="jaxseq-prefetch-matplotlib", daemon=True).start()
+
+
 def _png(fig) -> bytes:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")

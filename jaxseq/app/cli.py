@@ -143,9 +143,11 @@ def _load(args, config):
 
 def cmd_run(args) -> int:
     from jaxseq import ConfigError
+    from jaxseq.app._report import prefetch_plotting
 
     cfg, robot, problem = _load(args, args.config or _default_config())
     settings = cfg.settings()
+    prefetch_plotting()
     out = pathlib.Path(args.out) if args.out else cfg.output_dir
     if args.reference and args.compare:
         raise ConfigError("--reference with --compare: jaxseq.reference does not implement the jaxseq pipeline")
