@@ -225,15 +225,14 @@ def prefetch_plotting() -> None:
     the plots at its end then find them imported (about 1 s of the 2-core CPU's wall).  The
     optimiser's time is mostly XLA's, which releases the GIL; a plot that comes first waits
     on the import lock, as any import would, and a failed import is raised there again."""
+    import importlib
     import threading
 
     def load():
         try:
-            import matplotlib
-
-            matplotlib.use("Agg")
-            import matplotlib.pyplot  # noqa: F401
-            import mpl_toolkits.mplot3d  # noqa: F401
+            importlib.import_module("matplotlib").use("Agg")
+            for name in ("matplotlib.pyplot", "mpl_toolkits.mplot3d"):
+                importlib.import_module(name)
         except Exception:  # the plot's own import raises it where it is handled
             pass
 
