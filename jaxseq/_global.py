@@ -279,12 +279,20 @@ def warm_grid_dp(robot, prob: ProblemArrays, objective: Objective, ik_config: _i
     """Compile (and store) the grid DP's kernels for ``prob``'s task bucket and the node axis
     of round 0's grid, those a run needs only where its forward bound pass does not settle
     the tour included (:func:`jaxseq._layered_dp.warm_prune_kernels`; ``jaxseq warmup``)."""
-    windows = np.asarray(prob.tasks.window, np.float64)
-    n = windows.shape[0]
-    G = _grid(windows, grid.check(), np.zeros(n), window_middle_host(prob.tasks).astype(np.float64), 0)[0].shape[1]
-    M = base_config(ik_config).max_branches * (_ik.variant_slots(robot) if ik_config.include_2pi else 1)
     pair = FeatureCost(objective.static_pair_cost(prob.v_max, prob.a_max))
-    warm_prune_kernels(pair, n, G * M, 9, np.dtype(prob.tasks.coeffs.dtype))
+    warm_prune_kernels(pair, prob.tasks.window.shape[0], _node_axis(robot, prob, ik_config, grid), 9,
+                       np.dtype(prob.tasks.coeffs.dtype))
+
+
+def _node_axis(robot, prob: ProblemArrays, ik_config: _ik.IKConfig, grid: GridSettings) -> int:
+    """The node axis ``K = G * M`` of round 0's DP, derived without solving the grid: goals
+    per task ``G`` (:func:`_grid`'s bucket) times the IK slots per goal ``M``
+    (:func:`_solve_chunk`'s; tests/test_global.py checks the two agree)."""
+    windows = np.asarray(prob.tasks.window, np.float64)
+    mid = window_middle_host(prob.tasks).astype(np.float64)
+    G = _grid(windows, grid.check(), np.zeros(windows.shape[0]), mid, 0)[0].shape[1]
+    M = base_config(ik_config).max_branches * (_ik.variant_slots(robot) if ik_config.include_2pi else 1)
+    return G * M
 
 
 def global_initial_solution(robot, prob: ProblemArrays, eps_paper: EntryPoints, objective: Objective,

@@ -228,3 +228,16 @@ def test_host_tour_costs_run_on_the_task_bucket_exactly(case):
     assert eps.q.shape[0] == 4 and on_task_bucket(prob, eps)[1].q.shape[0] == 8
     assert float(tour_objective(OBJ, prob, eps)) == float(_tour_objective(OBJ, prob, eps))
     assert [float(x) for x in exact_metrics(prob, eps)] == [float(x) for x in _exact_metrics(prob, eps)]
+
+
+def test_warmup_node_axis_is_the_rounds(robot, case, monkeypatch):
+    """``warm_grid_dp`` derives the DP's node axis from the settings; it must be the one a
+    real round builds, or the warmup would compile a shape no run uses."""
+    import jaxseq._global as glob
+
+    prob, eps_paper = case
+    seen = []
+    real = glob.cyclic_layered_dp
+    monkeypatch.setattr(glob, "cyclic_layered_dp", lambda f, *a, **k: seen.append(f.shape[1]) or real(f, *a, **k))
+    global_initial_solution(robot, prob, eps_paper, OBJ, IK, TINY)
+    assert seen == [glob._node_axis(robot, prob, IK, TINY)]
