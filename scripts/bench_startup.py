@@ -30,6 +30,8 @@ import sys
 import tempfile
 import time
 
+from jaxseq.app._profile import worth_a_line
+
 
 def load() -> str:
     return open("/proc/loadavg").read().split()[0] if os.path.exists("/proc/loadavg") else "?"
@@ -151,7 +153,7 @@ def main() -> int:
                 if prof:
                     cols = ("wall", "trace", "compile", "cache load", "run")
                     print(f"  {'phase':<18}" + "".join(f"{c:>11}" for c in cols))
-                    for r in prof["rows"]:
+                    for r in filter(worth_a_line, prof["rows"]):
                         print(f"  {r['phase']:<18}" + "".join(f"{r[c]:>10.2f}s" for c in cols))
                     print("  " + ", ".join(f"{k} {v}" for k, v in prof["counts"].items()))
     print("\n| cache | contours | pipeline | wall (s) | CPU (s) | x import | x API import | load |")

@@ -55,11 +55,19 @@ def test_profile_rows_sum_to_the_wall():
     time.sleep(0.01)
     with prof.phase("b"):
         pass
+    t0 = time.perf_counter()
     s = prof.summary()
-    assert [r["phase"] for r in s["rows"]][:3] == ["import", "a", "other"]
+    t1 = time.perf_counter()
+    # Gaps between phases become "other" rows; a short one may also sit before "a" (registering
+    # the listeners takes longer than the 0.1 ms gap threshold on a loaded machine).
+    names = [r["phase"] for r in s["rows"]]
+    assert [n for n in names if n != "other"] == ["import", "a", "b"]
+    slept = [r for i, r in enumerate(s["rows"]) if r["phase"] == "other" and names.index("a") < i < names.index("b")]
+    assert len(slept) == 1 and slept[0]["wall"] >= 0.01
     for r in s["rows"]:
         assert abs(r["trace"] + r["compile"] + r["cache load"] + r["run"] - r["wall"]) < 1e-9
-    assert s["rows"][1]["trace"] > 0 and s["counts"]["traces"] >= 1
+    assert t0 - prof.t_start <= s["wall"] <= t1 - prof.t_start  # the rows cover start to now
+    assert s["rows"][names.index("a")]["trace"] > 0 and s["counts"]["traces"] >= 1
 
 
 def test_import_loads_no_jax():

@@ -43,6 +43,11 @@ def _union_within(intervals, lo: float, hi: float) -> float:
     return total + (cur_b - cur_a if cur_b is not None else 0.0)
 
 
+def worth_a_line(row: dict) -> bool:
+    """Whether a table prints ``row``: gaps between phases under 5 ms stay in the total only."""
+    return row["phase"] != "other" or row["wall"] >= 5e-3
+
+
 class Profile:
     """Phase timers plus JAX's compile events, for one process.
 
@@ -102,11 +107,11 @@ class Profile:
         for name, a, b in sorted(self.phases, key=lambda p: p[1]):
             if a < t:  # a nested phase: its parent's row already covers it
                 continue
-            if a > t + 1e-4:
+            if a > t:  # every gap is a row, so the rows sum to the wall exactly
                 spans.append(("other", t, a))
             spans.append((name, a, b))
             t = b
-        if t_end > t + 1e-4:
+        if t_end > t:
             spans.append(("other", t, t_end))
         out = []
         for name, a, b in spans:
@@ -126,9 +131,7 @@ class Profile:
         s = self.summary()
         cols = ("wall", "trace", "compile", "cache load", "run")
         lines = [f"{'phase':<22}" + "".join(f"{c:>11}" for c in cols)]
-        for r in s["rows"]:
-            if r["phase"] == "other" and r["wall"] < 5e-3:  # in the total, not worth a line
-                continue
+        for r in filter(worth_a_line, s["rows"]):
             lines.append(f"{r['phase']:<22}" + "".join(f"{r[c]:>10.2f}s" for c in cols))
         tot = {c: sum(r[c] for r in s["rows"]) for c in cols}
         lines.append(f"{'total':<22}" + "".join(f"{tot[c]:>10.2f}s" for c in cols))
