@@ -37,8 +37,6 @@ from jaxseq._batch import run_batch
 from jaxseq import OptimizerSettings, start
 
 assert not jax.config.jax_enable_x64
-from jaxseq.app._cache import setup_compile_cache
-setup_compile_cache()  # the suite's persistent cache (conftest.py): a second run loads, not compiles
 d, n_iter, settings_ = sys.argv[1], int(sys.argv[2]), json.loads(sys.argv[3])
 robot = jaxseq.load_robot()
 cell = jaxseq.load_problem(f"{d}/i4.json", {"a": [30, 150], "b": [-15, 15], "c": [0, 10]})

@@ -75,8 +75,6 @@ from jaxseq import OptimizerSettings
 from jaxseq._random_instances import fidelity_instance, write_instance
 import pathlib
 assert not jax.config.jax_enable_x64
-from jaxseq.app._cache import setup_compile_cache
-setup_compile_cache()  # the suite's persistent cache (conftest.py): a second run loads, not compiles
 folder, n_tasks, n_iter, n_inst = pathlib.Path(sys.argv[1]), *map(int, sys.argv[2:5])
 robot = jaxseq.load_robot()
 rba = jaxseq.RubberBand(objective=jaxseq.Objective("cspace"), ik=jaxseq.IKConfig(include_2pi=True),

@@ -331,8 +331,6 @@ F32_COVERAGE = 0.999  # float32 (the optimiser's default) finds the branches as 
 F32_N = 300
 _F32_SCRIPT = """
 import sys, numpy as np, jax.numpy as jnp, jaxseq
-from jaxseq.app._cache import setup_compile_cache
-setup_compile_cache()  # the suite's persistent cache (conftest.py): a second run loads, not compiles
 d = np.load(sys.argv[1])
 sols = jaxseq.ik_solve(jaxseq.load_robot(), jnp.asarray(d["P"], jnp.float32), jnp.asarray(d["R"], jnp.float32))
 assert sols.q.dtype == jnp.float32, sols.q.dtype
