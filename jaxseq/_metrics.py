@@ -69,22 +69,8 @@ def move_time(q_from, q_to, v_max, a_max):
     q_from, q_to = jnp.broadcast_arrays(q_from, q_to)
     m = q_to.shape[-1]
     v_max, a_max = (jnp.broadcast_to(x, jnp.shape(x)[:-1] + (m,)) for x in (v_max, a_max))
-
-    # The max of :func:`joint_move_time` over the joints, with one sqrt instead of m: the
-    # triangle joints' times are 2 sqrt(d / a), and a correctly rounded sqrt is monotone, so
-    # max_j 2 sqrt(x_j) == 2 sqrt(max_j x_j) bit for bit (tests/test_metrics.py holds it to
-    # the max of joint_move_time).  sqrt and division dominate the layered DP's pair cost.
-    def parts(j):  # (x_j of a triangle joint else 0, t_j of a trapezoid joint else 0)
-        d = jnp.abs(q_to[..., j] - q_from[..., j])
-        v, a = v_max[..., j].astype(d.dtype), a_max[..., j].astype(d.dtype)
-        triangle = d * a < v * v
-        return jnp.where(triangle, d / a, 0.0), jnp.where(triangle, 0.0, d / v + v / a)
-
-    x, t_trap = _fold_columns(lambda acc, c: (jnp.maximum(acc[0], c[0]), jnp.maximum(acc[1], c[1])), parts, m)
-    # the double `where` keeps the gradient finite (0) where no triangle joint moves
-    moving = x > 0
-    t_tri = jnp.where(moving, 2.0 * jnp.sqrt(jnp.where(moving, x, 1.0)), 0.0)
-    return jnp.maximum(t_tri, t_trap)
+    return _fold_columns(jnp.maximum, lambda j: joint_move_time(
+        q_to[..., j] - q_from[..., j], v_max[..., j], a_max[..., j]), m)
 
 
 def sum_squares(x):
