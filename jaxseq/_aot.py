@@ -363,18 +363,9 @@ def _prepare_process() -> None:
     """What a deserialized executable needs of the process that runs it: jaxlib fills LAPACK's
     function table when it first *lowers* a linear-algebra op, and a stored executable skips
     lowering, so its first solve called a null pointer (SIGSEGV; ``jax.export`` does the same
-    set-up before it runs a deserialized module).  jaxlib's own first step of such a lowering
-    fills the table (0.2-0.3 s, scipy's LAPACK); lowering a whole solve took 0.4-1.0 s more.
-    Where jaxlib lacks that function, lowering one tiny solve fills the table."""
+    set-up before it runs a deserialized module).  Lowering one tiny solve fills the table."""
     import jax.numpy as jnp
 
-    try:
-        from jaxlib import lapack
-
-        lapack.prepare_lapack_call("gesv", np.float32)
-        return
-    except (ImportError, AttributeError):
-        pass
     a = jax.ShapeDtypeStruct((2, 2), jnp.float32)
     # for the CPU whatever the default backend: only the CPU lowering fills the table
     jax.jit(jnp.linalg.solve).trace(a, jax.ShapeDtypeStruct((2,), jnp.float32)).lower(lowering_platforms=("cpu",))
