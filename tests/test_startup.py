@@ -58,8 +58,8 @@ def test_profile_rows_sum_to_the_wall():
     t0 = time.perf_counter()
     s = prof.summary()
     t1 = time.perf_counter()
-    # Gaps between phases become "other" rows; a short one may also sit before "a" (registering
-    # the listeners takes longer than the 0.1 ms gap threshold on a loaded machine).
+    # every gap between phases is an "other" row: the sleep, and any time between the
+    # profile's start and "a" (registering the listeners; under load it is measurable)
     names = [r["phase"] for r in s["rows"]]
     assert [n for n in names if n != "other"] == ["import", "a", "b"]
     slept = [r for i, r in enumerate(s["rows"]) if r["phase"] == "other" and names.index("a") < i < names.index("b")]
