@@ -114,6 +114,12 @@ def choose_solution(cost, q, q_prev, q_next):
     return jnp.argmin(jnp.where(near, detour, jnp.inf), axis=-1)
 
 
+def candidate_slots(robot, ik_config) -> int:
+    """``M``: the joint vectors per pose of :func:`candidate_set` on the base IK's
+    ``max_branches`` branches (times every ``+-2 pi`` variant slot with ``include_2pi``)."""
+    return ik_config.max_branches * (_ik.variant_slots(robot) if ik_config.include_2pi else 1)
+
+
 def candidate_set(robot, ik_config, collision, q_base, valid_base):
     """Every joint vector Stage 3 chooses from: ``(q (*b, M, 6), valid (*b, M), n_removed
     (*b,))`` for base branches ``q_base (*b, K_base, 6)``; ``valid`` excludes vectors that

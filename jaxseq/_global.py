@@ -51,7 +51,7 @@ import numpy as np
 
 from . import _aot, _ik
 from ._buckets import device_array, geometric_bucket, on_task_rows
-from ._configuration import base_config, candidate_set
+from ._configuration import base_config, candidate_set, candidate_slots
 from ._contour import window_middle_host
 from ._entry_points import EntryPoints, ProblemArrays
 from ._goal import entry_goal
@@ -287,12 +287,12 @@ def warm_grid_dp(robot, prob: ProblemArrays, objective: Objective, ik_config: _i
 def _node_axis(robot, prob: ProblemArrays, ik_config: _ik.IKConfig, grid: GridSettings) -> int:
     """The node axis ``K = G * M`` of round 0's DP, derived without solving the grid: goals
     per task ``G`` (:func:`_grid`'s bucket) times the IK slots per goal ``M``
-    (:func:`_solve_chunk`'s; tests/test_global.py checks the two agree)."""
+    (:func:`jaxseq._configuration.candidate_slots`, the width of :func:`_solve_chunk`'s
+    candidate set; tests/test_global.py checks the axis against a real round's)."""
     windows = np.asarray(prob.tasks.window, np.float64)
     mid = window_middle_host(prob.tasks).astype(np.float64)
     G = _grid(windows, grid.check(), np.zeros(windows.shape[0]), mid, 0)[0].shape[1]
-    M = base_config(ik_config).max_branches * (_ik.variant_slots(robot) if ik_config.include_2pi else 1)
-    return G * M
+    return G * candidate_slots(robot, ik_config)
 
 
 def global_initial_solution(robot, prob: ProblemArrays, eps_paper: EntryPoints, objective: Objective,

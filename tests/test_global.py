@@ -241,3 +241,15 @@ def test_warmup_node_axis_is_the_rounds(robot, case, monkeypatch):
     monkeypatch.setattr(glob, "cyclic_layered_dp", lambda f, *a, **k: seen.append(f.shape[1]) or real(f, *a, **k))
     global_initial_solution(robot, prob, eps_paper, OBJ, IK, TINY)
     assert seen == [glob._node_axis(robot, prob, IK, TINY)]
+
+
+@pytest.mark.parametrize("include_2pi", [False, True])
+def test_candidate_slots_is_the_candidate_sets_width(robot, include_2pi):
+    """``candidate_slots`` (the warmup's node axis per goal) is the width ``candidate_set``
+    returns for the base IK's branches."""
+    from jaxseq._configuration import candidate_set, candidate_slots
+
+    cfg = jaxseq.IKConfig(include_2pi=include_2pi)
+    q_base = jnp.zeros((2, cfg.max_branches, 6))
+    q, valid, _ = candidate_set(robot, cfg, None, q_base, jnp.ones((2, cfg.max_branches), bool))
+    assert q.shape[1] == valid.shape[1] == candidate_slots(robot, cfg)
