@@ -45,6 +45,7 @@ import pickle
 import re
 import sys
 import tempfile
+import time
 from typing import Any, Callable, Optional
 
 import jax
@@ -200,7 +201,7 @@ def _signature(leaves) -> tuple:
     executable refuses committed arguments placed elsewhere (``ValueError``, see
     :meth:`AotJit.__call__`); tests/test_startup.py checks a sharded call."""
     if not _ARRAY:
-        _ARRAY.append(type(jax.numpy.zeros(())))
+        _ARRAY.append(type(jax.device_put(np.zeros((), np.float32))))  # device_put: no kernel
     array = _ARRAY[0]
     out = []
     for x in leaves:
@@ -321,8 +322,11 @@ class AotJit:
                     return compiled, out
             except Exception:  # a torn or foreign entry: compiled again and replaced below
                 pass
+        t0 = time.perf_counter()
         lowered = self._jit.lower(*bound.args, **bound.kwargs)
+        t1 = time.perf_counter()
         compiled = _fresh_compile(lowered)
+        _log_compile(self, bound, t1 - t0, time.perf_counter() - t1)
         if not _storable(lowered):
             return compiled, compiled(*pos, **kw)
         try:
@@ -341,6 +345,27 @@ class AotJit:
         except OSError:
             pass
         return loaded, out
+
+
+def _log_compile(f: "AotJit", bound, lower_s: float, compile_s: float) -> None:
+    """One JSON line per fresh compilation in the file ``JAXSEQ_AOT_LOG`` names (unset: none):
+    the kernel, its static arguments' fingerprints (cut to 120 characters), its array
+    arguments' shapes and dtypes, and the seconds of tracing + lowering and of XLA.  It is
+    how a census of a run's (or the test suite's) distinct kernels is taken; see
+    docs/benchmarks.md, "Where a cold suite's compilation goes"."""
+    path = os.environ.get("JAXSEQ_AOT_LOG")
+    if not path:
+        return
+    import json
+
+    static = {n: fingerprint(v)[:120] for n, v in bound.arguments.items() if n in f._static}
+    pos = tuple(v for i, v in enumerate(bound.args) if i not in f._static_pos)
+    kw = {n: v for n, v in bound.kwargs.items() if n not in f._static}
+    avals = [f"{d}{list(s)}" for s, d, _, _ in map(_aval, jax.tree.leaves((pos, kw)))]
+    line = json.dumps({"name": f._name, "static": static, "avals": avals, "pid": os.getpid(),
+                       "lower_s": round(lower_s, 3), "compile_s": round(compile_s, 3)})
+    with open(path, "a") as fh:  # one short write per line: lines of concurrent processes stay whole
+        fh.write(line + "\n")
 
 
 # Custom calls a stored executable may make: LAPACK's (its table is filled by _prepare_process)

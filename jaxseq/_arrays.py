@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from typing import Optional
 
-import jax.numpy as jnp
 import numpy as np
 
+from ._buckets import device_array
 from ._collision import CollisionArrays, env_arrays
 from ._contour import take_tasks
 from ._entry_points import ProblemArrays
@@ -20,27 +20,28 @@ def collision_arrays(problem: Problem, settings: CollisionSettings, dtype) -> Op
     if not settings.enabled:
         return None
     return CollisionArrays(env_arrays(kernel_geoms(problem.environment), dtype=dtype),
-                           jnp.asarray(settings.margin_m, dtype), jnp.asarray(settings.self_check))
+                           device_array(settings.margin_m, dtype), device_array(settings.self_check))
 
 
 def problem_arrays(problem: Problem, robot, order, collision: Optional[CollisionSettings] = None) -> ProblemArrays:
-    """The problem's tasks permuted into tour ``order`` ``(n,)``, as traced arrays.
-    ``collision``: the validity check's settings (None: no check)."""
+    """The problem's tasks permuted into tour ``order`` ``(n,)``, as traced arrays (cast on
+    the host, :func:`jaxseq._buckets.device_array`: an eager jnp op compiles, or loads, a
+    kernel per process).  ``collision``: the validity check's settings (None: no check)."""
     tasks = take_tasks(problem.tasks, np.asarray(order))
     dtype = tasks.coeffs.dtype
     if problem.home is None:
-        home_q, home_p = jnp.zeros(6, dtype), jnp.zeros(3, dtype)
+        home_q, home_p = device_array(np.zeros(6), dtype), device_array(np.zeros(3), dtype)
     else:
-        home_q = jnp.asarray(problem.home, dtype)
+        home_q = device_array(problem.home, dtype)
         home_p = fk(robot, home_q)[0]
     return ProblemArrays(
         tasks=tasks,
-        tool_length=jnp.asarray(problem.tool_length, dtype),
+        tool_length=device_array(problem.tool_length, dtype),
         home_q=home_q,
         home_p=home_p,
-        has_home=jnp.asarray(problem.home is not None),
-        v_max=jnp.asarray(robot.v_max, dtype),
-        a_max=jnp.asarray(robot.a_max, dtype),
-        n_tasks=jnp.asarray(len(order), jnp.int32),
+        has_home=device_array(problem.home is not None),
+        v_max=device_array(robot.v_max, dtype),
+        a_max=device_array(robot.a_max, dtype),
+        n_tasks=device_array(len(order), np.int32),
         collision=None if collision is None else collision_arrays(problem, collision, dtype),
     )

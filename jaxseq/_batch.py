@@ -53,7 +53,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _aot
-from ._buckets import bucket, pad_problem
+from ._buckets import bucket, device_array, pad_problem
 from ._collision import pad_env
 from ._entry_points import EntryPoints, ProblemArrays
 from ._objective import exact_costs
@@ -195,16 +195,16 @@ def _buckets(P_pad: int, n_devices: int) -> list:
     return sorted({P_pad} | {P_pad // d for d in (4, 16) if P_pad // d >= 4})
 
 
-def _gather_index(rows, buckets, P_pad: int) -> jax.Array:
+def _gather_index(rows, buckets, P_pad: int) -> np.ndarray:
     """``rows`` as the ``idx`` of :func:`_rows`: padded with ``P_pad`` to the smallest
-    bucket, in place for the full one."""
+    bucket, in place for the full one (NumPy: see :meth:`Driver._padded`)."""
     b = next(b for b in buckets if b >= len(rows))
     idx = np.full(b, P_pad, np.int32)
     if b == P_pad:
         idx[rows] = rows
     else:
         idx[:len(rows)] = rows
-    return jnp.asarray(idx)
+    return idx
 
 
 @functools.partial(_aot.jit, static_argnames=_STATIC)
@@ -376,7 +376,11 @@ class Driver:
                                                  np.int64), self.buckets, self.P_pad))
 
     def _padded(self, values, fill, dtype):
-        return self.put(jnp.asarray(np.array(list(values) + [fill] * (self.P_pad - len(values)), dtype)))
+        """``(P_pad,)`` host values for a kernel.  NumPy, placed by ``put`` only where that
+        shards them: an executable takes a NumPy argument in its own call (a few us), where
+        ``jnp.asarray`` or ``device_put`` first costs 0.1-0.2 ms, and a single run's
+        rubber band makes several such arguments per step, thousands of steps a run."""
+        return self.put(np.array(list(values) + [fill] * (self.P_pad - len(values)), dtype))
 
     def step(self, ds: DriverState) -> tuple:
         """One batched round: start the probes that need it, advance every running
@@ -416,7 +420,7 @@ class Driver:
             accept[p], j[p] = acc, jp
         eps_acc, new_costs = ds.eps, None
         if accept.any():
-            eps_acc = _accept_masked(ds.eps, i, probes, self.put(jnp.asarray(j)), self.put(jnp.asarray(accept)))
+            eps_acc = _accept_masked(ds.eps, i, probes, self.put(j), self.put(accept))
             new_costs = np.asarray(self.get(batched_costs(self.rba.objective, self.prob, eps_acc)), np.float64)
         wall = self.clock() - ds.t_start
         keep = np.zeros(self.P_pad, bool)
@@ -426,7 +430,7 @@ class Driver:
                                      bool(accept[p]), lane.evals, wall, lane.removed)
             keep[p] = state.history[-1].improved
             lanes[p] = Lane(state, lane.n)
-        eps = _select(self.put(jnp.asarray(keep)), eps_acc, ds.eps) if keep.any() else ds.eps
+        eps = _select(self.put(keep), eps_acc, ds.eps) if keep.any() else ds.eps
         return eps, lanes
 
     def snapshot(self, ds: DriverState) -> "BatchSnapshot":
@@ -444,7 +448,7 @@ class Driver:
             status = self.rba.terminate(lane.state, now)
             if interrupted and status is Status.RUNNING:
                 status = Status.INTERRUPTED
-            out.append(lane.state._replace(eps=jax.tree.map(jnp.asarray, unstack(eps_np, p, lane.n)), status=status))
+            out.append(lane.state._replace(eps=jax.tree.map(device_array, unstack(eps_np, p, lane.n)), status=status))
         return out
 
 
@@ -457,18 +461,19 @@ def compile_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: 
     compiled.  ``make_driver``: as :func:`run_batch`'s."""
     drv, eps_b = (make_driver or Driver.create)(robot, rba, probs, eps0, devices, stage2_chunk)
     P = drv.P_pad
-    i = drv.put(jnp.zeros(P, jnp.int32))
-    dk = drv.put(jnp.full(P, 0.5, eps_b.k.dtype))
-    mask = drv.put(jnp.zeros(P, bool))
+    # host arguments as the driver's (Driver._padded): the same stored executables
+    i = drv.put(np.zeros(P, np.int32))
+    dk = drv.put(np.full(P, 0.5, eps_b.k.dtype))
+    mask = drv.put(np.zeros(P, bool))
     ks, state = drv.put(_empty_probes(robot, rba, drv.prob, eps_b))
 
     def once():
         out = []
         for b in drv.buckets:
-            none = drv.index(jnp.full(b, P, jnp.int32))  # every row padding: compiles the bucket, changes nothing
+            none = drv.index(np.full(b, P, np.int32))  # every row padding: compiles the bucket, changes nothing
             out.append(drv.start_kernel(drv.prob, eps_b, none, i, dk, ks, state))
             out.append(drv.advance_kernel(drv.prob, eps_b, none, i, ks, state))
-        eps = _accept_masked(eps_b, i, Probes(ks, orientation_result(state)), drv.put(jnp.zeros(P, jnp.int32)), mask)
+        eps = _accept_masked(eps_b, i, Probes(ks, orientation_result(state)), drv.put(np.zeros(P, np.int32)), mask)
         return jax.block_until_ready((out, batched_costs(rba.objective, drv.prob, _select(mask, eps, eps_b))))
 
     n_before = compilations()

@@ -59,6 +59,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from ._buckets import device_array
 from ._kinematics import _chain_frames, _flat, _matvec, _mul, _sum, fused_outputs
 from ._robot import Chain
 
@@ -533,7 +534,8 @@ def env_arrays(geoms: Sequence[tuple], box_slots: int = ENV_BOX_SLOTS, cylinder_
         R, p, size, active = np.tile(np.eye(3), (G, 1, 1)), np.zeros((G, 3)), np.ones((G, n_size)), np.zeros(G, bool)
         for g, (R_g, p_g, s_g) in enumerate(items):
             R[g], p[g], size[g], active[g] = R_g, p_g, s_g, True
-        return jnp.asarray(R, dtype), jnp.asarray(p, dtype), jnp.asarray(size, dtype), jnp.asarray(active)
+        # on the host (device_array): an eager jnp op compiles, or loads, a kernel per process
+        return device_array(R, dtype), device_array(p, dtype), device_array(size, dtype), device_array(active)
 
     return EnvArrays(*pack(by["box"], box_slots, 3), *pack(by["cylinder"], cylinder_slots, 2))
 

@@ -120,12 +120,12 @@ def make_tasks(points_list: Sequence, normals_list: Sequence, windows_rad, dtype
         # padded pieces repeat the last real one: harmless values if ever read
         coeffs[t, P:] = coeffs[t, P - 1]
         normals[t, P:] = normals[t, P - 1]
-    fdt = jnp.asarray(0.0).dtype if dtype is None else dtype
+    fdt = jax.dtypes.canonicalize_dtype(np.float64) if dtype is None else dtype  # the default float: no kernel
     return Tasks(  # cast on the host (device_array): no kernel per instance size
         coeffs=device_array(coeffs, fdt),
         normals=device_array(normals, fdt),
         knots=device_array(knots, fdt),
-        n_points=device_array(sizes, jnp.asarray(0).dtype),
+        n_points=device_array(sizes, jax.dtypes.canonicalize_dtype(np.int64)),
         window=device_array(inward_window(windows_rad, fdt), fdt),
     )
 

@@ -113,7 +113,13 @@ def _sanitize(c: jax.Array) -> jax.Array:
 _BLOCK = 8  # from-nodes per block of the multi-row min-plus
 
 
-_ROWS = 8  # source nodes per loop iteration of _minplus_row (unrolled)
+_ROWS = 8  # source nodes per source group and loop iteration of _minplus_row (unrolled)
+# Source groups of _minplus_row: each loop iteration folds _ROWS sources of every group into
+# a (_GROUPS, tile) running minimum, reduced over the groups at the end.  One group (a
+# (tile,) minimum) left XLA:CPU's loop-body fusion too small to split over both cores
+# well: 16 groups ran the 20-contour grid DP's row 20-25 % faster in wall time on the
+# 2-core CPU, bit for bit the same values (docs/benchmarks.md, "Grid DP").
+_GROUPS = 16
 # Destinations per tile of _minplus_row: the tiles past a layer's last valid node are
 # skipped, so a node axis padded far beyond the valid nodes costs no pair costs.
 _DST_TILE = 2048
@@ -136,30 +142,36 @@ def _minplus_row(pair_cost: PairCost, V, x_src, x_dst, forward: bool, valid_dst=
     vector kernel folded into a running minimum over the tile.  The obvious form, a
     fused broadcast min-reduced over the source axis, makes XLA:CPU emit a scalar
     reduction loop per output, several times slower; 8 sources per unrolled iteration
-    were best of 8, 16, 32 (docs/benchmarks.md, "Grid DP").  The source loop stops after
+    were best of 8, 16, 32, and :data:`_GROUPS` groups of them per iteration give the
+    loop body a fusion XLA:CPU splits over the cores (docs/benchmarks.md, "Grid DP";
+    the minimum is exact, so the grouping changes no value).  The source loop stops after
     the last source with a finite value and the tile loop after the last valid
     destination (layers packed to the front, as the grid initialiser's are, skip their
     padding on both sides).
     """
     K = x_src.shape[0]
-    pad = (-K) % _ROWS
+    blk = _ROWS * _GROUPS
+    pad = (-K) % blk
     if pad:  # padded sources cost +inf to start from
         V = jnp.pad(V, (0, pad), constant_values=jnp.inf)
         x_src = jnp.pad(x_src, ((0, pad), (0, 0)), mode="edge")
-    nb = (K + pad) // _ROWS
-    Vb = V.reshape(nb, _ROWS)
-    xb = x_src.reshape(nb, _ROWS, x_src.shape[-1])
-    n_src = (_n_used(V < jnp.inf) + _ROWS - 1) // _ROWS
+    nb = (K + pad) // blk
+    Vb = V.reshape(nb, _GROUPS, _ROWS)
+    xb = x_src.reshape(nb, _GROUPS, _ROWS, x_src.shape[-1])
+    n_src = (_n_used(V < jnp.inf) + blk - 1) // blk
 
     def over_sources(x_tile):
-        def block(b, acc):
+        x_dst_g = x_tile[None]  # (1, tile, D)
+
+        def block(b, acc):  # acc (_GROUPS, tile): group g folds sources b * blk + g * _ROWS + r
             for r in range(_ROWS):
-                x = xb[b, r][None, :]
-                c = pair_cost(x, x_tile) if forward else pair_cost(x_tile, x)
-                acc = jnp.minimum(acc, Vb[b, r] + _sanitize(c))
+                x = xb[b, :, r][:, None, :]  # (_GROUPS, 1, D)
+                c = pair_cost(x, x_dst_g) if forward else pair_cost(x_dst_g, x)
+                acc = jnp.minimum(acc, Vb[b, :, r][:, None] + _sanitize(c))
             return acc
 
-        return jax.lax.fori_loop(0, n_src, block, jnp.full((x_tile.shape[0],), jnp.inf, V.dtype))
+        acc = jax.lax.fori_loop(0, n_src, block, jnp.full((_GROUPS, x_tile.shape[0]), jnp.inf, V.dtype))
+        return jnp.min(acc, axis=0)
 
     K_dst = x_dst.shape[0]
     if K_dst <= tile:

@@ -266,28 +266,42 @@ def _polish_chunk(robot, ik_config, smooth, exact, settings: PolishSettings, pro
     return carry
 
 
-def _starts(settings: PolishSettings, window, z0, q0, n_real: int):
-    """Restart 0 = ``z0 (n, 4)``; restarts 1.. perturbed and projected: ``(R, n, 4)``, ``(R, n, 6)``.
-    Only the first ``n_real`` tasks are perturbed (the draws do not depend on the padding)."""
+def _noise(settings: PolishSettings, n: int, n_real: int) -> np.ndarray:
+    """``(R, n, 4)`` perturbation of the restarts in ``z`` units: zero for restart 0 and for
+    the padded tasks past ``n_real`` (so the draws do not depend on the padding)."""
     R = settings.restarts
     rng = np.random.default_rng(settings.seed)
-    n = n_real
-    noise = np.zeros((R, z0.shape[0], 4))
-    noise[1:, :n, 0] = rng.normal(0.0, settings.sigma_k, (R - 1, n))
-    noise[1:, :n, 1:] = rng.normal(0.0, settings.sigma_z, (R - 1, n, 3))
-    z = project(window, z0[None] + jnp.asarray(noise, z0.dtype))
-    return z, jnp.broadcast_to(q0, (R,) + q0.shape)
+    noise = np.zeros((R, n, 4))
+    noise[1:, :n_real, 0] = rng.normal(0.0, settings.sigma_k, (R - 1, n_real))
+    noise[1:, :n_real, 1:] = rng.normal(0.0, settings.sigma_z, (R - 1, n_real, 3))
+    return noise
+
+
+@functools.partial(_aot.jit, static_argnames=("settings",))
+def _start_carry(settings: PolishSettings, window, k, abc, q0, noise) -> _Carry:
+    """The first carry: restart 0 the input ``z`` of ``k (n,)``, ``abc (n, 3)``, restarts
+    1.. perturbed by ``noise (R, n, 4)`` and projected, every one warm-started at ``q0
+    (n, 6)``, the optax state initialised.  One kernel: as eager jnp ops these were a
+    dozen small compilations (or cache loads) per process."""
+    z0 = to_z(window, k, abc)
+    z = project(window, z0[None] + noise.astype(z0.dtype))
+    q = jnp.broadcast_to(q0, (noise.shape[0],) + q0.shape)
+    with jax.numpy_dtype_promotion("standard"):
+        opt_state = _optimizer(settings).init(z)
+    return _Carry(z, q, opt_state, jnp.full((noise.shape[0],), jnp.inf, k.dtype), z, q)
 
 
 @functools.partial(_aot.jit, static_argnames=("robot", "ik_config"))
-def _finish(robot, ik_config, prob, eps, k, abc, q):
-    """The polished tour as :class:`EntryPoints`: goals from the fused kernel (what the
-    rest of jaxseq evaluates), branches refined from the input's, validity re-checked."""
+def _finish(robot, ik_config, prob, eps, z, q):
+    """The polished tour of ``z (n, 4)``, ``q (n, 6)`` as :class:`EntryPoints`: goals from the
+    fused kernel (what the rest of jaxseq evaluates), branches refined from the input's,
+    validity re-checked."""
     from ._configuration import probe_goal
 
+    window = prob.tasks.window
+    k, abc = from_z(window, z)
     n = k.shape[0]
     # z * scale can round one ulp past a window end: clip exactly (the IK check below decides)
-    window = prob.tasks.window
     abc = jnp.clip(abc, window[..., 0], window[..., 1])
     k = k - jnp.floor(k)
     p, R = probe_goal(prob, jnp.arange(n, dtype=jnp.int32), k, abc)
@@ -323,16 +337,11 @@ def polish(robot, prob: ProblemArrays, eps: EntryPoints, objective: Objective, i
     prob, eps = pad_problem(prob, eps, bucket(n), int(prob.tasks.coeffs.shape[1]))
     window = prob.tasks.window
     cost_in = float(tour_objective(exact, prob, eps))
-    z, q = _starts(settings, window, to_z(window, eps.k, eps.abc), eps.q, n)
-    opt = _optimizer(settings)
-    Rn = settings.restarts
-    dt = eps.k.dtype
-    with jax.numpy_dtype_promotion("standard"):
-        opt_state = opt.init(z)
-    carry = _Carry(z, q, opt_state, jnp.full((Rn,), jnp.inf, dt), z, q)
-    steps, best_prev = 0, np.inf
-    # only these fields shape the compiled chunk: one compilation serves every other setting
+    # only these fields shape the compiled kernels: one compilation serves every other setting
     chunk_key = PolishSettings(settings.temperature, settings.learning_rate, settings.steps_per_check)
+    carry = _start_carry(chunk_key, window, eps.k, eps.abc, eps.q,
+                         _noise(settings, int(eps.k.shape[0]), n).astype(eps.k.dtype))
+    steps, best_prev = 0, np.inf
     chunk_s = []  # wall of every chunk: the first one's excess over the second is compilation
     n_compiled = compilations()
     while steps < settings.max_steps:
@@ -342,19 +351,16 @@ def polish(robot, prob: ProblemArrays, eps: EntryPoints, objective: Objective, i
         if len(chunk_s) == 1:
             compiled = compilations() > n_compiled  # the first chunk compiled (or loaded) its kernel
         steps += settings.steps_per_check
-        best = float(jnp.min(carry.best_cost))
+        best = float(np.min(np.asarray(carry.best_cost)))
         if np.isfinite(best_prev) and best_prev - best <= settings.stall_rtol * abs(best_prev):
             break
         best_prev = min(best_prev, best)
     out, info = eps_in, PolishInfo(False, cost_in, cost_in, -1, steps, 0.0)
-    costs = np.asarray(carry.best_cost)
+    costs, best_z, best_q = jax.device_get((carry.best_cost, carry.best_z, carry.best_q))
     for r in np.argsort(costs):
         if not np.isfinite(costs[r]) or not costs[r] < cost_in:
             break
-        k, abc = from_z(window, carry.best_z[r])
-        # z times the window's width can land one float32 step past a bound: put it back on the bound
-        abc = jnp.clip(abc, window[..., 0], window[..., 1])
-        cand, ok = _finish(robot, ik_config, prob, eps, k, abc, carry.best_q[r])
+        cand, ok = _finish(robot, ik_config, prob, eps, best_z[r], best_q[r])
         cost = float(tour_objective(exact, prob, cand))
         if bool(ok) and cost < cost_in:  # the fused kernel's goal agrees: accept
             out, info = with_rows(cand, n), PolishInfo(True, cost_in, cost, int(r), steps, 0.0)

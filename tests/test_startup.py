@@ -205,3 +205,31 @@ def test_host_callbacks_are_not_stored(tmp_path, monkeypatch):
     np.testing.assert_array_equal(jax.block_until_ready(f(jnp.arange(3.0))), [1.0, 2.0, 3.0])
     jax.effects_barrier()
     assert len(seen) == 1 and not list(tmp_path.glob("*.bin"))
+
+
+def test_compile_log_has_a_line_per_fresh_compilation(tmp_path, monkeypatch):
+    """``JAXSEQ_AOT_LOG``: one JSON line per kernel compiled afresh (its name, static values,
+    argument shapes, seconds), none for a call served from memory or loaded from the store:
+    how docs/benchmarks.md's census of a cold suite's compilations is taken."""
+    import json
+
+    from jaxseq import _aot
+
+    log = tmp_path / "compiles.jsonl"
+    monkeypatch.setenv("JAXSEQ_AOT_LOG", str(log))
+    monkeypatch.setattr(_aot, "_STORE", [tmp_path / "store"])
+
+    def scaled(x, n):
+        return x * n
+
+    f = _aot.jit(scaled, static_argnames=("n",))
+    x = jnp.arange(3.0)
+    f(x, n=2)
+    f(x, n=2)  # from memory
+    f._memo.clear()
+    f(x, n=2)  # from the store
+    f(x, n=3)  # another static value: compiled
+    lines = [json.loads(s) for s in log.read_text().splitlines()]
+    assert [d["static"] for d in lines] == [{"n": "2"}, {"n": "3"}]
+    assert all(d["name"].endswith("scaled") and d["avals"] == ["float64[3]"] for d in lines)
+    assert all(d["lower_s"] >= 0 and d["compile_s"] >= 0 for d in lines)
