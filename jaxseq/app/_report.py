@@ -220,13 +220,20 @@ def table_compare(title: str, initial: dict, paper, jaxseq, timing: str) -> str:
     return "\n".join(lines)
 
 
+_PREFETCH: list = []  # [True] once prefetch_plotting has started its thread
+
+
 def prefetch_plotting() -> None:
-    """Import matplotlib (Agg) and its 3-D axes in a daemon thread, while the run computes:
+    """Import matplotlib (Agg) and its 3-D axes in a daemon thread (once per process), while the run computes:
     the plots at its end then find them imported (about 1 s of the 2-core CPU's wall).  The
     optimiser's time is mostly XLA's, which releases the GIL; a plot that comes first waits
     on the import lock, as any import would, and a failed import is raised there again."""
     import importlib
     import threading
+
+    if _PREFETCH:
+        return
+    _PREFETCH.append(True)
 
     def load():
         try:

@@ -55,7 +55,11 @@ def _progress(total: int, phases):
             holder["bar"].update(1)
         holder["bar"].set_postfix_str(f"cost {row.objective:.4f}")
 
+    before = phases.on_end
+
     def close(name):
+        if before is not None:
+            before(name)
         if name == "rubber band" and "bar" in holder:
             holder.pop("bar").close()
 
@@ -147,7 +151,10 @@ def cmd_run(args) -> int:
 
     cfg, robot, problem = _load(args, args.config or _default_config())
     settings = cfg.settings()
-    prefetch_plotting()
+    # matplotlib's import (about 1 s of Python, holding the GIL) overlaps the computation best
+    # once the initial solution's host work is done: the phases after it run in XLA, which
+    # releases the GIL; started at once, it slowed that host work (LAPACK's set-up 0.3 -> 1.4 s)
+    args.phases.on_end = lambda name: prefetch_plotting() if name == "initial solution" else None
     out = pathlib.Path(args.out) if args.out else cfg.output_dir
     if args.reference and args.compare:
         raise ConfigError("--reference with --compare: jaxseq.reference does not implement the jaxseq pipeline")
