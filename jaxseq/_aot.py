@@ -294,13 +294,19 @@ class AotJit:
         self._memo[memo_key] = compiled
         return out
 
-    def _key(self, bound) -> str:
-        """The stored entry's name: a hash of everything the executable depends on."""
+    def _signature_parts(self, bound) -> tuple:
+        """``(static, tree, avals)`` of a bound call: the static arguments' ``(name,
+        fingerprint)``, the array arguments' tree and their :func:`_aval` (shape, dtype
+        name, weak type, placement), what the stored key and the compile log are made of."""
         static = [(n, fingerprint(v)) for n, v in bound.arguments.items() if n in self._static]
         pos = tuple(v for i, v in enumerate(bound.args) if i not in self._static_pos)
         kw = {n: v for n, v in bound.kwargs.items() if n not in self._static}
         leaves, tree = jax.tree.flatten((pos, kw))
-        avals = [(s, str(d), w, dev) for s, d, w, dev in map(_aval, leaves)]
+        return static, tree, [(s, str(d), w, dev) for s, d, w, dev in map(_aval, leaves)]
+
+    def _key(self, bound) -> str:
+        """The stored entry's name: a hash of everything the executable depends on."""
+        static, tree, avals = self._signature_parts(bound)
         parts = (environment(), self._name, static, str(tree), avals)
         return hashlib.sha256(repr(parts).encode()).hexdigest()
 
@@ -352,17 +358,15 @@ def _log_compile(f: "AotJit", bound, lower_s: float, compile_s: float) -> None:
     the kernel, its static arguments' fingerprints (cut to 120 characters), its array
     arguments' shapes and dtypes, and the seconds of tracing + lowering and of XLA.  It is
     how a census of a run's (or the test suite's) distinct kernels is taken; see
-    docs/benchmarks.md, "Where a cold suite's compilation goes"."""
+    docs/benchmarks.md, "A census of the cold suite"."""
     path = os.environ.get("JAXSEQ_AOT_LOG")
     if not path:
         return
     import json
 
-    static = {n: fingerprint(v)[:120] for n, v in bound.arguments.items() if n in f._static}
-    pos = tuple(v for i, v in enumerate(bound.args) if i not in f._static_pos)
-    kw = {n: v for n, v in bound.kwargs.items() if n not in f._static}
-    avals = [f"{d}{list(s)}" for s, d, _, _ in map(_aval, jax.tree.leaves((pos, kw)))]
-    line = json.dumps({"name": f._name, "static": static, "avals": avals, "pid": os.getpid(),
+    static, _, avals = f._signature_parts(bound)
+    line = json.dumps({"name": f._name, "static": {n: fp[:120] for n, fp in static},
+                       "avals": [f"{d}{list(s)}" for s, d, _, _ in avals], "pid": os.getpid(),
                        "lower_s": round(lower_s, 3), "compile_s": round(compile_s, 3)})
     with open(path, "a") as fh:  # one short write per line: lines of concurrent processes stay whole
         fh.write(line + "\n")
