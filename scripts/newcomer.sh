@@ -7,6 +7,9 @@
 set -euo pipefail
 repo=$(git -C "$(dirname "$0")/.." rev-parse --show-toplevel)
 work=$(mktemp -d /tmp/jaxseq-newcomer.XXXXXX)
+# mktemp makes it 0700; a clone is readable by all as usual, which tests/test_cli.py needs: its
+# permission tests import jaxseq from the checkout as the user nobody
+chmod 755 "$work"
 trap 'rm -rf "$work"' EXIT
 git clone -q "$repo" "$work/jaxseq"
 cd "$work/jaxseq"
