@@ -64,6 +64,28 @@ def stats() -> dict:
     return dict(_stats)
 
 
+# XLA:CPU options of a kernel that compiles with the elemental emitters instead of the MLIR
+# fusion emitters (this jaxlib's default): ``jit(..., cpu_options=ELEMENTAL_EMITTERS)``.  The
+# rubber band's batched kernels and the IK compiled in 0.6-0.75x the time with them and ran as fast,
+# but the grid DP's row kernel ran 4x slower, so it is each kernel's choice, measured
+# (docs/benchmarks.md, "The elemental emitters").
+ELEMENTAL_EMITTERS = (("xla_cpu_use_fusion_emitters", False),)
+
+
+@functools.lru_cache(maxsize=None)
+def _on_this_backend(cpu_options: tuple) -> dict:
+    """``cpu_options`` as ``compiler_options`` on the CPU backend if this jaxlib knows them (one
+    tiny compilation tells, the first time a kernel with them compiles); none elsewhere."""
+    if not cpu_options or jax.default_backend() != "cpu":
+        return {}
+    opts = dict(cpu_options)
+    try:
+        jax.jit(lambda x: x + 1, compiler_options=opts).lower(np.float32(0)).compile()
+    except Exception:  # an older jaxlib without them: its default emitters
+        return {}
+    return opts
+
+
 @functools.lru_cache(maxsize=1)
 def _source_hash() -> str:
     """Hash of every file of the library (sources and assets).  The application package
@@ -225,8 +247,9 @@ _NO_KEY = object()  # memo value of calls that go to the plain jax.jit
 class AotJit:
     """``jax.jit(fun, static_argnames=...)`` with the executable store of this module."""
 
-    def __init__(self, fun: Callable, static_argnames=(), static_argnums=()):
+    def __init__(self, fun: Callable, static_argnames=(), static_argnums=(), cpu_options: tuple = ()):
         self._fun = fun
+        self._cpu_options = tuple(cpu_options)
         self._sig = inspect.signature(fun)
         names = list(self._sig.parameters)
         static = set(static_argnames if not isinstance(static_argnames, str) else (static_argnames,))
@@ -234,10 +257,30 @@ class AotJit:
         self._static = frozenset(static)
         self._static_pos = frozenset(i for i, n in enumerate(names) if n in static)
         self._jit = jax.jit(fun, static_argnames=tuple(sorted(static)))
+        self._top = None  # the same with the library's compiler options, made at its first use (_plain)
         self._name = f"{fun.__module__}.{fun.__qualname__}"
         self._memo: dict = {}
         _ALL.append(self)
         functools.update_wrapper(self, fun)
+
+    def _options(self) -> dict:
+        """This kernel's ``compiler_options`` (:func:`_on_this_backend`)."""
+        return _on_this_backend(self._cpu_options)
+
+    def _plain(self, *args, **kwargs):
+        """The plain ``jax.jit`` of a call the store does not serve: with :meth:`_options` at the
+        top level; inside another trace without (jax refuses options on a nested jit, and the
+        outer kernel is compiled with its own)."""
+        if not any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((args, kwargs))):
+            if self._top is None:
+                self._top = jax.jit(self._fun, static_argnames=tuple(sorted(self._static)),
+                                    compiler_options=self._options())
+            try:
+                return self._top(*args, **kwargs)
+            except ValueError as e:  # concrete arguments, but inside another trace all the same
+                if "compiler_options" not in str(e):
+                    raise
+        return self._jit(*args, **kwargs)
 
     # what jax.jit offers that callers here use
     def lower(self, *args, **kwargs):
@@ -247,18 +290,20 @@ class AotJit:
         return self._jit.trace(*args, **kwargs)
 
     def _cache_size(self) -> int:
-        return self._jit._cache_size() + len(self._memo)
+        return self._jit._cache_size() + (self._top._cache_size() if self._top is not None else 0) + len(self._memo)
 
     def clear_cache(self) -> None:
         self._memo.clear()
         self._jit.clear_cache()
+        if self._top is not None:
+            self._top.clear_cache()
 
     def __get__(self, obj, objtype=None):  # a plain function in a class body stays unbound
         return self
 
     def __call__(self, *args, **kwargs):
         if store_dir() is None:
-            return self._jit(*args, **kwargs)
+            return self._plain(*args, **kwargs)
         sp = self._static_pos
         try:
             pos = tuple(a for i, a in enumerate(args) if i not in sp)
@@ -272,24 +317,24 @@ class AotJit:
             compiled = self._memo.get(memo_key)
             if compiled is _NO_KEY:
                 _stats["plain"] += 1
-                return self._jit(*args, **kwargs)
+                return self._plain(*args, **kwargs)
             if compiled is not None:
                 _stats["memo"] += 1
                 try:
                     return compiled(*pos, **kw)
                 except ValueError:  # arguments placed elsewhere (sharded, another device): refused before running
                     _stats["plain"] += 1
-                    return self._jit(*args, **kwargs)
+                    return self._plain(*args, **kwargs)
         except (_Plain, TypeError):  # a tracer, an unhashable static argument
             _stats["plain"] += 1
-            return self._jit(*args, **kwargs)
+            return self._plain(*args, **kwargs)
         try:
             bound = self._sig.bind(*args, **kwargs)
             key = self._key(bound)
         except (_Plain, TypeError):  # spread over devices, a static argument without a fingerprint
             self._memo[memo_key] = _NO_KEY
             _stats["plain"] += 1
-            return self._jit(*args, **kwargs)
+            return self._plain(*args, **kwargs)
         compiled, out = self._first_call(store_dir() / f"{key}.bin", bound, pos, kw, _devices(leaves))
         self._memo[memo_key] = compiled
         return out
@@ -307,7 +352,7 @@ class AotJit:
     def _key(self, bound) -> str:
         """The stored entry's name: a hash of everything the executable depends on."""
         static, tree, avals = self._signature_parts(bound)
-        parts = (environment(), self._name, static, str(tree), avals)
+        parts = (environment(), self._name, self._cpu_options, static, str(tree), avals)
         return hashlib.sha256(repr(parts).encode()).hexdigest()
 
     def _first_call(self, path: pathlib.Path, bound, pos, kw, devices):
@@ -331,7 +376,7 @@ class AotJit:
         t0 = time.perf_counter()
         lowered = self._jit.lower(*bound.args, **bound.kwargs)
         t1 = time.perf_counter()
-        compiled = _fresh_compile(lowered)
+        compiled = _fresh_compile(lowered, self._options())
         _log_compile(self, bound, t1 - t0, time.perf_counter() - t1)
         if not _storable(lowered):
             return compiled, compiled(*pos, **kw)
@@ -356,7 +401,8 @@ class AotJit:
 def _log_compile(f: "AotJit", bound, lower_s: float, compile_s: float) -> None:
     """One JSON line per fresh compilation in the file ``JAXSEQ_AOT_LOG`` names (unset: none):
     the kernel, its static arguments' fingerprints (cut to 120 characters), its array
-    arguments' shapes and dtypes, and the seconds of tracing + lowering and of XLA.  It is
+    arguments' shapes and dtypes, the seconds of tracing + lowering and of XLA, and the test
+    that asked for it (pytest's ``PYTEST_CURRENT_TEST``, inherited by a test's subprocesses).  It is
     how a census of a run's (or the test suite's) distinct kernels is taken; see
     docs/benchmarks.md, "A census of the cold suite"."""
     path = os.environ.get("JAXSEQ_AOT_LOG")
@@ -367,6 +413,7 @@ def _log_compile(f: "AotJit", bound, lower_s: float, compile_s: float) -> None:
     static, _, avals = f._signature_parts(bound)
     line = json.dumps({"name": f._name, "static": {n: fp[:120] for n, fp in static},
                        "avals": [f"{d}{list(s)}" for s, d, _, _ in avals], "pid": os.getpid(),
+                       "test": os.environ.get("PYTEST_CURRENT_TEST", "").split(" ")[0],
                        "lower_s": round(lower_s, 3), "compile_s": round(compile_s, 3)})
     with open(path, "a") as fh:  # one short write per line: lines of concurrent processes stay whole
         fh.write(line + "\n")
@@ -400,25 +447,27 @@ def _prepare_process() -> None:
     jax.jit(jnp.linalg.solve).trace(a, jax.ShapeDtypeStruct((2,), jnp.float32)).lower(lowering_platforms=("cpu",))
 
 
-def _fresh_compile(lowered):
-    """``lowered.compile()`` by XLA itself, never from the persistent cache: an executable
-    loaded from that cache serializes without its compiled functions on XLA:CPU (its
-    reload fails to run), a freshly compiled one whole."""
+def _fresh_compile(lowered, options: dict):
+    """``lowered.compile(options)`` by XLA itself, never from the
+    persistent cache: an executable loaded from that cache serializes without its compiled
+    functions on XLA:CPU (its reload fails to run), a freshly compiled one whole."""
     from jax._src import compilation_cache as cc
 
     was = jax.config.jax_enable_compilation_cache
     jax.config.update("jax_enable_compilation_cache", False)
     cc.reset_cache()
     try:
-        return lowered.compile()
+        return lowered.compile(options)
     finally:
         jax.config.update("jax_enable_compilation_cache", was)
         cc.reset_cache()
 
 
-def jit(fun: Optional[Callable] = None, *, static_argnames=(), static_argnums=()) -> Any:
+def jit(fun: Optional[Callable] = None, *, static_argnames=(), static_argnums=(), cpu_options: tuple = ()) -> Any:
     """``jax.jit`` with the executable store; use as ``@jit`` or
-    ``@functools.partial(jit, static_argnames=(...))``."""
+    ``@functools.partial(jit, static_argnames=(...))``.  ``cpu_options``: XLA options of this
+    kernel on the CPU backend, ``((name, value), ...)`` (e.g. :data:`ELEMENTAL_EMITTERS`)."""
     if fun is None:
-        return functools.partial(jit, static_argnames=static_argnames, static_argnums=static_argnums)
-    return AotJit(fun, static_argnames, static_argnums)
+        return functools.partial(jit, static_argnames=static_argnames, static_argnums=static_argnums,
+                                 cpu_options=cpu_options)
+    return AotJit(fun, static_argnames, static_argnums, cpu_options)

@@ -55,6 +55,7 @@ import numpy as np
 from . import _aot
 from ._buckets import bucket, device_array, pad_problem
 from ._collision import pad_env
+from ._configuration import zero_choice
 from ._entry_points import EntryPoints, ProblemArrays
 from ._objective import exact_costs
 from ._phases import compilations, compile_excess
@@ -145,7 +146,7 @@ def _rows(idx, P: int):
             lambda full, part: full.at[idx].set(part, mode="drop"), real)
 
 
-@functools.partial(_aot.jit, static_argnames=_STATIC)
+@functools.partial(_aot.jit, static_argnames=_STATIC, cpu_options=_aot.ELEMENTAL_EMITTERS)
 def batched_start(robot, ik_config, objective, orientation, prob: ProblemArrays, eps: EntryPoints, idx, i, dk,
                   ks, state: OrientationState):
     """Start a new Stage-1 step (:func:`start_probes`: the IK discovery) of the problems
@@ -160,7 +161,7 @@ def batched_start(robot, ik_config, objective, orientation, prob: ProblemArrays,
     return put(ks, ks_b), jax.tree.map(put, state, state_b)
 
 
-@functools.partial(_aot.jit, static_argnames=_STATIC + ("n_iters",))
+@functools.partial(_aot.jit, static_argnames=_STATIC + ("n_iters",), cpu_options=_aot.ELEMENTAL_EMITTERS)
 def batched_advance(robot, ik_config, objective, orientation, n_iters: int, prob: ProblemArrays, eps: EntryPoints,
                     idx, i, ks, state: OrientationState):
     """At most ``n_iters`` (static) more Stage-2 iterations of both probes of the problems
@@ -207,18 +208,16 @@ def _gather_index(rows, buckets, P_pad: int) -> np.ndarray:
     return idx
 
 
-@functools.partial(_aot.jit, static_argnames=_STATIC)
-def _zero_probes(robot, ik_config, objective, orientation, prob, eps):
-    # a kernel, not an eval_shape: its shapes come with the stored executable, untraced
-    P = eps.k.shape[0]
-    shapes = jax.eval_shape(jax.vmap(_start_one(robot, ik_config, objective, orientation)), prob, eps,
-                            jnp.zeros(P, jnp.int32), jnp.zeros(P, eps.k.dtype))
-    return jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
-
-
-def _empty_probes(robot, rba: RubberBand, prob, eps):
-    """Zero ``(ks (P, 2), OrientationState (P, 2, ...))`` of the shapes :func:`batched_start` fills."""
-    return _zero_probes(robot, rba.ik, rba.objective, rba.orientation, prob, eps)
+def _empty_probes(rba: RubberBand, P: int, dtype):
+    """Zero ``(ks (P, 2), OrientationState (P, 2, ...))`` of the shapes :func:`batched_start`
+    fills, from :func:`jaxseq._configuration.zero_choice`: made on the host, so the first
+    round neither traces nor compiles anything for them.  Device arrays, as the kernels'
+    own results that later rounds pass: a NumPy argument would key another stored
+    executable (:func:`jaxseq._aot._aval`)."""
+    choice = zero_choice(rba.ik, dtype, (P, 2))
+    state = OrientationState(choice, np.zeros((P, 2, 3), dtype), np.zeros((P, 2, 3), dtype), np.zeros((P, 2), np.int32),
+                             choice.n_removed)
+    return jax.tree.map(device_array, (np.zeros((P, 2), dtype), state))
 
 
 @_aot.jit
@@ -389,8 +388,8 @@ class Driver:
         lanes = list(ds.lanes)
         i = self._padded([lane.task for lane in lanes], 0, np.int32)
         ks, probes = ds.ks, ds.probes
-        if ks is None:  # the first round: arrays for the probes' shapes (traced once, not compiled)
-            ks, probes = self.put(_empty_probes(self.robot, self.rba, self.prob, ds.eps))
+        if ks is None:  # the first round: arrays of the probes' shapes
+            ks, probes = self.put(_empty_probes(self.rba, self.P_pad, ds.eps.k.dtype))
         if any(lane.need_start for lane in lanes):
             dk = self._padded([lane.dk for lane in lanes], self.rba.position.dk0, ds.eps.k.dtype)
             ks, probes = self.start_kernel(self.prob, ds.eps, self._rows(lanes, "need_start"), i, dk, ks, probes)
@@ -465,7 +464,7 @@ def compile_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: 
     i = drv.put(np.zeros(P, np.int32))
     dk = drv.put(np.full(P, 0.5, eps_b.k.dtype))
     mask = drv.put(np.zeros(P, bool))
-    ks, state = drv.put(_empty_probes(robot, rba, drv.prob, eps_b))
+    ks, state = drv.put(_empty_probes(rba, P, eps_b.k.dtype))
 
     def once():
         out = []

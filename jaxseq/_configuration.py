@@ -22,6 +22,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import _ik, _metrics
 from ._collision import robot_collision_free
@@ -40,6 +41,18 @@ class Choice(NamedTuple):
     branch_valid: jax.Array  # (K_base,) converged (outside the limits too, with IKConfig.warm_outside)
     n_solutions: jax.Array  # () int, valid joint vectors the choice was made from
     n_removed: jax.Array  # () int, joint vectors (variants included) the collision check removed
+
+
+def zero_choice(ik_config: "_ik.IKConfig", dtype, batch: tuple = ()) -> Choice:
+    """A :class:`Choice` of zeros (NumPy) with the shapes and dtypes that
+    :func:`optimize_configuration` returns for probes of shape ``batch`` in ``dtype``: the
+    batched kernels' state before their first start, made on the host without tracing Stage 3
+    (``tests/test_rubber_band.py`` checks it against the trace).  ``int`` counts are jax's
+    default integer (``jnp.sum`` of a mask)."""
+    count = jax.dtypes.canonicalize_dtype(np.int64)
+    K = ik_config.max_branches
+    z = lambda shape, dt=dtype: np.zeros(batch + shape, dt)  # noqa: E731
+    return Choice(z(()), z((6,)), z((3,)), z((K, 6)), z((K,), bool), z((), count), z((), count))
 
 
 def base_config(ik_config: "_ik.IKConfig") -> "_ik.IKConfig":

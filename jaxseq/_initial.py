@@ -150,7 +150,7 @@ def initial_solution(robot, problem: Problem, rba, samples: int = 64,
     abc = feas.abc[order, s]
     prob = problem_arrays(problem, robot, order)._replace(collision=coll)  # coll: built once, above
     eps, removed = initial_entry_points(robot, rba.ik, rba.objective, prob, device_array(feas.k[s], dtype),
-                                        device_array(abc, dtype))
+                                        device_array(abc, dtype), columns=samples)
     mid = np.degrees(window_middle_host(problem.tasks).astype(np.float64))
     deviations = tuple(
         StartDeviation(problem.task_names[t], float(feas.k[si]), tuple(np.degrees(abc[i]).tolist()),
@@ -166,23 +166,41 @@ def entry_goals(prob: ProblemArrays, k, abc):
     return probe_goal(prob, jnp.arange(k.shape[0], dtype=jnp.int32), k, abc)
 
 
-def initial_entry_points(robot, ik_config, objective, prob: ProblemArrays, k, abc):
-    """Entry points at ``k (n,)`` / ``abc (n, 3)`` rad with the DP's configurations, and the
-    number of colliding joint vectors (variants included) the DP was not offered.
-    Raises :class:`~jaxseq.ProblemError` for an entry point without a collision-free
-    IK solution."""
+def entry_solutions(robot, ik_config, prob: ProblemArrays, k, abc, columns: int = 1):
+    """The goals and base IK branches of entry points ``k (n,)`` / ``abc (n, 3)`` rad of the
+    tour's tasks: ``(p (n, 3) m, base IKSolutions (n, K_base, ...), free (n, K_base) bool)``;
+    ``free``: collision-free under ``prob.collision`` (``base.valid`` without it).
+
+    The batches run on the task bucket (:func:`jaxseq._buckets.on_task_rows`), ``columns``
+    poses wide: each goal is repeated along its row and column 0 is read.  With the sample
+    count of :func:`jaxseq._feasibility.task_feasibility` they are the shapes of its
+    window-middle batches, whose executables then serve these too: on a new instance the
+    spare poses cost a fraction of a second, a compilation of each kernel 5-10 s
+    (docs/benchmarks.md, "Empty cache").  Every pose's IK and check is its own, whatever
+    else is in the batch."""
     from ._feasibility import free_of_collision
 
     n = int(k.shape[0])
     p, R = on_task_rows(lambda tasks, k, abc: entry_goals(prob._replace(tasks=tasks), k, abc), n, prob.tasks, k, abc)
-    base = on_task_rows(lambda p, R: _ik.ik_solve(robot, p, R, base_config(ik_config)), n, p, R)
+    wide = lambda x: np.broadcast_to(np.asarray(x)[:, None], (n, columns) + x.shape[1:])  # noqa: E731 (host: no kernel)
+    base = on_task_rows(lambda p, R: _ik.ik_solve(robot, p, R, base_config(ik_config)), n, wide(p), wide(R))
+    free = np.asarray(base.valid)[:, 0]
+    if prob.collision is not None:
+        free = free & np.asarray(on_task_rows(lambda q: free_of_collision(robot, q, prob.collision), n, base.q))[:, 0]
+    return p, jax.tree.map(lambda x: device_array(np.asarray(x)[:, 0]), base), free
+
+
+def initial_entry_points(robot, ik_config, objective, prob: ProblemArrays, k, abc, columns: int = 1):
+    """Entry points at ``k (n,)`` / ``abc (n, 3)`` rad with the DP's configurations, and the
+    number of colliding joint vectors (variants included) the DP was not offered.
+    Raises :class:`~jaxseq.ProblemError` for an entry point without a collision-free
+    IK solution.  ``columns``: as :func:`entry_solutions`'."""
+    n = int(k.shape[0])
+    p, base, free = entry_solutions(robot, ik_config, prob, k, abc, columns)
     variants = lambda b: (on_task_rows(lambda b: _ik.add_2pi_variants(robot, b, ik_config.max_solutions), n, b)
                           if ik_config.include_2pi else b)
-    checked = base
-    if prob.collision is not None:
-        # the 2pi variants share their base branch's geometry: check the base branches only
-        free = on_task_rows(lambda q: free_of_collision(robot, q, prob.collision), n, base.q)
-        checked = base._replace(valid=base.valid & free)
+    # the 2pi variants share their base branch's geometry: the base branches' verdict is theirs
+    checked = base if prob.collision is None else base._replace(valid=device_array(free))
     sols = variants(checked)
     removed = 0 if prob.collision is None else int(np.sum(variants(base).valid)) - int(np.sum(sols.valid))
     has_solution = np.asarray(sols.valid).any(axis=-1)  # on the host: an eager op compiles per task count
@@ -198,4 +216,4 @@ def initial_entry_points(robot, ik_config, objective, prob: ProblemArrays, k, ab
 
 
 __all__ = ["CIHResult", "InitialSolution", "StartDeviation", "cih_tour", "entry_goals", "initial_configurations",
-           "initial_entry_points", "initial_solution"]
+           "entry_solutions", "initial_entry_points", "initial_solution"]

@@ -70,6 +70,21 @@ def test_first_run_improves_and_validates(robot, first_result):
     np.testing.assert_allclose(p, eps.p, atol=1e-5)
 
 
+def test_empty_probes_have_the_shapes_of_the_traced_start(robot, rba, first_result):
+    """The batched kernels' first state, made on the host without tracing Stage 3
+    (``_batch._empty_probes``), has the tree, shapes and dtypes of the probe start's trace, so
+    the first round calls the executables later rounds call.  Here in float64 (counts int64); a
+    float32 process gets jax's default integer there, int32, as ``jnp.sum`` does."""
+    from jaxseq import _batch
+
+    prob, eps = _batch.stack_problems([first_result.prob], [first_result.final_eps])
+    start = jax.vmap(_batch._start_one(robot, rba.ik, rba.objective, rba.orientation))
+    traced = jax.eval_shape(start, prob, eps, jnp.zeros(1, jnp.int32), jnp.zeros(1, eps.k.dtype))
+    made = _batch._empty_probes(rba, 1, eps.k.dtype)
+    assert jax.tree.structure(made) == jax.tree.structure(traced)
+    assert [(m.shape, m.dtype) for m in jax.tree.leaves(made)] == [(t.shape, t.dtype) for t in jax.tree.leaves(traced)]
+
+
 def test_no_recompilation_after_first_sweep(robot, rba, tmp_path, first_result, caplog):
     """A new instance of the same shapes reuses every compiled function."""
     problem = _problem(tmp_path, 7)

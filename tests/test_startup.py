@@ -207,6 +207,32 @@ def test_host_callbacks_are_not_stored(tmp_path, monkeypatch):
     assert len(seen) == 1 and not list(tmp_path.glob("*.bin"))
 
 
+def test_cpu_options_are_a_kernels_own(tmp_path, monkeypatch):
+    """A kernel's ``cpu_options`` (here XLA:CPU's elemental emitters, which the rubber band's
+    kernels and the IK compile with) key its stored executable apart from the same function's
+    without them; the store-off path compiles with them too; inside another trace, where jax
+    refuses options on a nested jit, the call runs as the plain jit, with tracers or with
+    concrete arguments."""
+    from jaxseq import _aot
+
+    rtol = 1e-13  # float64: two emitters' sin may round its last ulps differently
+    monkeypatch.setattr(_aot, "_STORE", [tmp_path])
+
+    def wave(x):
+        return jnp.sin(x) * x + 1.0
+
+    plain, elemental = _aot.jit(wave), _aot.jit(wave, cpu_options=_aot.ELEMENTAL_EMITTERS)
+    x = np.linspace(0.0, 1.0, 7)
+    y = np.asarray(plain(x))
+    np.testing.assert_allclose(elemental(x), y, rtol=rtol)
+    assert len(list(tmp_path.glob("*.bin"))) == 2 and elemental._options() == dict(_aot.ELEMENTAL_EMITTERS)
+    np.testing.assert_allclose(jax.jit(lambda v: elemental(v) * 2.0)(x), 2.0 * y, rtol=rtol)  # a tracer
+    np.testing.assert_allclose(jax.jit(lambda: elemental(x) * 2.0)(), 2.0 * y, rtol=rtol)  # concrete, in a trace
+    monkeypatch.setattr(_aot, "_STORE", [None])  # the store off
+    np.testing.assert_allclose(elemental(x), y, rtol=rtol)
+    assert elemental._top is not None
+
+
 def test_compile_log_has_a_line_per_fresh_compilation(tmp_path, monkeypatch):
     """``JAXSEQ_AOT_LOG``: one JSON line per kernel compiled afresh (its name, static values,
     argument shapes, seconds), none for a call served from memory or loaded from the store:

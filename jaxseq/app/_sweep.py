@@ -203,16 +203,14 @@ def load_sweep(path) -> SweepConfig:
 
 # ----------------------------------------------------------------------------- starts
 
-def seeded_start(robot, rba, prob, eps0, seed: int):
-    """The start of seed ``seed`` (0: ``eps0`` itself; see the module docstring)."""
+def seeded_start(robot, rba, prob, eps0, seed: int, columns: int = 1):
+    """The start of seed ``seed`` (0: ``eps0`` itself; see the module docstring).
+    ``columns``: the initial solution's samples per contour, so that the seeded entry
+    points' IK runs on its executables (:func:`jaxseq._initial.entry_solutions`)."""
     if seed == 0:
         return eps0
-    import jax.numpy as jnp
-
-    from .._feasibility import free_of_collision
-    from .._initial import entry_goals, initial_entry_points
-    from .. import _ik
-    from .._configuration import base_config
+    from .._buckets import device_array
+    from .._initial import entry_solutions, initial_entry_points
 
     rng = np.random.default_rng(seed)
     n = int(eps0.k.shape[0])
@@ -220,14 +218,11 @@ def seeded_start(robot, rba, prob, eps0, seed: int):
     win = np.asarray(prob.tasks.window, np.float64)  # (n, 3, 2) rad
     k = np.mod(np.asarray(eps0.k, np.float64) + rng.uniform(-SEED_DK, SEED_DK, n), 1.0)
     abc = win[:, :, 0] + rng.uniform(0.0, 1.0, (n, 3)) * (win[:, :, 1] - win[:, :, 0])
-    p, R = entry_goals(prob, jnp.asarray(k, dtype), jnp.asarray(abc, dtype))
-    base = _ik.ik_solve(robot, p, R, base_config(rba.ik))
-    valid = base.valid if prob.collision is None else base.valid & free_of_collision(robot, base.q, prob.collision)
-    reach = np.asarray(valid.any(-1))  # reachable AND collision-free
-    k = np.where(reach, k, np.asarray(eps0.k, np.float64))
+    reach = entry_solutions(robot, rba.ik, prob, device_array(k, dtype), device_array(abc, dtype), columns)[2].any(-1)
+    k = np.where(reach, k, np.asarray(eps0.k, np.float64))  # reachable AND collision-free, else the seed-0 entry
     abc = np.where(reach[:, None], abc, np.asarray(eps0.abc, np.float64))
-    return initial_entry_points(robot, rba.ik, rba.objective, prob, jnp.asarray(k, dtype),
-                                jnp.asarray(abc, dtype))[0]
+    return initial_entry_points(robot, rba.ik, rba.objective, prob, device_array(k, dtype), device_array(abc, dtype),
+                                columns)[0]
 
 
 def _start_key(cell: Cell, rba, settings) -> tuple:
@@ -263,7 +258,7 @@ def cell_starts(sweep: SweepConfig, robot, cells, problems: Optional[dict] = Non
             cache[key] = (st.order, st.eps0, dict(removed=st.removed, paper_initial=st.paper_initial))
         order, eps0, info = cache[key]
         prob = problem_arrays(problem, robot, order, sweep.collision)
-        eps = jax.block_until_ready(seeded_start(robot, rba, prob, eps0, c.seed))
+        eps = jax.block_until_ready(seeded_start(robot, rba, prob, eps0, c.seed, settings.samples_per_contour))
         yield order, prob, eps, time.perf_counter() - t0, info
 
 
