@@ -36,10 +36,7 @@ vectors.  With ``include_2pi=False`` each branch is returned once, those joints 
 wrapping joints and exactly on the others (within ``_DUP_TOL``).
 
 Shapes: poses ``p_goal (*batch, 3)`` m, ``R_goal (*batch, 3, 3)`` world_from_flange; solutions
-``(*batch, K, 6)`` rad.  ``robot`` and ``config`` are static (hashable) jit arguments.  Under
-``jax.vmap`` (the batched kernels' problem axis) :func:`ik_solve` and :func:`ik_refine` batch
-natively (:func:`_natively_batched`): the mapped axis is one more pose axis, and jax never
-batches their loops.
+``(*batch, K, 6)`` rad.  ``robot`` and ``config`` are static (hashable) jit arguments.
 """
 
 from __future__ import annotations
@@ -614,25 +611,6 @@ def _polish_and_check(robot: Robot, st: _Static, q, valid, p_goal, R_goal, n_ite
     return q_out, ok, pos_err, rot_err
 
 
-def _natively_batched(impl, *args):
-    """``impl(*args)`` for arrays ``args`` that share their leading ``*batch`` axes, where
-    ``impl`` treats them as one flat batch (the IK below); under ``jax.vmap`` the mapped axis
-    is one more leading batch axis of ``impl``'s own call (``custom_vmap``) instead of jax's
-    batching of its every operation.  Why: the IK's loops sit under the batched kernels'
-    ``vmap`` over problems, and the batching rule of a loop traces its body to a fixpoint, at
-    each ``vmap`` level, which cost most of those kernels' trace time.  The arithmetic per
-    pose is the same either way: every IK operation acts on each pose alone."""
-    f = jax.custom_batching.custom_vmap(impl)
-
-    @f.def_vmap
-    def _rule(axis_size, in_batched, *xs):
-        xs = [x if b else jnp.broadcast_to(x, (axis_size,) + x.shape) for x, b in zip(xs, in_batched)]
-        out = f(*xs)  # f again: a vmap around this one comes back here
-        return out, jax.tree.map(lambda _: True, out)
-
-    return f(*args)
-
-
 # ----------------------------------------------------------------------------------------------
 # Public API
 # ----------------------------------------------------------------------------------------------
@@ -725,12 +703,6 @@ def ik_solve(robot: Robot, p_goal, R_goal, config: IKConfig = IKConfig(), key: O
     if outside and config.include_2pi:
         raise ValueError("ik_solve: outside=True returns base branches only (include_2pi=False)")
     p_goal, R_goal = _check_goal(p_goal, R_goal)
-    if key is not None:
-        return _solve(robot, config, outside, p_goal, R_goal, key)
-    return _natively_batched(functools.partial(_solve, robot, config, outside), p_goal, R_goal)
-
-
-def _solve(robot: Robot, config: IKConfig, outside: bool, p_goal, R_goal, key=None) -> IKSolutions:
     st = _box_static(robot, outside)
     dt = p_goal.dtype
     batch = p_goal.shape[:-1]
@@ -829,20 +801,15 @@ def ik_refine(robot: Robot, p_goal, R_goal, q_init, valid_init, config: IKConfig
     """
     _check_config(config)
     p_goal, R_goal = _check_goal(p_goal, R_goal)
+    st = _box_static(robot, outside)
     q_init = jnp.asarray(q_init, p_goal.dtype)
     if q_init.shape[-1] != 6 or q_init.shape[:-2] != p_goal.shape[:-1] or valid_init.shape != q_init.shape[:-1]:
         raise ValueError(
             f"ik_refine: expected q_init (*batch, M, 6) and valid_init (*batch, M) for batch {p_goal.shape[:-1]}, "
             f"got {q_init.shape} and {jnp.shape(valid_init)}"
         )
-    return _natively_batched(functools.partial(_refine, robot, config, outside, early_stop), p_goal, R_goal, q_init,
-                            jnp.asarray(valid_init, bool))
-
-
-def _refine(robot: Robot, config: IKConfig, outside: bool, early_stop: bool, p_goal, R_goal, q_init, valid_init):
-    st = _box_static(robot, outside)
     batch, M = q_init.shape[:-2], q_init.shape[-2]
-    valid = valid_init.reshape(-1, M)
+    valid = jnp.asarray(valid_init, bool).reshape(-1, M)
     q0 = jnp.where(valid[..., None], q_init.reshape(-1, M, 6), _filler(st, p_goal.dtype))
     q0 = jnp.where(jnp.isfinite(q0), q0, _filler(st, p_goal.dtype))
     q0 = jnp.clip(q0, st.lower, st.upper)
