@@ -31,7 +31,9 @@ and an executable that calls any other host library (a custom call outside
 :data:`_KNOWN_CALLS`) is not stored.  Calls
 inside another trace, with arguments spread over devices other than by a mesh, or whose
 executable cannot be serialized go to the plain ``jax.jit``; results are the same
-executable's either way.
+executable's either way.  A kernel may carry its own XLA options on the CPU (``cpu_options``,
+part of its key): the rubber band's batched kernels and ``ik_solve`` compile with the elemental
+emitters (:data:`ELEMENTAL_EMITTERS`).
 """
 
 from __future__ import annotations
@@ -257,7 +259,7 @@ class AotJit:
         self._static = frozenset(static)
         self._static_pos = frozenset(i for i, n in enumerate(names) if n in static)
         self._jit = jax.jit(fun, static_argnames=tuple(sorted(static)))
-        self._top = None  # the same with the library's compiler options, made at its first use (_plain)
+        self._top = None  # the same with this kernel's compiler options, made at its first use (_plain)
         self._name = f"{fun.__module__}.{fun.__qualname__}"
         self._memo: dict = {}
         _ALL.append(self)
@@ -448,9 +450,9 @@ def _prepare_process() -> None:
 
 
 def _fresh_compile(lowered, options: dict):
-    """``lowered.compile(options)`` by XLA itself, never from the
-    persistent cache: an executable loaded from that cache serializes without its compiled
-    functions on XLA:CPU (its reload fails to run), a freshly compiled one whole."""
+    """``lowered.compile(options)`` by XLA itself, never from the persistent cache: an
+    executable loaded from that cache serializes without its compiled functions on XLA:CPU
+    (its reload fails to run), a freshly compiled one whole."""
     from jax._src import compilation_cache as cc
 
     was = jax.config.jax_enable_compilation_cache

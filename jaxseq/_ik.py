@@ -786,8 +786,9 @@ def ik_solve(robot: Robot, p_goal, R_goal, config: IKConfig = IKConfig(), key: O
     return IKSolutions(*(x.reshape(*batch, K, *x.shape[2:]) for x in sols))
 
 
-@functools.partial(_aot.jit, static_argnames=("robot", "config", "outside", "early_stop"),
-                   cpu_options=_aot.ELEMENTAL_EMITTERS)
+# not on the elemental emitters: with them a float32 pose's early-stopped result moved by ulps with its
+# batch-mates (tests/test_ik.py::test_early_stop_pose_ends_as_alone); the fusion emitters' does not
+@functools.partial(_aot.jit, static_argnames=("robot", "config", "outside", "early_stop"))
 def ik_refine(robot: Robot, p_goal, R_goal, q_init, valid_init, config: IKConfig = IKConfig(),
               outside: bool = False, early_stop: bool = False) -> IKSolutions:
     """Warm start: ``refine_iters`` 6-DOF DLS steps from each known solution ``q_init (*batch, M, 6)``.
