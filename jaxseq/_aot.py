@@ -38,6 +38,7 @@ emitters (:data:`ELEMENTAL_EMITTERS`).
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import inspect
@@ -45,6 +46,7 @@ import os
 import pathlib
 import pickle
 import re
+import socket
 import sys
 import tempfile
 import time
@@ -360,21 +362,41 @@ class AotJit:
     def _first_call(self, path: pathlib.Path, bound, pos, kw, devices):
         """``(executable, its output)`` for a key new to this process: the stored entry at
         ``path``, else a fresh compilation, stored only once its serialized form has been
-        loaded back and has run this call (so a stored entry is always a whole one)."""
+        loaded back and has run this call (so a stored entry is always a whole one).  While
+        another process compiles the same key (its ``<key>.lock``), this one waits for that
+        entry instead of compiling it too (:func:`_compile_lock`)."""
+        loaded = self._load(path, pos, kw, devices)
+        if loaded is not None:
+            return loaded
+        with _compile_lock(path) as mine:
+            if not mine:  # another process compiled this key meanwhile: its entry, if it stored one
+                loaded = self._load(path, pos, kw, devices)
+                if loaded is not None:
+                    return loaded
+            return self._compile_and_store(path, bound, pos, kw, devices)
+
+    def _load(self, path: pathlib.Path, pos, kw, devices):
+        """``(executable, its output)`` from the stored entry at ``path``; None without one."""
         from jax.experimental import serialize_executable as se
 
-        if path.is_file():
-            try:
-                _prepare_process()
-                with open(path, "rb") as f:
-                    name, blob, in_tree, out_tree = pickle.load(f)
-                if name == self._name:
-                    compiled = se.deserialize_and_load(blob, in_tree, out_tree, execution_devices=devices)
-                    out = compiled(*pos, **kw)
-                    _stats["loaded"] += 1
-                    return compiled, out
-            except Exception:  # a torn or foreign entry: compiled again and replaced below
-                pass
+        if not path.is_file():
+            return None
+        try:
+            _prepare_process()
+            with open(path, "rb") as f:
+                name, blob, in_tree, out_tree = pickle.load(f)
+            if name == self._name:
+                compiled = se.deserialize_and_load(blob, in_tree, out_tree, execution_devices=devices)
+                out = compiled(*pos, **kw)
+                _stats["loaded"] += 1
+                return compiled, out
+        except Exception:  # a torn or foreign entry: compiled again and replaced
+            pass
+        return None
+
+    def _compile_and_store(self, path: pathlib.Path, bound, pos, kw, devices):
+        from jax.experimental import serialize_executable as se
+
         t0 = time.perf_counter()
         lowered = self._jit.lower(*bound.args, **bound.kwargs)
         t1 = time.perf_counter()
@@ -398,6 +420,70 @@ class AotJit:
         except OSError:
             pass
         return loaded, out
+
+
+# A process that finds another compiling the same key waits for its entry instead of compiling it
+# too (the suite's two workers, two `jaxseq` commands started together), at most this long: a lock
+# older than this (the longest compilation measured here is ~60 s) or whose process is gone is stale.
+LOCK_WAIT_S = 900.0
+_LOCK_POLL_S = 0.1
+
+
+@contextlib.contextmanager
+def _compile_lock(path: pathlib.Path):
+    """Yields True while this process holds ``<key>.lock`` (it compiles and stores the key; the
+    lock goes when it is done, whatever happened), or False once another process that held it
+    has stored the entry (the caller loads it).  A stale lock (:func:`_stale`) is taken over."""
+    lock = path.with_suffix(".lock")
+    waited = False
+    while True:
+        try:
+            lock.parent.mkdir(parents=True, exist_ok=True)
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            if path.is_file():
+                yield False
+                return
+            if _stale(lock):
+                with contextlib.suppress(OSError):
+                    lock.unlink()
+            else:
+                waited = True
+                time.sleep(_LOCK_POLL_S)
+            continue  # claim it, unless another process is first
+        except OSError:  # a read-only store: no lock, compile
+            yield True
+            return
+        with os.fdopen(fd, "w") as f:
+            f.write(f"{socket.gethostname()} {os.getpid()}")
+        try:
+            if waited and path.is_file():  # the owner stored it as we claimed: load that
+                yield False
+            else:
+                yield True
+        finally:
+            with contextlib.suppress(OSError):
+                lock.unlink()
+        return
+
+
+def _stale(lock: pathlib.Path) -> bool:
+    """A lock older than :data:`LOCK_WAIT_S`, or on this host one whose process is gone."""
+    try:
+        if time.time() - lock.stat().st_mtime > LOCK_WAIT_S:
+            return True
+        host, pid = lock.read_text().split()
+    except (OSError, ValueError):  # gone, or being written
+        return False
+    if host != socket.gethostname():
+        return False
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return True
+    except (OSError, ValueError):  # another user's process, a malformed pid: not ours to judge
+        return False
+    return False
 
 
 def _log_compile(f: "AotJit", bound, lower_s: float, compile_s: float) -> None:

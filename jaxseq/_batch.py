@@ -1,8 +1,10 @@
 """Many problems at once: the rubber band (Alg. 1) over a leading problem axis.
 
 A research sweep (:mod:`jaxseq.app._sweep`) or a set of restarts runs ``P`` problems that
-share their static settings (robot, IK config, objective, Stage-2 settings) and differ
-in traced arrays only: windows, tool length, instance, start.  They are stacked along
+share their static settings (robot, IK config, Stage-2 loop settings) and differ
+in traced arrays only: windows, tool length, instance, start.  The objective and Stage 2's
+start angles are traced too (:class:`RowSettings`, one row per problem), so that one
+compilation of each kernel serves every metric and pipeline.  They are stacked along
 a leading axis and run by two jitted kernels over them, built from the single-problem
 Stage-1 pieces of :mod:`jaxseq._position` under ``jax.vmap`` (Stage 1/2/3 have one
 implementation): :func:`batched_start` starts new Stage-1 probes (the IK discovery of
@@ -57,9 +59,9 @@ from ._buckets import bucket, device_array, pad_problem
 from ._collision import pad_env
 from ._configuration import zero_choice
 from ._entry_points import EntryPoints, ProblemArrays
-from ._objective import exact_costs
+from ._objective import ObjectiveArrays, exact_costs
 from ._phases import compilations, compile_excess
-from ._orientation import OrientationState, orientation_done, orientation_result, orientation_run
+from ._orientation import OrientationSettings, OrientationState, orientation_done, orientation_result, orientation_run
 from ._position import (ACCEPT, CONTINUE, Probes, accept_probe, decide, probe_evaluations, probe_setup, probes_step,
                         start_probes)
 from ._rubber_band import HistoryRow, RBAState, RubberBand, Status
@@ -123,11 +125,28 @@ def _placer(devices) -> Callable:
 
 # ----------------------------------------------------------------------------- jitted pieces
 
-_STATIC = ("robot", "ik_config", "objective", "orientation")
+_STATIC = ("robot", "ik_config", "orientation")
 
 
-def _start_one(robot, ik_config, objective, orientation):
-    return functools.partial(start_probes, robot, ik_config, objective, orientation)
+class RowSettings(NamedTuple):
+    """The run settings the batched kernels take traced, ``(P,)`` rows (one per problem,
+    sharded with them): what varies between a sweep's metrics and the two pipelines costs
+    no compilation of its own (:class:`jaxseq._objective.ObjectiveArrays`,
+    :func:`jaxseq._position.start_angles`)."""
+
+    objective: ObjectiveArrays  # (P,) fields
+    middle_start: jax.Array  # (P,) bool: Stage 2 starts from the window's middle, else the current angles
+
+
+def row_settings(rba: RubberBand, P: int, dtype) -> RowSettings:
+    """``rba``'s objective and Stage-2 start for ``P`` rows (NumPy; ``dtype`` the problems')."""
+    return RowSettings(rba.objective.arrays(dtype, (P,)), np.full(P, rba.orientation.start == "middle"))
+
+
+def kernel_orientation(orientation: OrientationSettings) -> OrientationSettings:
+    """The static Stage-2 settings the kernels are keyed on: ``start`` is a
+    :class:`RowSettings` row there, so both starts share one compilation."""
+    return orientation._replace(start=None)
 
 
 def _rows(idx, P: int):
@@ -147,23 +166,24 @@ def _rows(idx, P: int):
 
 
 @functools.partial(_aot.jit, static_argnames=_STATIC, cpu_options=_aot.ELEMENTAL_EMITTERS)
-def batched_start(robot, ik_config, objective, orientation, prob: ProblemArrays, eps: EntryPoints, idx, i, dk,
-                  ks, state: OrientationState):
+def batched_start(robot, ik_config, orientation, settings: RowSettings, prob: ProblemArrays, eps: EntryPoints, idx,
+                  i, dk, ks, state: OrientationState):
     """Start a new Stage-1 step (:func:`start_probes`: the IK discovery) of the problems
-    ``idx (B,)`` int32 only (see :func:`_rows`); ``i``, ``dk (P,)``; returns
-    ``(ks (P, 2), state (P, 2, ...))`` with those rows replaced.  Static as there.
+    ``idx (B,)`` int32 only (see :func:`_rows`); ``settings``, ``i``, ``dk (P,)``; returns
+    ``(ks (P, 2), state (P, 2, ...))`` with those rows replaced.  ``orientation``: static,
+    :func:`kernel_orientation`'s.
 
     Gathering the problems that need it keeps the expensive discovery off the lanes
     that are still inside their Stage 2 (``B`` comes from a few bucket sizes)."""
     take, put, _ = _rows(idx, eps.k.shape[0])
-    ks_b, state_b = jax.vmap(_start_one(robot, ik_config, objective, orientation))(
-        *jax.tree.map(take, (prob, eps, i, dk)))
+    ks_b, state_b = jax.vmap(functools.partial(start_probes, robot, ik_config))(
+        *jax.tree.map(take, (settings.objective, settings.middle_start, prob, eps, i, dk)))
     return put(ks, ks_b), jax.tree.map(put, state, state_b)
 
 
 @functools.partial(_aot.jit, static_argnames=_STATIC + ("n_iters",), cpu_options=_aot.ELEMENTAL_EMITTERS)
-def batched_advance(robot, ik_config, objective, orientation, n_iters: int, prob: ProblemArrays, eps: EntryPoints,
-                    idx, i, ks, state: OrientationState):
+def batched_advance(robot, ik_config, orientation, n_iters: int, settings: RowSettings, prob: ProblemArrays,
+                    eps: EntryPoints, idx, i, ks, state: OrientationState):
     """At most ``n_iters`` (static) more Stage-2 iterations of both probes of the problems
     ``idx (B,)`` int32 only (see :func:`_rows`; :func:`probes_step`); returns
     ``(state (P, 2, ...) with those rows replaced, done (P, 2) bool)``.
@@ -174,12 +194,12 @@ def batched_advance(robot, ik_config, objective, orientation, n_iters: int, prob
     ``while_loop`` over the ``(B, 2)`` states (:func:`orientation_run`) around the step
     vmapped over problems, never a vmapped loop (see there)."""
     take, put, real = _rows(idx, eps.k.shape[0])
-    prob_b, eps_b, i_b, ks_b, s_b = jax.tree.map(take, (prob, eps, i, ks, state))
+    obj_b, prob_b, eps_b, i_b, ks_b, s_b = jax.tree.map(take, (settings.objective, prob, eps, i, ks, state))
     # a padding lane enters as done: the loop holds it
     s_b = s_b._replace(it=jnp.where(real[:, None], s_b.it, jnp.maximum(s_b.it, orientation.max_iters)))
-    nbrs, window, _ = jax.vmap(functools.partial(probe_setup, objective, orientation))(prob_b, eps_b, i_b)
-    step = jax.vmap(functools.partial(probes_step, robot, ik_config, objective, orientation))
-    s_b = orientation_run(lambda s: step(prob_b, nbrs, window, i_b, ks_b, s), s_b, orientation, n_iters)
+    nbrs, window = jax.vmap(probe_setup)(obj_b, prob_b, eps_b, i_b)
+    step = jax.vmap(lambda obj, *args: probes_step(robot, ik_config, obj, orientation, *args))
+    s_b = orientation_run(lambda s: step(obj_b, prob_b, nbrs, window, i_b, ks_b, s), s_b, orientation, n_iters)
     state = jax.tree.map(put, state, s_b)
     return state, orientation_done(state, orientation)
 
@@ -237,10 +257,11 @@ def _select(mask, new, old):
     return jax.tree.map(pick, new, old)
 
 
-@functools.partial(_aot.jit, static_argnames=("objective",))
-def batched_costs(objective, prob, eps):
-    """:func:`jaxseq._objective.exact_costs` of every problem: four ``(P,)`` arrays."""
-    return jax.vmap(functools.partial(exact_costs, objective))(prob, eps)
+@_aot.jit
+def batched_costs(objective: ObjectiveArrays, prob, eps):
+    """:func:`jaxseq._objective.exact_costs` of every problem under its row of ``objective
+    (P,)``: four ``(P,)`` arrays."""
+    return jax.vmap(exact_costs)(objective, prob, eps)
 
 
 # ----------------------------------------------------------------------------- Alg. 1: the driver
@@ -249,7 +270,7 @@ STAGE2_CHUNK = 4  # Stage-2 iterations per batched call: the best of 2, 4, 8 on 
 
 
 def _kernels(robot, rba: RubberBand, stage2_chunk: int):
-    static = (robot, rba.ik, rba.objective, rba.orientation)
+    static = (robot, rba.ik, kernel_orientation(rba.orientation))
     return (functools.partial(batched_start, *static),
             functools.partial(batched_advance, *static, stage2_chunk))
 
@@ -310,6 +331,7 @@ class Driver:
     robot: object
     rba: RubberBand
     prob: ProblemArrays  # (P_pad, ...) stacked
+    settings: RowSettings  # (P_pad,) placed as prob
     n_real: tuple  # real tasks per problem
     put: Callable  # places a (P_pad, ...) tree on the devices
     buckets: tuple  # row counts of the gathered calls (_buckets)
@@ -330,7 +352,8 @@ class Driver:
         put = _placer(devices)
         prob_b, eps_b = put(stack_problems(probs, [jax.tree.map(jnp.asarray, e) for e in eps0], len(devices)))
         start, advance = _kernels(robot, rba, stage2_chunk)
-        return cls(robot, rba, prob_b, tuple(int(p.n_tasks) for p in probs), put,
+        settings = put(row_settings(rba, int(eps_b.k.shape[0]), eps_b.k.dtype))
+        return cls(robot, rba, prob_b, settings, tuple(int(p.n_tasks) for p in probs), put,
                    tuple(_buckets(int(eps_b.k.shape[0]), len(devices))), start, advance), eps_b
 
     @property
@@ -342,7 +365,7 @@ class Driver:
         """The state before the first round: each problem's initial exact costs, or the
         booked ``states`` of a snapshot whose loop had run ``elapsed_s``."""
         if states is None:
-            c = np.asarray(self.get(batched_costs(self.rba.objective, self.prob, eps)), np.float64)  # (4, P_pad)
+            c = np.asarray(self.get(batched_costs(self.settings.objective, self.prob, eps)), np.float64)  # (4, P_pad)
             t0 = self.clock()
             states = [self.rba.init_from_row(None, HistoryRow(0, -1, *map(float, c[:, p]), 0.0, False), t0)
                       for p in range(len(self.n_real))]
@@ -392,9 +415,9 @@ class Driver:
             ks, probes = self.put(_empty_probes(self.rba, self.P_pad, ds.eps.k.dtype))
         if any(lane.need_start for lane in lanes):
             dk = self._padded([lane.dk for lane in lanes], self.rba.position.dk0, ds.eps.k.dtype)
-            ks, probes = self.start_kernel(self.prob, ds.eps, self._rows(lanes, "need_start"), i, dk, ks, probes)
+            ks, probes = self.start_kernel(self.settings, self.prob, ds.eps, self._rows(lanes, "need_start"), i, dk, ks, probes)
             lanes = [lane._replace(need_start=False) for lane in lanes]
-        probes, done2 = self.advance_kernel(self.prob, ds.eps, self._rows(lanes, "mid"), i, ks, probes)
+        probes, done2 = self.advance_kernel(self.settings, self.prob, ds.eps, self._rows(lanes, "mid"), i, ks, probes)
         done2, costs, iters, n_rem = self.get((done2, probes.choice.cost, probes.it, probes.removed))
         decided = {}  # problem -> (accepted, probe)
         for p, lane in enumerate(lanes):
@@ -420,7 +443,7 @@ class Driver:
         eps_acc, new_costs = ds.eps, None
         if accept.any():
             eps_acc = _accept_masked(ds.eps, i, probes, self.put(j), self.put(accept))
-            new_costs = np.asarray(self.get(batched_costs(self.rba.objective, self.prob, eps_acc)), np.float64)
+            new_costs = np.asarray(self.get(batched_costs(self.settings.objective, self.prob, eps_acc)), np.float64)
         wall = self.clock() - ds.t_start
         keep = np.zeros(self.P_pad, bool)
         for p in decided:
@@ -470,10 +493,10 @@ def compile_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: 
         out = []
         for b in drv.buckets:
             none = drv.index(np.full(b, P, np.int32))  # every row padding: compiles the bucket, changes nothing
-            out.append(drv.start_kernel(drv.prob, eps_b, none, i, dk, ks, state))
-            out.append(drv.advance_kernel(drv.prob, eps_b, none, i, ks, state))
+            out.append(drv.start_kernel(drv.settings, drv.prob, eps_b, none, i, dk, ks, state))
+            out.append(drv.advance_kernel(drv.settings, drv.prob, eps_b, none, i, ks, state))
         eps = _accept_masked(eps_b, i, Probes(ks, orientation_result(state)), drv.put(np.zeros(P, np.int32)), mask)
-        return jax.block_until_ready((out, batched_costs(rba.objective, drv.prob, _select(mask, eps, eps_b))))
+        return jax.block_until_ready((out, batched_costs(drv.settings.objective, drv.prob, _select(mask, eps, eps_b))))
 
     n_before = compilations()
     t0 = time.perf_counter()

@@ -21,6 +21,7 @@ surrogate's, and a step is kept only if it also leaves the exact objective
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import NamedTuple
 
@@ -115,6 +116,14 @@ class Objective(NamedTuple):
 
         return f
 
+    def arrays(self, dtype, shape=()) -> "ObjectiveArrays":
+        """This objective as :class:`ObjectiveArrays` of ``shape`` (NumPy; ``dtype`` the
+        problems' float dtype), the form the rubber band's batched kernels take."""
+        self.pair_cost(None)  # its checks: a bad metric or weight fails here, on the host
+        return ObjectiveArrays(np.full(shape, _metrics.METRICS.index(self.metric), np.int32),
+                               np.full(shape, self.cspace_weight, dtype), np.full(shape, self.temperature, dtype),
+                               smooth=self.temperature > 0)
+
     def static_pair_cost(self, v_max, a_max) -> "StaticPairCost":
         """Like :meth:`pair_cost` with the speed limits baked in, as a callable that hashes
         and compares by value ``(objective, limits)``: functions that take the cost as a
@@ -122,6 +131,51 @@ class Objective(NamedTuple):
         v = tuple(float(x) for x in np.asarray(v_max).ravel())
         a = tuple(float(x) for x in np.asarray(a_max).ravel())
         return StaticPairCost(self, v, a)
+
+
+@functools.partial(jax.tree_util.register_dataclass, data_fields=["metric", "cspace_weight", "temperature"],
+                   meta_fields=["smooth"])
+@dataclasses.dataclass(frozen=True)
+class ObjectiveArrays:
+    """An :class:`Objective` as traced arrays ``(*b)`` (:meth:`Objective.arrays`): the form the
+    rubber band's batched kernels take, so that one compilation serves every metric and
+    tie-breaker weight (each row of a batch its own), where a static objective compiled once
+    each.  ``smooth`` (the surrogate on, ``temperature > 0``) stays static: the log-sum-exp costs
+    a third of the rubber band's run when it is computed for every pair.
+
+    :meth:`pair_cost` computes every metric's cost with the expressions of
+    :meth:`Objective.pair_cost` and selects the row's with ``jnp.where``, which rounds nothing.
+    So the values are the static form's up to the fma contractions XLA:CPU chooses for each
+    program (an ulp; ``tests/test_metrics.py``), which every decision's
+    :data:`IMPROVE_RTOL` absorbs.  Values only: the gradient polish differentiates the static form.
+    """
+
+    metric: jax.Array  # (*b) int32, index into _metrics.METRICS
+    cspace_weight: jax.Array  # (*b) as Objective's
+    temperature: jax.Array  # (*b) s; read only when smooth
+    smooth: bool = False
+
+    def pair_cost(self, prob):
+        """``f(q_from, q_to, p_from, p_to) -> (*b)``, as :meth:`Objective.pair_cost`."""
+        metric, w, temp = self.metric, self.cspace_weight, self.temperature
+
+        def f(q_from, q_to, p_from, p_to):
+            def pick(tspace, cspace, time):
+                return jnp.where(metric == 0, tspace, jnp.where(metric == 1, cspace, time))
+
+            if self.smooth:
+                dc = _smooth_norm(q_to - q_from)
+                c = pick(_smooth_norm(p_to - p_from), dc, smooth_move_time(q_from, q_to, prob.v_max, prob.a_max, temp))
+            else:
+                dc = _metrics.pair_cost("cspace", q_from, q_to, p_from, p_to, prob.v_max, prob.a_max)
+                c = pick(*(dc if m == "cspace" else
+                           _metrics.pair_cost(m, q_from, q_to, p_from, p_to, prob.v_max, prob.a_max)
+                           for m in _metrics.METRICS))
+            # a zero weight adds an exact 0.0 (0 * 0), as the static form adds nothing (0 * inf
+            # would be nan); ``c + w * dc`` itself as there, where XLA:CPU may contract it to an fma
+            return c + w * jnp.where(w > 0, dc, 0.0)
+
+        return f
 
 
 # a norm whose gradient stays finite at 0 (coincident nodes); 1e-9 rad/m is far below

@@ -41,14 +41,17 @@ class Probes(NamedTuple):
     result: OrientationResult  # choice (2, ...), abc (2, 3), iterations (2,)
 
 
-def probe_setup(objective, orientation: OrientationSettings, prob: ProblemArrays, eps: EntryPoints, i):
-    """What both probes of entry point ``i`` share: ``(nbrs, window (3, 2) rad, abc0 (3,) rad,
-    the Stage-2 start)``.  Traceable; computed once per Stage-1 step, outside Stage 2's loop."""
-    nbrs = neighbours(prob, eps, i, objective.pair_cost(prob))
-    window = prob.tasks.window[i]  # (3, 2) rad
-    middle = 0.5 * (window[:, 0] + window[:, 1])
-    abc0 = middle if orientation.start == "middle" else eps.abc[i]
-    return nbrs, window, abc0
+def probe_setup(objective, prob: ProblemArrays, eps: EntryPoints, i):
+    """What both probes of entry point ``i`` share: ``(nbrs, window (3, 2) rad)``.  Traceable;
+    computed once per Stage-1 step, outside Stage 2's loop.  ``objective``: an
+    :class:`~jaxseq._objective.Objective` or its :class:`~jaxseq._objective.ObjectiveArrays`."""
+    return neighbours(prob, eps, i, objective.pair_cost(prob)), prob.tasks.window[i]
+
+
+def start_angles(window, abc, middle_start):
+    """Stage 2's start ``(3,)`` rad: the middle of ``window (3, 2)`` where ``middle_start``
+    (``OrientationSettings.start == "middle"``, a bool, traced or not), else the current ``abc (3,)``."""
+    return jnp.where(middle_start, 0.5 * (window[:, 0] + window[:, 1]), abc)
 
 
 def _stage3(robot, ik_config, objective, prob: ProblemArrays, nbrs: Neighbours, i):
@@ -58,14 +61,15 @@ def _stage3(robot, ik_config, objective, prob: ProblemArrays, nbrs: Neighbours, 
     return lambda k, abc, warm: optimize_configuration(robot, ik_config, pair, prob, nbrs, i, k, abc, warm)
 
 
-def start_probes(robot, ik_config, objective, orientation: OrientationSettings, prob: ProblemArrays,
-                 eps: EntryPoints, i, dk):
-    """The two probes ``k_i -+ dk`` before their Stage 2: ``(ks (2,), OrientationState (2, ...))``.
+def start_probes(robot, ik_config, objective, middle_start, prob: ProblemArrays, eps: EntryPoints, i, dk):
+    """The two probes ``k_i -+ dk`` before their Stage 2: ``(ks (2,), OrientationState (2, ...))``,
+    from the start angles of :func:`start_angles`.
 
     The start orientation gets a full IK discovery (k moved, the branches may differ):
     the expensive part of a Stage-1 step.  Traceable; ``i``, ``dk`` traced.
     """
-    nbrs, window, abc0 = probe_setup(objective, orientation, prob, eps, i)
+    nbrs, window = probe_setup(objective, prob, eps, i)
+    abc0 = start_angles(window, eps.abc[i], middle_start)
     ks = jnp.mod(eps.k[i] + jnp.stack([-dk, dk]), 1.0)
     choice = _stage3(robot, ik_config, objective, prob, nbrs, i)(ks, jnp.broadcast_to(abc0, (2, 3)), None)
     return ks, jax.vmap(orientation_init, in_axes=(0, None, None))(choice, abc0, window)

@@ -409,14 +409,17 @@ def test_cli_progress_cache_and_ctrl_c_in_real_processes(tmp_path, request):
        interrupted, validated entry points); it compiled nothing: every one of its
        compilation requests was a hit of the persistent cache (jax.monitoring events).
 
-    The cache folder is pytest's own (.pytest_cache), kept between test sessions: only the
-    first session's process 1 compiles (cold, the bulk of this test's time)."""
+    The cache folder is the suite's own (conftest.py), so process 1 loads what the other tests
+    of this float32 pipeline stored (tests/test_batch_float32.py) or stores it for them; with the
+    suite's cache off, pytest's (.pytest_cache), kept between test sessions."""
     import signal
     import subprocess
     import sys
     import time
 
-    cache = request.config.cache.mkdir("jaxseq_xla")
+    from jaxseq.app._cache import cache_dir
+
+    cache = cache_dir() or request.config.cache.mkdir("jaxseq_xla")
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path), JAXSEQ_CACHE_DIR=str(cache))
     short = _config(tmp_path, iterations=2)
     p1 = subprocess.run([sys.executable, "-c", CHILD, str(tmp_path / "c1.json"), "run", str(short), "--out",

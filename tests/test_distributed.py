@@ -2,9 +2,11 @@
 the same rows as one process, a killed process ends the other with one line, and the
 checkpoint of a 2-process sweep is refused by a run over another process count.
 
-The sweep: 2 random instances (4 and 3 tasks) x 2 a-windows, seed 0, 5 iterations
-(test_sweep.py's, seed 0 only: 4 cells, one batch of 2 rows per process).  The
-processes run the ``jaxseq`` command line in float64, as these tests do.
+The sweep: 2 random instances (4 and 3 tasks) x 2 a-windows x 2 seeds, 5 iterations
+(test_sweep.py's: 8 cells, one batch of 4 rows per process).  The single-process run is
+test_sweep.py's own sweep, so it loads the executables that file stored (the suite's
+executable store, conftest.py) instead of compiling a batch of its own.  The processes
+run the ``jaxseq`` command line in float64, as these tests do.
 """
 
 import os
@@ -58,7 +60,7 @@ def _launch(args, n=2, quiet=(True, True), extra_env=None):
 def runs(robot, tmp_path_factory):
     """The sweep over one process (in this one) and over 2 (`jaxseq sweep`, float64)."""
     d = tmp_path_factory.mktemp("dist")
-    path = _write_sweep(d, "seed = [0]")
+    path = _write_sweep(d)
     procs = _launch([str(path), "--out", str(d / "two")])
     one = _sweep.run_sweep(_sweep.load_sweep(path), d / "one", robot=robot)
     outs = [p.communicate(timeout=900) for p in procs]
@@ -77,14 +79,14 @@ def test_two_processes_same_rows(runs):
     assert "Results:" in outs[0][0] and outs[1][0] == ""
     two = (d / "two" / "sweep.csv").read_text().splitlines()
     ref = (d / "one" / "sweep.csv").read_text().splitlines()
-    assert len(two) == len(ref) == 5 and two[0] == ref[0]
+    assert len(two) == len(ref) == 9 and two[0] == ref[0]
     head = ref[0].split(",")
     keep = [j for j, k in enumerate(head) if k not in ("init_s", "wall_s")]
     for a, b in zip(two[1:], ref[1:]):
         a, b = a.split(","), b.split(",")
         assert [a[j] for j in keep] == [b[j] for j in keep], (a, b)  # the same digits: the same floats
     ck = pickle.loads((d / "two" / _sweep.CHECKPOINT).read_bytes())
-    assert ck["processes"] == 2 and sorted(ck["starts"]) == [0, 1, 2, 3]
+    assert ck["processes"] == 2 and sorted(ck["starts"]) == list(range(8))
     for c in one.sweep.cells:  # the starts each process computed for its own cells, gathered
         ref_ck = pickle.loads((d / "one" / _sweep.CHECKPOINT).read_bytes())
         np.testing.assert_array_equal(ck["starts"][c.index]["eps0"].k, ref_ck["starts"][c.index]["eps0"].k)
@@ -107,7 +109,7 @@ def test_killed_process_ends_the_other(runs, tmp_path):
     from the finished sweep's checkpoint): process 0 exits within KILL_BOUND_S with exit
     3 and one `lost contact` line, leaving the checkpoint and no outputs."""
     path, one, _ = runs
-    long = _write_sweep(tmp_path, "seed = [0]", base_extra="")
+    long = _write_sweep(tmp_path)
     (tmp_path / "base.toml").write_text((tmp_path / "base.toml").read_text().replace(
         "max_iterations = 5", "max_iterations = 100000"))
     sweep = _sweep.load_sweep(long)

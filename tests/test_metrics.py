@@ -9,7 +9,7 @@ import pytest
 
 from jaxseq import EntryPoints, ProblemArrays
 from jaxseq._metrics import METRICS, joint_move_time, move_time, pair_cost
-from jaxseq._objective import tour_metrics
+from jaxseq._objective import Objective, _Limits, tour_metrics
 
 TOL = 1e-12  # float64 arithmetic on O(1) values: rounding only
 TOL_SUM = 1e-10  # float64 sums of 7 random legs in different orders
@@ -105,6 +105,43 @@ def test_column_folds_equal_the_reduce_forms_bit_for_bit(dtype):
     want = jax.jit(lambda q0, q1: jnp.sqrt(jnp.sum((q1 - q0) ** 2, axis=-1)))(q0, q1)
     got = jax.jit(lambda q0, q1: pair_cost("cspace", q0, q1, None, None, None, None))(q0, q1)
     assert bool(jnp.all(got == want))
+
+
+# XLA:CPU contracts a multiply and an add into one fma wherever the surrounding code lets it, so two
+# programs of the same arithmetic can round apart by an ulp per contraction (a sum of squares, then
+# its sqrt, then the weighted sum): 4 ulp of the dtype, relative
+FMA_ULPS = 4
+OBJECTIVES = [Objective(m, w, t) for m in METRICS for w in (0.0, 0.01) for t in (0.0, 0.05)]
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_traced_objective_gives_the_static_values(dtype):
+    """The batched kernels take the objective as arrays (``ObjectiveArrays``, one compilation for
+    every objective): jitted, its pair cost equals the static ``Objective``'s to FMA_ULPS, for
+    every metric, tie-breaker weight and surrogate, one objective per row under ``vmap`` too,
+    on moves that include zero moves (``0 * inf`` must not appear)."""
+    tol = FMA_ULPS * np.finfo(dtype).eps
+    rng = np.random.default_rng(5)
+    n = 512
+    q0 = rng.uniform(-3, 3, (n, 6))
+    q1 = np.where(rng.uniform(size=(n, 1)) < 0.9, rng.uniform(-3, 3, (n, 6)), q0)
+    p0, p1 = rng.uniform(-1, 1, (n, 3)), rng.uniform(-1, 1, (n, 3))
+    q0, q1, p0, p1 = (jnp.asarray(x, dtype) for x in (q0, q1, p0, p1))
+    limits = _Limits(jnp.asarray(V, dtype), jnp.asarray(A, dtype))
+    # one jitted program for all the static objectives, one per traced form (few compilations)
+    want = jax.jit(lambda *x: [o.pair_cost(limits)(*x) for o in OBJECTIVES])(q0, q1, p0, p1)
+    traced = jax.jit(lambda o, *x: o.pair_cost(limits)(*x))
+    per_row = jax.jit(jax.vmap(lambda o, *x: o.pair_cost(limits)(*x), in_axes=(0, None, None, None, None)))
+    for obj, w in zip(OBJECTIVES, want):
+        got = traced(obj.arrays(dtype), q0, q1, p0, p1)
+        assert got.dtype == w.dtype == dtype and bool(jnp.all(jnp.isfinite(got))), obj
+        np.testing.assert_allclose(got, w, rtol=tol, atol=0, err_msg=str(obj))
+    for smooth in (False, True):  # the surrogate is static (its own compilation); the rest is traced
+        these = [j for j, o in enumerate(OBJECTIVES) if (o.temperature > 0) == smooth]
+        rows = jax.tree.map(lambda *x: np.stack(x), *(OBJECTIVES[j].arrays(dtype) for j in these))
+        np.testing.assert_allclose(per_row(rows, q0, q1, p0, p1), jnp.stack([want[j] for j in these]), rtol=tol, atol=0)
+    with pytest.raises(ValueError, match="metric"):
+        Objective("joules").arrays(dtype)
 
 
 def test_pair_cost_each_metric():

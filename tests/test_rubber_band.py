@@ -5,6 +5,7 @@ the optimiser the same static settings.
 """
 
 import dataclasses
+import functools
 import json
 import logging
 import math
@@ -17,6 +18,7 @@ import pytest
 import jaxseq
 from jaxseq._configuration import Choice
 from jaxseq._orientation import OrientationSettings, optimize_orientation
+from jaxseq._position import start_probes
 from jaxseq.app._report import ResultError, result_files, write_outputs
 from random_instances import random_instance, write_instance
 
@@ -78,8 +80,10 @@ def test_empty_probes_have_the_shapes_of_the_traced_start(robot, rba, first_resu
     from jaxseq import _batch
 
     prob, eps = _batch.stack_problems([first_result.prob], [first_result.final_eps])
-    start = jax.vmap(_batch._start_one(robot, rba.ik, rba.objective, rba.orientation))
-    traced = jax.eval_shape(start, prob, eps, jnp.zeros(1, jnp.int32), jnp.zeros(1, eps.k.dtype))
+    settings = _batch.row_settings(rba, 1, eps.k.dtype)
+    start = jax.vmap(functools.partial(start_probes, robot, rba.ik))
+    traced = jax.eval_shape(start, settings.objective, settings.middle_start, prob, eps, jnp.zeros(1, jnp.int32),
+                            jnp.zeros(1, eps.k.dtype))
     made = _batch._empty_probes(rba, 1, eps.k.dtype)
     assert jax.tree.structure(made) == jax.tree.structure(traced)
     assert [(m.shape, m.dtype) for m in jax.tree.leaves(made)] == [(t.shape, t.dtype) for t in jax.tree.leaves(traced)]

@@ -259,3 +259,45 @@ def test_compile_log_has_a_line_per_fresh_compilation(tmp_path, monkeypatch):
     assert [d["static"] for d in lines] == [{"n": "2"}, {"n": "3"}]
     assert all(d["name"].endswith("scaled") and d["avals"] == ["float64[3]"] for d in lines)
     assert all(d["lower_s"] >= 0 and d["compile_s"] >= 0 for d in lines)
+
+
+def test_a_second_process_waits_for_the_compilation_under_way(tmp_path, monkeypatch):
+    """jaxseq._aot's compile lock: while a live process holds ``<key>.lock`` a caller waits, and
+    loads that process's entry once it is there (False: it does not compile); a lock whose
+    process is gone is taken over (True), and so is one past LOCK_WAIT_S; the holder's lock is
+    gone when it is done, whatever happened inside."""
+    import socket
+    import threading
+
+    from jaxseq import _aot
+
+    entry = tmp_path / "k.bin"
+    lock = entry.with_suffix(".lock")
+    other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        lock.write_text(f"{socket.gethostname()} {other.pid}")
+        threading.Timer(0.5, lambda: entry.write_bytes(b"entry")).start()
+        t0 = time.monotonic()
+        with _aot._compile_lock(entry) as mine:
+            assert mine is False and entry.is_file() and time.monotonic() - t0 >= 0.4
+        entry.unlink()
+        lock.write_text(f"{socket.gethostname()} {other.pid}")
+        monkeypatch.setattr(_aot, "LOCK_WAIT_S", 0.3)  # the holder hangs: after that long its lock is stale
+        t0 = time.monotonic()
+        with _aot._compile_lock(entry) as mine:
+            assert mine is True and time.monotonic() - t0 >= 0.3 and str(other.pid) not in lock.read_text()
+        monkeypatch.undo()
+        lock.write_text(f"{socket.gethostname()} {other.pid}")
+    finally:
+        other.kill()
+        other.wait()
+    # the holder is gone now: its lock is stale and taken over, and released after use
+    with _aot._compile_lock(entry) as mine:
+        assert mine is True and lock.read_text() == f"{socket.gethostname()} {__import__('os').getpid()}"
+    assert not lock.exists()
+    try:
+        with _aot._compile_lock(entry) as mine:
+            raise KeyError("a failed compilation")
+    except KeyError:
+        pass
+    assert mine is True and not lock.exists()

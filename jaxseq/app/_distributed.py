@@ -343,7 +343,7 @@ def _driver(team: Team, robot, rba, probs, eps0, stage2_chunk: int, n: int, devi
     import jax
     import jax.numpy as jnp
 
-    from .._batch import Driver, _kernels, _mesh, stack_problems, stack_sizes
+    from .._batch import Driver, _kernels, _mesh, row_settings, stack_problems, stack_sizes
 
     local = [(p, jax.tree.map(jnp.asarray, e)) for p, e in zip(probs, eps0)]
     if not local:  # every row of this process pads: copy a cell of the batch
@@ -369,6 +369,7 @@ def _driver(team: Team, robot, rba, probs, eps0, stage2_chunk: int, n: int, devi
 
     prob_b, eps_b = jax.tree.map(shard, (prob_l, eps_l))
     start, advance = _kernels(robot, rba, stage2_chunk)
-    drv = Driver(robot, rba, prob_b, n_real, sync.put, (P_pad,), start, advance, get=sync.get, index=sync.index,
+    settings = sync.put(row_settings(rba, P_pad, eps_b.k.dtype))
+    drv = Driver(robot, rba, prob_b, settings, n_real, sync.put, (P_pad,), start, advance, get=sync.get, index=sync.index,
                  clock=sync.clock, multi_process=True)
     return drv, eps_b
