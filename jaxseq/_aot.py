@@ -181,15 +181,17 @@ def reset() -> None:
 
 
 def _aval(x):
-    """``(shape, dtype, weak_type, placement)`` of one argument for the stored key: its device
-    id, or for an array spread over several devices its sharding (mesh device ids, axis
-    names, partition spec)."""
+    """``(shape, dtype, weak_type, placement)`` of one argument for the stored key: None for a
+    host value or an array on the default device (where jax puts host values: one executable
+    serves both, :func:`_devices`), else its device id, or for an array spread over several
+    devices its sharding (mesh device ids, axis names, partition spec)."""
     if isinstance(x, jax.Array):
         if not hasattr(x, "weak_type"):  # a typed PRNG key: its calling convention is jax's own
             raise _Plain
         devs = x.sharding.device_set
         if len(devs) == 1:
-            return (x.shape, x.dtype, x.weak_type, next(iter(devs)).id)
+            dev = next(iter(devs))
+            return (x.shape, x.dtype, x.weak_type, None if dev == jax.local_devices()[0] else dev.id)
         mesh = getattr(x.sharding, "mesh", None)
         if mesh is None:  # a sharding other than a mesh's: the plain jax.jit
             raise _Plain
@@ -401,7 +403,7 @@ class AotJit:
         lowered = self._jit.lower(*bound.args, **bound.kwargs)
         t1 = time.perf_counter()
         compiled = _fresh_compile(lowered, self._options())
-        _log_compile(self, bound, t1 - t0, time.perf_counter() - t1)
+        _log_compile(self, bound, t1 - t0, time.perf_counter() - t1, path.stem)
         if not _storable(lowered):
             return compiled, compiled(*pos, **kw)
         try:
@@ -486,10 +488,11 @@ def _stale(lock: pathlib.Path) -> bool:
     return False
 
 
-def _log_compile(f: "AotJit", bound, lower_s: float, compile_s: float) -> None:
+def _log_compile(f: "AotJit", bound, lower_s: float, compile_s: float, key: str) -> None:
     """One JSON line per fresh compilation in the file ``JAXSEQ_AOT_LOG`` names (unset: none):
     the kernel, its static arguments' fingerprints (cut to 120 characters), its array
-    arguments' shapes and dtypes, the seconds of tracing + lowering and of XLA, and the test
+    arguments' shapes and dtypes, the stored key (two lines with one key: a compilation done
+    twice), the seconds of tracing + lowering and of XLA, and the test
     that asked for it (pytest's ``PYTEST_CURRENT_TEST``, inherited by a test's subprocesses).  It is
     how a census of a run's (or the test suite's) distinct kernels is taken; see
     docs/benchmarks.md, "A census of the cold suite"."""
@@ -500,7 +503,7 @@ def _log_compile(f: "AotJit", bound, lower_s: float, compile_s: float) -> None:
 
     static, _, avals = f._signature_parts(bound)
     line = json.dumps({"name": f._name, "static": {n: fp[:120] for n, fp in static},
-                       "avals": [f"{d}{list(s)}" for s, d, _, _ in avals], "pid": os.getpid(),
+                       "avals": [f"{d}{list(s)}" for s, d, _, _ in avals], "key": key[:16], "pid": os.getpid(),
                        "test": os.environ.get("PYTEST_CURRENT_TEST", "").split(" ")[0],
                        "lower_s": round(lower_s, 3), "compile_s": round(compile_s, 3)})
     with open(path, "a") as fh:  # one short write per line: lines of concurrent processes stay whole

@@ -232,8 +232,7 @@ def _empty_probes(rba: RubberBand, P: int, dtype):
     """Zero ``(ks (P, 2), OrientationState (P, 2, ...))`` of the shapes :func:`batched_start`
     fills, from :func:`jaxseq._configuration.zero_choice`: made on the host, so the first
     round neither traces nor compiles anything for them.  Device arrays, as the kernels'
-    own results that later rounds pass: a NumPy argument would key another stored
-    executable (:func:`jaxseq._aot._aval`)."""
+    own results that later rounds pass."""
     choice = zero_choice(rba.ik, dtype, (P, 2))
     state = OrientationState(choice, np.zeros((P, 2, 3), dtype), np.zeros((P, 2, 3), dtype), np.zeros((P, 2), np.int32),
                              choice.n_removed)

@@ -5,13 +5,14 @@
 kernels' per-row arithmetic depends on the batch by a last ulp at most (ordered tour
 sums, no reduction across rows), and a gain must exceed IMPROVE_RTOL.  So a cell's path
 of accepts, halvings and roll-backs is the one it takes alone: checked on every metric
-and with the collision check off and on (:data:`SETTINGS`), with the cell first beside a
-smaller instance (its tasks padded) and second beside another window of its own instance.
+and with the collision check off and on (:data:`SETTINGS`), in two batches of four: first
+beside a smaller instance (its tasks padded), second beside another window of its own instance.
 
 float32 (the product's dtype) needs a process of its own: this suite runs in float64
 (``conftest.py``) and x64 is process-wide.  The instances are the sweep tests' (4 and
-3 tasks); few iterations keep the compiles (one static setting per entry of SETTINGS,
-one and two rows) the test's cost.
+3 tasks); few iterations keep the compiles the test's cost: the metric is a traced row of
+the kernels (``_batch.RowSettings``), so each collision setting compiles one row and four
+rows, and four rows with the check off are what ``test_fidelity.py``'s float32 batch runs.
 """
 
 import json
@@ -25,7 +26,7 @@ N_ITER = 5  # more than one sweep over the 4-task cell: a decision at every task
 ALONE_RTOL = 1e-4  # the issue's bound on a cell against its run alone
 # Each metric once and each collision setting at least once, not their product: the metric
 # enters the kernels as the pair cost only, the collision check as a mask of the IK
-# candidates only, and no code path depends on both; each pair is a compile of its own.
+# candidates only, and no code path depends on both.
 # The product default (time, check on) is among them; test_sweep.py checks it in float64 too.
 SETTINGS = (("tspace", False), ("cspace", False), ("time", True))
 
@@ -41,7 +42,8 @@ d, n_iter, settings_ = sys.argv[1], int(sys.argv[2]), json.loads(sys.argv[3])
 robot = jaxseq.load_robot()
 cell = jaxseq.load_problem(f"{d}/i4.json", {"a": [30, 150], "b": [-15, 15], "c": [0, 10]})
 mates = [jaxseq.load_problem(f"{d}/i3.json", {"a": [30, 150], "b": [-15, 15], "c": [0, 10]}),
-         jaxseq.load_problem(f"{d}/i4.json", {"a": [60, 120], "b": [-15, 15], "c": [0, 10]})]
+         jaxseq.load_problem(f"{d}/i4.json", {"a": [60, 120], "b": [-15, 15], "c": [0, 10]}),
+         jaxseq.load_problem(f"{d}/i3.json", {"a": [60, 120], "b": [-15, 15], "c": [0, 10]})]
 settings = OptimizerSettings()
 out = []
 for metric, enabled in settings_:
@@ -52,7 +54,7 @@ for metric, enabled in settings_:
     assert alone.final_eps.k.dtype == jnp.float32
     starts = {id(p): start(robot, p, rba, settings, coll) for p in [cell] + mates}
     runs = []
-    for batch, row in (([cell, mates[0]], 0), ([mates[1], cell], 1)):
+    for batch, row in (([cell, mates[0], mates[2], mates[1]], 0), ([mates[1], cell, mates[0], mates[2]], 1)):
         states = run_batch(robot, rba, [starts[id(p)].prob for p in batch], [starts[id(p)].eps0 for p in batch])
         runs.append([[h.objective, h.tspace, h.cspace, h.time] for h in states[row].history])
     out.append(dict(metric=metric, collision=enabled, status=alone.status.value,
