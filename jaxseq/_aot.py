@@ -46,7 +46,6 @@ import os
 import pathlib
 import pickle
 import re
-import socket
 import sys
 import tempfile
 import time
@@ -365,8 +364,8 @@ class AotJit:
         """``(executable, its output)`` for a key new to this process: the stored entry at
         ``path``, else a fresh compilation, stored only once its serialized form has been
         loaded back and has run this call (so a stored entry is always a whole one).  While
-        another process compiles the same key (its ``<key>.lock``), this one waits for that
-        entry instead of compiling it too (:func:`_compile_lock`)."""
+        another process compiles the same key, this one waits for that entry instead of
+        compiling it too (:func:`_compile_lock`; the empty ``<key>.lock`` files stay in the store)."""
         loaded = self._load(path, pos, kw, devices)
         if loaded is not None:
             return loaded
@@ -425,67 +424,48 @@ class AotJit:
 
 
 # A process that finds another compiling the same key waits for its entry instead of compiling it
-# too (the suite's two workers, two `jaxseq` commands started together), at most this long: a lock
-# older than this (the longest compilation measured here is ~60 s) or whose process is gone is stale.
+# too (the suite's two workers, two `jaxseq` commands started together), at most this long (the
+# longest compilation measured here is ~60 s); then it compiles on its own.
 LOCK_WAIT_S = 900.0
 _LOCK_POLL_S = 0.1
 
 
 @contextlib.contextmanager
 def _compile_lock(path: pathlib.Path):
-    """Yields True while this process holds ``<key>.lock`` (it compiles and stores the key; the
-    lock goes when it is done, whatever happened), or False once another process that held it
-    has stored the entry (the caller loads it).  A stale lock (:func:`_stale`) is taken over."""
-    lock = path.with_suffix(".lock")
-    waited = False
-    while True:
-        try:
-            lock.parent.mkdir(parents=True, exist_ok=True)
-            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-        except FileExistsError:
-            if path.is_file():
-                yield False
-                return
-            if _stale(lock):
-                with contextlib.suppress(OSError):
-                    lock.unlink()
-            else:
-                waited = True
-                time.sleep(_LOCK_POLL_S)
-            continue  # claim it, unless another process is first
-        except OSError:  # a read-only store: no lock, compile
-            yield True
-            return
-        with os.fdopen(fd, "w") as f:
-            f.write(f"{socket.gethostname()} {os.getpid()}")
-        try:
-            if waited and path.is_file():  # the owner stored it as we claimed: load that
-                yield False
-            else:
-                yield True
-        finally:
-            with contextlib.suppress(OSError):
-                lock.unlink()
+    """Yields True while this process holds the lock of ``path``'s key (an exclusive ``flock`` of
+    ``<key>.lock``: the kernel releases it when its process ends, however it ends), so it compiles
+    and stores the key; False when the entry is there (another process stored it while this one
+    waited: load it) or no lock could be had in :data:`LOCK_WAIT_S` (compile on its own).
+    Without ``fcntl`` or a writable store: True at once, no lock.  A kernel whose executable
+    cannot be stored is compiled by each waiter after the holder, one after the other."""
+    try:
+        import fcntl
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(path.with_suffix(".lock"), os.O_RDWR | os.O_CREAT, 0o644)
+    except (ImportError, OSError):
+        yield True
         return
-
-
-def _stale(lock: pathlib.Path) -> bool:
-    """A lock older than :data:`LOCK_WAIT_S`, or on this host one whose process is gone."""
     try:
-        if time.time() - lock.stat().st_mtime > LOCK_WAIT_S:
-            return True
-        host, pid = lock.read_text().split()
-    except (OSError, ValueError):  # gone, or being written
-        return False
-    if host != socket.gethostname():
-        return False
-    try:
-        os.kill(int(pid), 0)
-    except ProcessLookupError:
-        return True
-    except (OSError, ValueError):  # another user's process, a malformed pid: not ours to judge
-        return False
-    return False
+        t0 = time.monotonic()
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if path.is_file() or time.monotonic() - t0 > LOCK_WAIT_S:
+                    yield False
+                    return
+                time.sleep(_LOCK_POLL_S)
+            except OSError:  # a file system without locks
+                yield True
+                return
+        try:
+            yield not path.is_file()  # stored by the holder just before this process got the lock
+        finally:
+            fcntl.flock(fd, fcntl.LOCK_UN)
+    finally:
+        os.close(fd)
 
 
 def _log_compile(f: "AotJit", bound, lower_s: float, compile_s: float, key: str) -> None:

@@ -4,7 +4,7 @@ A research sweep (:mod:`jaxseq.app._sweep`) or a set of restarts runs ``P`` prob
 share their static settings (robot, IK config, Stage-2 loop settings) and differ
 in traced arrays only: windows, tool length, instance, start.  The objective and Stage 2's
 start angles are traced too (:class:`RowSettings`, one row per problem), so that one
-compilation of each kernel serves every metric and pipeline.  They are stacked along
+compilation of each kernel serves every metric and pipeline.  The problems are stacked along
 a leading axis and run by two jitted kernels over them, built from the single-problem
 Stage-1 pieces of :mod:`jaxseq._position` under ``jax.vmap`` (Stage 1/2/3 have one
 implementation): :func:`batched_start` starts new Stage-1 probes (the IK discovery of
@@ -140,7 +140,10 @@ class RowSettings(NamedTuple):
 
 def row_settings(rba: RubberBand, P: int, dtype) -> RowSettings:
     """``rba``'s objective and Stage-2 start for ``P`` rows (NumPy; ``dtype`` the problems')."""
-    return RowSettings(rba.objective.arrays(dtype, (P,)), np.full(P, rba.orientation.start == "middle"))
+    start = rba.orientation.start
+    if start not in ("middle", "current"):
+        raise ValueError(f"orientation.start: expected 'middle' or 'current', got {start!r}")
+    return RowSettings(rba.objective.arrays(dtype, (P,)), np.full(P, start == "middle"))
 
 
 def kernel_orientation(orientation: OrientationSettings) -> OrientationSettings:
@@ -185,8 +188,9 @@ def batched_start(robot, ik_config, orientation, settings: RowSettings, prob: Pr
 def batched_advance(robot, ik_config, orientation, n_iters: int, settings: RowSettings, prob: ProblemArrays,
                     eps: EntryPoints, idx, i, ks, state: OrientationState):
     """At most ``n_iters`` (static) more Stage-2 iterations of both probes of the problems
-    ``idx (B,)`` int32 only (see :func:`_rows`; :func:`probes_step`); returns
-    ``(state (P, 2, ...) with those rows replaced, done (P, 2) bool)``.
+    ``idx (B,)`` int32 only (see :func:`_rows`; :func:`probes_step`) under their rows of
+    ``settings`` (``(P,)``); returns ``(state (P, 2, ...) with those rows replaced, done (P, 2)
+    bool)``.
 
     The loop runs every gathered lane until the slowest is done or ``n_iters``: gathering
     the running problems keeps the finished ones (a sweep's tail) off the lanes, and a
@@ -321,7 +325,8 @@ class Driver:
     * an accepted step is booked only if its exact recomputed cost improves on the
       cost of record (:meth:`RubberBand.advance`), else the old tour is kept.
 
-    Hyper-parameters and static shapes only; the state is a :class:`DriverState`.
+    Hyper-parameters, static shapes and the placed batch (problems, row settings); the state
+    is a :class:`DriverState`.
     ``get``, ``index`` and ``clock`` are how it reads device results to the host, places
     a gather index and reads the time: a multi-process batch
     (:mod:`jaxseq.app._distributed`) replaces them so that every process reads the same.
@@ -351,7 +356,8 @@ class Driver:
         put = _placer(devices)
         prob_b, eps_b = put(stack_problems(probs, [jax.tree.map(jnp.asarray, e) for e in eps0], len(devices)))
         start, advance = _kernels(robot, rba, stage2_chunk)
-        settings = put(row_settings(rba, int(eps_b.k.shape[0]), eps_b.k.dtype))
+        # on the devices once: a NumPy argument would be copied there in every call
+        settings = put(jax.tree.map(device_array, row_settings(rba, int(eps_b.k.shape[0]), eps_b.k.dtype)))
         return cls(robot, rba, prob_b, settings, tuple(int(p.n_tasks) for p in probs), put,
                    tuple(_buckets(int(eps_b.k.shape[0]), len(devices))), start, advance), eps_b
 

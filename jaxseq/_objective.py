@@ -160,17 +160,16 @@ class ObjectiveArrays:
         metric, w, temp = self.metric, self.cspace_weight, self.temperature
 
         def f(q_from, q_to, p_from, p_to):
-            def pick(tspace, cspace, time):
-                return jnp.where(metric == 0, tspace, jnp.where(metric == 1, cspace, time))
-
             if self.smooth:
-                dc = _smooth_norm(q_to - q_from)
-                c = pick(_smooth_norm(p_to - p_from), dc, smooth_move_time(q_from, q_to, prob.v_max, prob.a_max, temp))
+                costs = {"tspace": _smooth_norm(p_to - p_from), "cspace": _smooth_norm(q_to - q_from),
+                         "time": smooth_move_time(q_from, q_to, prob.v_max, prob.a_max, temp)}
             else:
-                dc = _metrics.pair_cost("cspace", q_from, q_to, p_from, p_to, prob.v_max, prob.a_max)
-                c = pick(*(dc if m == "cspace" else
-                           _metrics.pair_cost(m, q_from, q_to, p_from, p_to, prob.v_max, prob.a_max)
-                           for m in _metrics.METRICS))
+                costs = {m: _metrics.pair_cost(m, q_from, q_to, p_from, p_to, prob.v_max, prob.a_max)
+                         for m in _metrics.METRICS}
+            c = costs[_metrics.METRICS[-1]]
+            for j in range(len(_metrics.METRICS) - 2, -1, -1):
+                c = jnp.where(metric == j, costs[_metrics.METRICS[j]], c)
+            dc = costs["cspace"]
             # a zero weight adds an exact 0.0 (0 * 0), as the static form adds nothing (0 * inf
             # would be nan); ``c + w * dc`` itself as there, where XLA:CPU may contract it to an fma
             return c + w * jnp.where(w > 0, dc, 0.0)
@@ -204,9 +203,9 @@ def tour_metrics(prob, eps):
     return tuple(tour_cost(prob, eps, Objective(m).pair_cost(prob)) for m in _metrics.METRICS)
 
 
-def exact_costs(objective: Objective, prob, eps):
+def exact_costs(objective, prob, eps):
     """Exact ``(objective, tspace, cspace, time)`` of one tour, each ``()``: the costs of
-    record.  Traceable."""
+    record.  ``objective``: an :class:`Objective` or its :class:`ObjectiveArrays`.  Traceable."""
     from ._entry_points import tour_cost
 
     return (tour_cost(prob, eps, objective.pair_cost(prob)), *tour_metrics(prob, eps))

@@ -119,12 +119,13 @@ def test_traced_objective_gives_the_static_values(dtype):
     """The batched kernels take the objective as arrays (``ObjectiveArrays``, one compilation for
     every objective): jitted, its pair cost equals the static ``Objective``'s to FMA_ULPS, for
     every metric, tie-breaker weight and surrogate, one objective per row under ``vmap`` too,
-    on moves that include zero moves (``0 * inf`` must not appear)."""
+    on moves that include zero moves and infinite ones (``0 * inf`` must not appear)."""
     tol = FMA_ULPS * np.finfo(dtype).eps
     rng = np.random.default_rng(5)
     n = 512
     q0 = rng.uniform(-3, 3, (n, 6))
     q1 = np.where(rng.uniform(size=(n, 1)) < 0.9, rng.uniform(-3, 3, (n, 6)), q0)
+    q1[-8:, 2] = np.inf  # a move to nowhere: inf, never nan, whatever the weight
     p0, p1 = rng.uniform(-1, 1, (n, 3)), rng.uniform(-1, 1, (n, 3))
     q0, q1, p0, p1 = (jnp.asarray(x, dtype) for x in (q0, q1, p0, p1))
     limits = _Limits(jnp.asarray(V, dtype), jnp.asarray(A, dtype))
@@ -134,7 +135,9 @@ def test_traced_objective_gives_the_static_values(dtype):
     per_row = jax.jit(jax.vmap(lambda o, *x: o.pair_cost(limits)(*x), in_axes=(0, None, None, None, None)))
     for obj, w in zip(OBJECTIVES, want):
         got = traced(obj.arrays(dtype), q0, q1, p0, p1)
-        assert got.dtype == w.dtype == dtype and bool(jnp.all(jnp.isfinite(got))), obj
+        assert got.dtype == w.dtype == dtype and not bool(jnp.any(jnp.isnan(got))), obj
+        reads_q = obj.metric != "tspace" or obj.cspace_weight > 0
+        assert bool(jnp.all(jnp.isinf(got[-8:]) == reads_q)) and bool(jnp.all(jnp.isfinite(got[:-8]))), obj
         np.testing.assert_allclose(got, w, rtol=tol, atol=0, err_msg=str(obj))
     for smooth in (False, True):  # the surrogate is static (its own compilation); the rest is traced
         these = [j for j, o in enumerate(OBJECTIVES) if (o.temperature > 0) == smooth]

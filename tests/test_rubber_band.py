@@ -89,6 +89,18 @@ def test_empty_probes_have_the_shapes_of_the_traced_start(robot, rba, first_resu
     assert [(m.shape, m.dtype) for m in jax.tree.leaves(made)] == [(t.shape, t.dtype) for t in jax.tree.leaves(traced)]
 
 
+def test_other_objective_and_start_compile_nothing(robot, rba, first_result):
+    """The objective and Stage 2's start are traced rows of the batched kernels
+    (``_batch.RowSettings``): after a run, a rubber band of another metric, tie-breaker weight
+    and start compiles nothing for the same shapes (``compile_batch`` returns 0 s)."""
+    from jaxseq import _batch
+
+    other = dataclasses.replace(rba, objective=jaxseq.Objective("cspace", 0.01),
+                                orientation=OrientationSettings(start="current"))
+    for r in (rba, other):  # the same rubber band first: the shapes are the run's
+        assert _batch.compile_batch(robot, r, [first_result.prob], [first_result.initial_eps]) == 0.0, r
+
+
 def test_no_recompilation_after_first_sweep(robot, rba, tmp_path, first_result, caplog):
     """A new instance of the same shapes reuses every compiled function."""
     problem = _problem(tmp_path, 7)

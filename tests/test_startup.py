@@ -262,42 +262,54 @@ def test_compile_log_has_a_line_per_fresh_compilation(tmp_path, monkeypatch):
 
 
 def test_a_second_process_waits_for_the_compilation_under_way(tmp_path, monkeypatch):
-    """jaxseq._aot's compile lock: while a live process holds ``<key>.lock`` a caller waits, and
-    loads that process's entry once it is there (False: it does not compile); a lock whose
-    process is gone is taken over (True), and so is one past LOCK_WAIT_S; the holder's lock is
-    gone when it is done, whatever happened inside."""
-    import socket
+    """jaxseq._aot's compile lock (a ``flock`` of ``<key>.lock``): while another process holds it a
+    caller waits, and gets False (load, do not compile) once that process's entry is there; a
+    holder that hangs past LOCK_WAIT_S is given up on (False, no entry: compile on its own); a
+    holder that dies releases it (True); a failed compilation releases it too; an entry stored
+    just before the lock is had gives False."""
     import threading
 
     from jaxseq import _aot
 
     entry = tmp_path / "k.bin"
-    lock = entry.with_suffix(".lock")
-    other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    hold = ("import fcntl, os, sys, time; fd = os.open(sys.argv[1], os.O_RDWR | os.O_CREAT); "
+            "fcntl.flock(fd, fcntl.LOCK_EX); print('held', flush=True); time.sleep(60)")
+    other = subprocess.Popen([sys.executable, "-c", hold, str(entry.with_suffix(".lock"))], stdout=subprocess.PIPE,
+                             text=True)
     try:
-        lock.write_text(f"{socket.gethostname()} {other.pid}")
+        assert other.stdout.readline().strip() == "held"
         threading.Timer(0.5, lambda: entry.write_bytes(b"entry")).start()
         t0 = time.monotonic()
         with _aot._compile_lock(entry) as mine:
             assert mine is False and entry.is_file() and time.monotonic() - t0 >= 0.4
         entry.unlink()
-        lock.write_text(f"{socket.gethostname()} {other.pid}")
-        monkeypatch.setattr(_aot, "LOCK_WAIT_S", 0.3)  # the holder hangs: after that long its lock is stale
+        monkeypatch.setattr(_aot, "LOCK_WAIT_S", 0.3)  # the holder hangs: given up on
         t0 = time.monotonic()
         with _aot._compile_lock(entry) as mine:
-            assert mine is True and time.monotonic() - t0 >= 0.3 and str(other.pid) not in lock.read_text()
+            assert mine is False and not entry.exists() and time.monotonic() - t0 >= 0.3
         monkeypatch.undo()
-        lock.write_text(f"{socket.gethostname()} {other.pid}")
     finally:
         other.kill()
         other.wait()
-    # the holder is gone now: its lock is stale and taken over, and released after use
-    with _aot._compile_lock(entry) as mine:
-        assert mine is True and lock.read_text() == f"{socket.gethostname()} {__import__('os').getpid()}"
-    assert not lock.exists()
+    with _aot._compile_lock(entry) as mine:  # its process gone, the lock is free
+        assert mine is True
     try:
         with _aot._compile_lock(entry) as mine:
             raise KeyError("a failed compilation")
     except KeyError:
         pass
-    assert mine is True and not lock.exists()
+    with _aot._compile_lock(entry) as again:
+        assert mine is True and again is True
+    entry.write_bytes(b"entry")
+    with _aot._compile_lock(entry) as mine:
+        assert mine is False
+
+
+def test_a_host_value_and_a_default_device_array_key_alike():
+    """The stored key of an argument: a host value and an array on the default device key alike
+    (one executable serves both), another dtype or shape does not."""
+    from jaxseq import _aot
+
+    x = np.zeros((2, 3), np.float32)
+    assert _aot._aval(x) == _aot._aval(jax.device_put(x))
+    assert _aot._aval(x) != _aot._aval(x.astype(np.float64)) and _aot._aval(x) != _aot._aval(x[:1])

@@ -216,7 +216,8 @@ def layout(tree):
 
 def recording(*a):
     out = advance(*a)
-    seen.append(dict(prob=layout(a[5]), eps=layout(a[6]), state=layout(a[10]), result=layout(out)))
+    seen.append(dict(settings=layout(a[4]), prob=layout(a[5]), eps=layout(a[6]), state=layout(a[10]),
+                     result=layout(out)))
     return out
 
 advance, _batch.batched_advance = _batch.batched_advance, recording
@@ -249,8 +250,9 @@ def test_two_host_devices_same_finals(done, sweep_dir, tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     printed = json.loads(proc.stdout.strip().splitlines()[-1])
     two = printed["finals"]
-    # actually sharded: every problem-axis array of every Stage-2 call, its inputs and its
-    # result, is split along "problems" over both devices, 2 of the 4 problems on each
+    # actually sharded: every problem-axis array of every Stage-2 call, its inputs (the row
+    # settings too) and its result, is split along "problems" over both devices, 2 of the 4
+    # problems on each
     assert printed["layouts"], "no batched Stage-2 call recorded"
     for call in printed["layouts"]:
         for name, leaves in call.items():
