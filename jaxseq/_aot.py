@@ -39,6 +39,7 @@ emitters (:data:`ELEMENTAL_EMITTERS`).
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import functools
 import hashlib
 import inspect
@@ -245,6 +246,26 @@ class _Plain(Exception):
     """This call goes to the plain ``jax.jit``."""
 
 
+class NotStored(Exception):
+    """Under :func:`stored_only`: a kernel call whose executable the store lacks."""
+
+
+_STORED_ONLY = contextvars.ContextVar("jaxseq_aot_stored_only", default=False)
+
+
+@contextlib.contextmanager
+def stored_only():
+    """Kernel calls inside the block load their executables from the store (or find them in
+    this process) and raise :class:`NotStored` instead of compiling one the store lacks:
+    whether some work would compile can be asked at the cost of a load, not a compilation
+    (:func:`jaxseq._precompile.stored`)."""
+    token = _STORED_ONLY.set(True)
+    try:
+        yield
+    finally:
+        _STORED_ONLY.reset(token)
+
+
 _ALL: list = []  # every AotJit, for reset()
 _NO_KEY = object()  # memo value of calls that go to the plain jax.jit
 
@@ -277,6 +298,8 @@ class AotJit:
         top level; inside another trace without (jax refuses options on a nested jit, and the
         outer kernel is compiled with its own)."""
         if not any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves((args, kwargs))):
+            if _STORED_ONLY.get():  # a top-level call the store does not serve compiles
+                raise NotStored(f"{self._name}: not served by the store")
             if self._top is None:
                 self._top = jax.jit(self._fun, static_argnames=tuple(sorted(self._static)),
                                     compiler_options=self._options())
@@ -340,7 +363,14 @@ class AotJit:
             self._memo[memo_key] = _NO_KEY
             _stats["plain"] += 1
             return self._plain(*args, **kwargs)
-        compiled, out = self._first_call(store_dir() / f"{key}.bin", bound, pos, kw, _devices(leaves))
+        path = store_dir() / f"{key}.bin"
+        if _STORED_ONLY.get():
+            loaded = self._load(path, pos, kw, _devices(leaves))
+            if loaded is None:
+                raise NotStored(f"{self._name}: not in the store")
+            compiled, out = loaded
+        else:
+            compiled, out = self._first_call(path, bound, pos, kw, _devices(leaves))
         self._memo[memo_key] = compiled
         return out
 
@@ -411,15 +441,21 @@ class AotJit:
             out = loaded(*pos, **kw)
         except Exception:  # not serializable, or its reload does not run: this process only
             return compiled, compiled(*pos, **kw)
+        tmp = None
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp_")
             with os.fdopen(fd, "wb") as f:
                 pickle.dump((self._name, blob, in_tree, out_tree), f)
             os.replace(tmp, path)  # atomic: a concurrent reader sees the whole entry or none
+            tmp = None
             _stats["stored"] += 1
         except OSError:
             pass
+        finally:  # an error, or a signal that ends the process (SIGTERM, Ctrl-C) while writing
+            if tmp is not None:
+                with contextlib.suppress(OSError):
+                    os.unlink(tmp)
         return loaded, out
 
 

@@ -20,6 +20,7 @@ from ._buckets import bucket, pad_problem, with_rows
 from ._objective import improves
 from ._phases import Phases
 from ._pipeline import start
+from ._precompile import Helper
 from ._problem import Problem
 from ._result import Result
 from ._rubber_band import RBAState, RubberBand, Status
@@ -49,7 +50,8 @@ def _resolve(config, robot, rba, settings, collision):
 
 def optimize(problem: Problem, config=None, *, robot=None, rba: Optional[RubberBand] = None,
              settings: Optional[OptimizerSettings] = None, callback: Optional[Callable[[RBAState], None]] = None,
-             collision: Optional[CollisionSettings] = None, phases: Optional[Phases] = None) -> Result:
+             collision: Optional[CollisionSettings] = None, phases: Optional[Phases] = None,
+             precompile: bool = False) -> Result:
     """Run the pipeline on ``problem``.
 
     Hyper-parameters come from ``config`` (a loaded experiment file,
@@ -58,25 +60,37 @@ def optimize(problem: Problem, config=None, *, robot=None, rba: Optional[RubberB
     defaults).  ``callback(state)`` is called after every iteration of the rubber band
     (not of the sweeps after a polish).  ``phases``: a :class:`~jaxseq._phases.Phases`
     that times (and, when it prints, announces) each phase; the result's
-    :attr:`Result.phases` holds them either way.
+    :attr:`Result.phases` holds them either way.  ``precompile``: a helper process compiles
+    the rubber band's kernels while the start is computed, when the store lacks them
+    (:mod:`jaxseq._precompile`; ``jaxseq run`` does this).
     """
     phases = phases if phases is not None else Phases()
     first_phase = len(phases.parts)  # a shared Phases (``--compare``) holds the other run's phases too
     robot, settings, rba, collision = _resolve(config, robot, rba, settings, collision)
-    st = start(robot, problem, rba, settings, collision, phases)
-    order, prob, eps0 = st.order, st.prob, st.eps0
-    n = len(order)
-
-    compile_time = 0.0
     iterate = rba.max_iterations > 0
     timed = phases if iterate else lambda *a: contextlib.nullcontext()  # `jaxseq init`: no such phases
-    with timed("compile", "(the rubber band's Stage-1 step and metrics; XLA)"):
-        # the rubber band runs on the task count rounded up to a bucket, so its kernels are
-        # shared by instances of other sizes (jaxseq._buckets); padded tasks weigh zero
-        prob_b, eps0_b = pad_problem(prob, eps0, bucket(n), int(prob.tasks.coeffs.shape[1]))
-        # a single run is a batch of one (RubberBand.run): its kernels compiled outside the timed loop
-        if iterate:
-            compile_time = compile_batch(robot, rba, [prob_b], [eps0_b], devices=jax.devices()[:1])
+    helper = None
+    if precompile and Helper.possible(rba):
+        with phases("precompile", "(the rubber band's kernels: loaded if stored, else compiled by a helper "
+                                  "process meanwhile)"):
+            helper = Helper.start(robot, problem, rba, collision)
+    compile_time = 0.0
+    try:
+        st = start(robot, problem, rba, settings, collision, phases)
+        order, prob, eps0 = st.order, st.prob, st.eps0
+        n = len(order)
+        with timed("compile", "(the rubber band's Stage-1 step and metrics; XLA" +
+                   ("; waits for the helper's)" if helper is not None else ")")):
+            # the rubber band runs on the task count rounded up to a bucket, so its kernels are
+            # shared by instances of other sizes (jaxseq._buckets); padded tasks weigh zero
+            prob_b, eps0_b = pad_problem(prob, eps0, bucket(n), int(prob.tasks.coeffs.shape[1]))
+            # a single run is a batch of one (RubberBand.run): its kernels compiled outside the timed
+            # loop; a kernel the helper is compiling is waited for and loaded (jaxseq._aot's lock)
+            if iterate:
+                compile_time = compile_batch(robot, rba, [prob_b], [eps0_b], devices=jax.devices()[:1])
+    finally:
+        if helper is not None:
+            helper.close()
 
     with timed("rubber band", _iterations_detail(rba.max_iterations)):
         run_state = rba.run(robot, prob_b, eps0_b, callback=callback)

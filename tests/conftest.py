@@ -1,5 +1,7 @@
 """Tests run in float64 with strict dtype promotion: precision is the point here."""
 
+import os
+
 import jax
 import pytest
 
@@ -10,7 +12,7 @@ jax.config.update("jax_numpy_dtype_promotion", "strict")
 # workers, one file at a time each) hands out files in collection order, so these start
 # at once and the many short files fill the other worker instead of trailing behind them.
 LONGEST_FIRST = ("test_batch_float32.py", "test_sweep.py", "test_cli.py", "test_rubber_band.py",
-                 "test_fidelity.py", "test_distributed.py", "test_pipelines.py", "test_api.py")
+                 "test_fidelity.py", "test_distributed.py", "test_pipelines.py", "test_api.py", "test_precompile.py")
 
 
 @pytest.fixture(scope="session")
@@ -29,6 +31,9 @@ def pytest_configure(config):
     from jaxseq.app._cache import setup_compile_cache
 
     setup_compile_cache()
+    # no helper process per `jaxseq run` (jaxseq._precompile): the suite's two workers keep both
+    # cores busy, so a helper would only add its import; tests/test_precompile.py turns it on
+    os.environ.setdefault("JAXSEQ_PRECOMPILE", "0")
 
 
 def pytest_collection_modifyitems(items):

@@ -313,3 +313,48 @@ def test_a_host_value_and_a_default_device_array_key_alike():
     x = np.zeros((2, 3), np.float32)
     assert _aot._aval(x) == _aot._aval(jax.device_put(x))
     assert _aot._aval(x) != _aot._aval(x.astype(np.float64)) and _aot._aval(x) != _aot._aval(x[:1])
+
+
+def test_stored_only_loads_or_raises_without_compiling(tmp_path, monkeypatch):
+    """``_aot.stored_only()``: a call the store lacks raises NotStored and compiles nothing (no
+    log line, no entry); a stored one loads and runs; outside the block the call compiles."""
+    import json
+
+    import pytest
+
+    from jaxseq import _aot
+
+    log = tmp_path / "compiles.jsonl"
+    monkeypatch.setenv("JAXSEQ_AOT_LOG", str(log))
+    monkeypatch.setattr(_aot, "_STORE", [tmp_path / "store"])
+    f = _aot.jit(lambda x: x * 3 + 1)
+    x = jnp.arange(4.0)
+    with _aot.stored_only(), pytest.raises(_aot.NotStored):
+        f(x)
+    assert not log.exists() and not list(tmp_path.glob("store/*.bin"))
+    np.testing.assert_array_equal(f(x), np.arange(4.0) * 3 + 1)  # compiled and stored
+    f._memo.clear()
+    with _aot.stored_only():
+        np.testing.assert_array_equal(f(x), np.arange(4.0) * 3 + 1)  # loaded
+    assert [json.loads(s)["avals"] for s in log.read_text().splitlines()] == [["float64[4]"]]
+
+
+def test_an_entry_interrupted_while_written_leaves_no_partial_file(tmp_path, monkeypatch):
+    """A signal that ends the process while an entry is written (Ctrl-C, a helper's SIGTERM)
+    leaves neither a partial entry nor its temporary file."""
+    import pickle
+
+    import pytest
+
+    from jaxseq import _aot
+
+    monkeypatch.setattr(_aot, "_STORE", [tmp_path])
+    f = _aot.jit(lambda x: x - 2)
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(pickle, "dump", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        f(jnp.arange(3.0))
+    assert list(tmp_path.iterdir()) == [] or all(p.suffix == ".lock" for p in tmp_path.iterdir())

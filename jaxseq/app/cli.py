@@ -102,7 +102,8 @@ def _run_one(cfg, robot, problem, settings, out, phases, engine="jax"):
         res = optimize_reference(problem, robot=robot, rba=rba, settings=settings, collision=cfg.collision,
                                  ik_config=cfg.ik_config(), callback=callback, phases=phases)
     else:
-        res = optimize(problem, cfg, robot=robot, rba=rba, settings=settings, callback=callback, phases=phases)
+        res = optimize(problem, cfg, robot=robot, rba=rba, settings=settings, callback=callback, phases=phases,
+                       precompile=True)
     _print_deviations(res)
     title = f"{problem.name}: min {res.objective.describe()} ({settings.pipeline} pipeline" + (
         ", jaxseq.reference)" if engine == "reference" else ")")
