@@ -110,6 +110,9 @@ def test_helper_compiles_what_the_run_then_loads(robot, rubber_band, tmp_path, e
     log = tmp_path / "compiles.jsonl"
     monkeypatch.setenv("JAXSEQ_AOT_LOG", str(log))
     monkeypatch.setenv("JAXSEQ_PRECOMPILE", "1")
+    # the run's priority: this test waits for the helper while the suite's other worker (XLA on
+    # both cores at times) would leave a niced helper a tenth of a core
+    monkeypatch.setenv("JAXSEQ_PRECOMPILE_NICE", "0")
     # collision off: test_fidelity.py's float64 cells' kernels (those of the suite's store are not used here)
     problem = jaxseq.load_problem(write_instance(tmp_path / "r0.json", random_instance(0)))
     coll = jaxseq.CollisionSettings(enabled=False)
