@@ -113,13 +113,15 @@ class Helper:
         return cls(proc, path)
 
     def close(self) -> None:
-        """End the helper (SIGTERM: it stops at once; an entry it was writing is left out
-        whole, :meth:`jaxseq._aot.AotJit._compile_and_store`) and remove its arguments' file."""
+        """End the helper and remove its arguments' file.  SIGTERM first: in Python code it
+        stops at once (an entry it was writing is removed whole,
+        :meth:`jaxseq._aot.AotJit._compile_and_store`); inside XLA, where the signal waits for
+        the compilation to end, SIGKILL after :data:`CLOSE_WAIT_S` (its lock goes with it)."""
         try:
             if self.proc.poll() is None:
                 self.proc.terminate()
                 try:
-                    self.proc.wait(timeout=5)
+                    self.proc.wait(timeout=CLOSE_WAIT_S)
                 except subprocess.TimeoutExpired:
                     self.proc.kill()
                     self.proc.wait()
@@ -135,6 +137,8 @@ class Helper:
     def __exit__(self, *exc):
         self.close()
 
+
+CLOSE_WAIT_S = 1.0  # Helper.close: from SIGTERM to SIGKILL
 
 # The helper's niceness (``JAXSEQ_PRECOMPILE_NICE``, 0: the run's).  Against a busy process
 # of niceness 0 on its core it gets about a tenth of that core; on an idle core all of it.

@@ -26,7 +26,7 @@ from test_pipelines import _compare_config
 
 # the helper's kernels on this 2-core machine: ~30 s of compilation, its import ~5 s
 HELPER_TIMEOUT_S = 900
-CLOSE_S = 10  # Helper.close: SIGTERM, then at most 5 s before SIGKILL
+CLOSE_S = 5  # Helper.close: SIGTERM, then SIGKILL after CLOSE_WAIT_S (1 s); the rest is slack for load
 
 
 def _avals(tree):
