@@ -49,6 +49,7 @@ import pickle
 import re
 import sys
 import tempfile
+import threading
 import time
 from typing import Any, Callable, Optional
 
@@ -252,6 +253,10 @@ class NotStored(Exception):
 
 _STORED_ONLY = contextvars.ContextVar("jaxseq_aot_stored_only", default=False)
 
+# Held while an entry is written: a thread that ends the process at once (os._exit, the
+# precompile helper's) takes it first, so that no partial temporary file is left in the store.
+WRITING = threading.Lock()
+
 
 @contextlib.contextmanager
 def stored_only():
@@ -443,20 +448,22 @@ class AotJit:
             return compiled, compiled(*pos, **kw)
         tmp = None
         try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp_")
-            with os.fdopen(fd, "wb") as f:
-                pickle.dump((self._name, blob, in_tree, out_tree), f)
-            os.replace(tmp, path)  # atomic: a concurrent reader sees the whole entry or none
-            tmp = None
+            with WRITING:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp_")
+                with os.fdopen(fd, "wb") as f:
+                    pickle.dump((self._name, blob, in_tree, out_tree), f)
+                os.replace(tmp, path)  # atomic: a concurrent reader sees the whole entry or none
+                tmp = None
             _stats["stored"] += 1
         except OSError:
             pass
-        finally:  # an error, or a signal that ends the process (SIGTERM, Ctrl-C) while writing
+        finally:  # an error, or Ctrl-C, while writing
             if tmp is not None:
                 with contextlib.suppress(OSError):
                     os.unlink(tmp)
         return loaded, out
+
 
 
 # A process that finds another compiling the same key waits for its entry instead of compiling it

@@ -8,6 +8,9 @@ of accepts, halvings and roll-backs is the one it takes alone: checked on every 
 and with the collision check off and on (:data:`SETTINGS`), in two batches of four: first
 beside a smaller instance (its tasks padded), second beside another window of its own instance.
 
+The same process checks that ``jaxseq run``'s helper (:mod:`jaxseq._precompile`) makes its
+stand-ins in the shapes of this float32 start.
+
 float32 (the product's dtype) needs a process of its own: this suite runs in float64
 (``conftest.py``) and x64 is process-wide.  The instances are the sweep tests' (4 and
 3 tasks); few iterations keep the compiles the test's cost: the metric is a traced row of
@@ -36,6 +39,8 @@ import jax, jax.numpy as jnp
 import jaxseq
 from jaxseq._batch import run_batch
 from jaxseq import OptimizerSettings, start
+from jaxseq._buckets import bucket, pad_problem
+from jaxseq._precompile import template
 
 assert not jax.config.jax_enable_x64
 d, n_iter, settings_ = sys.argv[1], int(sys.argv[2]), json.loads(sys.argv[3])
@@ -53,11 +58,16 @@ for metric, enabled in settings_:
     alone = jaxseq.optimize(cell, robot=robot, rba=rba, settings=settings, collision=coll)
     assert alone.final_eps.k.dtype == jnp.float32
     starts = {id(p): start(robot, p, rba, settings, coll) for p in [cell] + mates}
+    # jaxseq run's helper compiles from stand-ins (jaxseq._precompile): the shapes of this start, in float32 too
+    st = starts[id(cell)]
+    padded = pad_problem(st.prob, st.eps0, bucket(len(st.order)), int(st.prob.tasks.coeffs.shape[1]))
+    avals = lambda t: jax.tree.map(lambda a: (a.shape, str(a.dtype), bool(getattr(a, "weak_type", False))), t)
+    template_ok = avals(template(robot, cell, rba, coll)) == avals(padded)
     runs = []
     for batch, row in (([cell, mates[0], mates[2], mates[1]], 0), ([mates[1], cell, mates[0], mates[2]], 1)):
         states = run_batch(robot, rba, [starts[id(p)].prob for p in batch], [starts[id(p)].eps0 for p in batch])
         runs.append([[h.objective, h.tspace, h.cspace, h.time] for h in states[row].history])
-    out.append(dict(metric=metric, collision=enabled, status=alone.status.value,
+    out.append(dict(metric=metric, collision=enabled, status=alone.status.value, template=template_ok,
                     alone=[[h.objective, h.tspace, h.cspace, h.time] for h in alone.history], batches=runs))
 print(json.dumps(out))
 """
@@ -70,7 +80,7 @@ def test_cell_ends_where_it_ends_alone(tmp_path):
     assert [[c["metric"], c["collision"]] for c in cases] == [list(x) for x in SETTINGS]
     for c in cases:
         alone = np.array(c["alone"])
-        assert c["status"] == "max_iterations" and alone.shape == (N_ITER + 1, 4), c
+        assert c["status"] == "max_iterations" and alone.shape == (N_ITER + 1, 4) and c["template"], c
         assert np.all(np.diff(alone[:, 0]) <= 0), c  # the cost of record never rises
         for hist in c["batches"]:
             # every booked iteration, not only the final one: the same path, step by step

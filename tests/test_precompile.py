@@ -9,6 +9,9 @@ into a store of its own: what the helper is for.
 
 import json
 import os
+import pickle
+import subprocess
+import sys
 import time
 
 import jax
@@ -26,7 +29,7 @@ from test_pipelines import _compare_config
 
 # the helper's kernels on this 2-core machine: ~30 s of compilation, its import ~5 s
 HELPER_TIMEOUT_S = 900
-CLOSE_S = 5  # Helper.close: SIGTERM, then SIGKILL after CLOSE_WAIT_S (1 s); the rest is slack for load
+CLOSE_S = 5  # a helper at work ends within milliseconds of the end of its stdin; the rest is slack for load
 
 
 def _avals(tree):
@@ -80,9 +83,12 @@ def test_stored_loads_or_says_no_without_compiling(robot, rubber_band, tmp_path,
     compile_rubber_band(robot, rubber_band, prob, eps)  # the suite's store: test_rubber_band.py's kernels
     for f in _aot._ALL:
         f._memo.clear()  # as a fresh process: from the store
+    log = tmp_path / "compiles.jsonl"
+    monkeypatch.setenv("JAXSEQ_AOT_LOG", str(log))
     assert stored(robot, rubber_band, prob, eps)
     n0 = compilations()
     assert compile_rubber_band(robot, rubber_band, prob, eps) == 0.0 and compilations() == n0
+    assert not log.exists()  # neither stored() nor the compile step after it compiled a kernel
 
 
 def test_no_helper_where_none_is_needed(robot, rubber_band, tmp_path, monkeypatch):
@@ -117,10 +123,9 @@ def test_helper_compiles_what_the_run_then_loads(robot, rubber_band, tmp_path, e
     problem = jaxseq.load_problem(write_instance(tmp_path / "r0.json", random_instance(0)))
     coll = jaxseq.CollisionSettings(enabled=False)
     helper = Helper.start(robot, problem, rubber_band, coll)
-    assert helper is not None and os.path.isfile(helper.path)
-    assert helper.proc.wait(timeout=HELPER_TIMEOUT_S) == 0
+    assert helper is not None
+    assert helper.proc.wait(timeout=HELPER_TIMEOUT_S) == 0  # it ends when its work is done
     helper.close()
-    assert not os.path.exists(helper.path)
     lines = [json.loads(s) for s in log.read_text().splitlines()]
     assert lines and {d["pid"] for d in lines} == {helper.proc.pid}
     names = [d["name"] for d in lines]
@@ -130,22 +135,81 @@ def test_helper_compiles_what_the_run_then_loads(robot, rubber_band, tmp_path, e
     prob, eps = template(robot, problem, rubber_band, coll)
     assert stored(robot, rubber_band, prob, eps) and compile_rubber_band(robot, rubber_band, prob, eps) == 0.0
     assert compilations() == n0 and len(log.read_text().splitlines()) == len(lines)
-    # closed while it works: the other collision setting, not stored yet
+    # closed while it compiles (the other collision setting, not stored yet): once its first new
+    # lock file shows it at work, inside XLA or its tracing
+    locks = set(empty_store.glob("*.lock"))
     other = Helper.start(robot, problem, rubber_band, jaxseq.CollisionSettings())
     assert other is not None
-    time.sleep(1.0)
+    t0 = time.perf_counter()
+    while set(empty_store.glob("*.lock")) == locks:
+        assert other.proc.poll() is None and time.perf_counter() - t0 < HELPER_TIMEOUT_S
+        time.sleep(0.05)
+    time.sleep(0.5)
     t0 = time.perf_counter()
     other.close()
-    assert time.perf_counter() - t0 < CLOSE_S and other.proc.returncode is not None
-    assert not os.path.exists(other.path) and not list(empty_store.glob(".tmp_*"))
+    assert time.perf_counter() - t0 < CLOSE_S and other.proc.returncode == 0  # ended by itself, not killed
+    assert not list(empty_store.glob(".tmp_*"))
+
+
+def test_a_helper_ends_with_its_run(robot, rubber_band, tmp_path):
+    """A run that dies without closing its helper (killed, out of memory) ends it all the same,
+    at work as it is: the helper reads the end of its stdin."""
+    code = f"""
+import jax, pickle, sys, time
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_numpy_dtype_promotion", "strict")
+from jaxseq import _aot
+from jaxseq._precompile import Helper
+_aot._STORE[:] = [__import__("pathlib").Path({str(tmp_path / "store")!r})]
+robot, problem, rba = pickle.load(open({str(tmp_path / "args.pkl")!r}, "rb"))
+h = Helper.start(robot, problem, rba, None)
+t0 = time.time()
+while not list(_aot._STORE[0].glob("*.lock")) and time.time() - t0 < {HELPER_TIMEOUT_S}:
+    time.sleep(0.05)  # until the helper is at work
+print(h.proc.pid, flush=True)
+time.sleep(600)
+"""
+    problem = jaxseq.load_problem(write_instance(tmp_path / "r0.json", random_instance(0)))
+    with open(tmp_path / "args.pkl", "wb") as f:
+        pickle.dump((robot, problem, rubber_band), f)
+    run = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True,
+                           env={**os.environ, "JAXSEQ_PRECOMPILE": "1"})
+    try:
+        pid = int(run.stdout.readline())
+        run.kill()  # SIGKILL: no finally, no atexit
+        run.wait()
+        t0 = time.perf_counter()
+        while _alive(pid):
+            assert time.perf_counter() - t0 < CLOSE_S, "the helper outlived its run"
+            time.sleep(0.05)
+    finally:
+        run.kill()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    with open(f"/proc/{pid}/stat") as f:  # a zombie (ended, its parent gone to init) is not alive
+        return f.read().split(")")[-1].split()[0] != "Z"
 
 
 def test_optimize_with_precompile(robot, rubber_band, tmp_path, monkeypatch):
-    """``optimize(precompile=True)`` (what ``jaxseq run`` does): its phase, then the run as
-    without it, to the bit (the same executables)."""
+    """``optimize(precompile=True)`` (what ``jaxseq run`` does) with a helper at work (made to
+    start although the suite's store holds the kernels: it loads them), ended by the run's
+    compile step: its phase, then the run as without it, to the bit (the same executables)."""
+    import jaxseq._precompile as pre
+
     monkeypatch.setenv("JAXSEQ_PRECOMPILE", "1")
+    monkeypatch.setenv("JAXSEQ_PRECOMPILE_NICE", "0")
+    monkeypatch.setattr(pre, "stored", lambda *a: False)
+    helpers = []
+    start = pre.Helper.start.__func__
+    monkeypatch.setattr(pre.Helper, "start", classmethod(lambda cls, *a: helpers.append(start(cls, *a)) or helpers[-1]))
     problem = jaxseq.load_problem(write_instance(tmp_path / "r0.json", random_instance(0)))
     a = jaxseq.optimize(problem, robot=robot, rba=rubber_band, precompile=True)
+    assert len(helpers) == 1 and helpers[0] is not None and helpers[0].proc.returncode is not None
     b = jaxseq.optimize(problem, robot=robot, rba=rubber_band)
     assert [n for n, _ in a.phases] == ["precompile", "initial solution", "compile", "rubber band"]
     assert [n for n, _ in b.phases] == ["initial solution", "compile", "rubber band"]

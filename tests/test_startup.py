@@ -340,7 +340,7 @@ def test_stored_only_loads_or_raises_without_compiling(tmp_path, monkeypatch):
 
 
 def test_an_entry_interrupted_while_written_leaves_no_partial_file(tmp_path, monkeypatch):
-    """A signal that ends the process while an entry is written (Ctrl-C, a helper's SIGTERM)
+    """An interruption while an entry is written (Ctrl-C, an error)
     leaves neither a partial entry nor its temporary file."""
     import pickle
 
