@@ -108,7 +108,8 @@ class Helper:
             return None
         # the settings the stored keys hold (jaxseq._aot.environment) and the cache folder
         config = {k: getattr(jax.config, k) for k in _aot._CONFIG + _CACHE_CONFIG}
-        nice = int(os.environ.get("JAXSEQ_PRECOMPILE_NICE", str(NICE)))
+        nice = os.environ.get("JAXSEQ_PRECOMPILE_NICE", str(NICE))
+        nice = int(nice) if nice.strip().lstrip("-").isdigit() else NICE  # a speed-up's knob: never an error
         # this jaxseq, wherever it was imported from; niced before anything is imported (the
         # import is seconds of CPU, and threads keep the niceness of the one that made them)
         root = str(pathlib.Path(__file__).resolve().parents[1])
