@@ -126,6 +126,14 @@ def on_task_rows(f, n: int, *trees):
     return out if nb == n else with_rows(out, n)
 
 
+def pad_to_bucket(prob: "ProblemArrays", eps: "EntryPoints"):
+    """``(prob, eps)`` padded to their task count's bucket and their own piece count
+    (:func:`pad_problem`): the shapes a single run's rubber band and polish run on.  Always
+    made again on the host, even at a bucket's count, so that every caller's arrays are of one
+    kind and one stored executable serves them (the precompile helper's stand-ins too)."""
+    return pad_problem(prob, eps, bucket(int(eps.q.shape[0])), int(prob.tasks.coeffs.shape[1]))
+
+
 def on_task_bucket(prob: "ProblemArrays", eps: "EntryPoints"):
     """``(prob, eps)`` with their task rows padded to their bucket (:func:`pad_problem`; as
     they are when they already have a bucket's rows), for the kernels in which padded tasks

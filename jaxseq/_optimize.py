@@ -13,14 +13,11 @@ import contextlib
 import dataclasses
 from typing import Callable, Optional
 
-import jax
-
-from ._batch import compile_batch
-from ._buckets import bucket, pad_problem, with_rows
+from ._buckets import bucket, pad_to_bucket, with_rows
 from ._objective import improves
 from ._phases import Phases
 from ._pipeline import start
-from ._precompile import Helper
+from ._precompile import Helper, compile_rubber_band
 from ._problem import Problem
 from ._result import Result
 from ._rubber_band import RBAState, RubberBand, Status
@@ -83,11 +80,11 @@ def optimize(problem: Problem, config=None, *, robot=None, rba: Optional[RubberB
                    ("; waits for the helper's)" if helper is not None else ")")):
             # the rubber band runs on the task count rounded up to a bucket, so its kernels are
             # shared by instances of other sizes (jaxseq._buckets); padded tasks weigh zero
-            prob_b, eps0_b = pad_problem(prob, eps0, bucket(n), int(prob.tasks.coeffs.shape[1]))
+            prob_b, eps0_b = pad_to_bucket(prob, eps0)
             # a single run is a batch of one (RubberBand.run): its kernels compiled outside the timed
             # loop; a kernel the helper is compiling is waited for and loaded (jaxseq._aot's lock)
             if iterate:
-                compile_time = compile_batch(robot, rba, [prob_b], [eps0_b], devices=jax.devices()[:1])
+                compile_time = compile_rubber_band(robot, rba, prob_b, eps0_b)
     finally:
         if helper is not None:
             helper.close()

@@ -45,7 +45,7 @@ import numpy as np
 import optax
 
 from . import _aot, _ik
-from ._buckets import bucket, pad_problem, with_rows
+from ._buckets import pad_to_bucket, with_rows
 from ._configuration import base_config
 from ._collision import robot_collision_free
 from ._contour import frame_terms, gather_pieces
@@ -334,7 +334,7 @@ def polish(robot, prob: ProblemArrays, eps: EntryPoints, objective: Objective, i
     # the kernels run on the task count rounded up to a bucket, so one compilation serves every
     # instance of the bucket: padded tasks weigh zero, so their gradient is zero and they never
     # move, and the tour costs are exactly the unpadded ones (jaxseq._entry_points.ordered_sum)
-    prob, eps = pad_problem(prob, eps, bucket(n), int(prob.tasks.coeffs.shape[1]))
+    prob, eps = pad_to_bucket(prob, eps)
     window = prob.tasks.window
     cost_in = float(tour_objective(exact, prob, eps))
     # only these fields shape the compiled kernels: one compilation serves every other setting

@@ -38,7 +38,7 @@ import numpy as np
 from . import _aot
 from ._arrays import problem_arrays
 from ._batch import compile_batch
-from ._buckets import bucket, device_array, pad_problem
+from ._buckets import device_array, pad_to_bucket
 from ._configuration import base_config
 from ._entry_points import EntryPoints
 
@@ -56,12 +56,13 @@ def template(robot, problem, rba, collision=None):
     zeros = lambda *shape, dt=dtype: device_array(np.zeros(shape, dt))  # noqa: E731
     eps = EntryPoints(zeros(n), zeros(n, 3), zeros(n, 6), zeros(n, 3), zeros(n, k_base, 6),
                       zeros(n, k_base, dt=bool))
-    return pad_problem(prob, eps, bucket(n), int(prob.tasks.coeffs.shape[1]))
+    return pad_to_bucket(prob, eps)
 
 
 def compile_rubber_band(robot, rba, prob, eps) -> float:
     """Compile (or load) the rubber band's kernels for the single run on ``(prob, eps)``
-    (:func:`template`'s) on the default device; the seconds spent (:func:`compile_batch`'s)."""
+    (:func:`template`'s, or the run's own: :func:`jaxseq.optimize` calls this too) on the
+    default device; the seconds spent (:func:`compile_batch`'s)."""
     return compile_batch(robot, rba, [prob], [eps], devices=jax.devices()[:1])
 
 
