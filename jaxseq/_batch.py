@@ -61,7 +61,8 @@ from ._configuration import zero_choice
 from ._entry_points import EntryPoints, ProblemArrays
 from ._objective import ObjectiveArrays, exact_costs
 from ._phases import compilations, compile_excess
-from ._orientation import OrientationSettings, OrientationState, orientation_done, orientation_result, orientation_run
+from ._orientation import (STARTS, OrientationSettings, OrientationState, orientation_done, orientation_result,
+                           orientation_run)
 from ._position import (ACCEPT, CONTINUE, Probes, accept_probe, decide, probe_evaluations, probe_setup, probes_step,
                         start_probes)
 from ._rubber_band import HistoryRow, RBAState, RubberBand, Status
@@ -141,8 +142,8 @@ class RowSettings(NamedTuple):
 def row_settings(rba: RubberBand, P: int, dtype) -> RowSettings:
     """``rba``'s objective and Stage-2 start for ``P`` rows (NumPy; ``dtype`` the problems')."""
     start = rba.orientation.start
-    if start not in ("middle", "current"):
-        raise ValueError(f"orientation.start: expected 'middle' or 'current', got {start!r}")
+    if start not in STARTS:
+        raise ValueError(f"orientation.start: expected one of {STARTS}, got {start!r}")
     return RowSettings(rba.objective.arrays(dtype, (P,)), np.full(P, start == "middle"))
 
 

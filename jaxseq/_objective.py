@@ -92,13 +92,19 @@ class Objective(NamedTuple):
             s += f" (log-sum-exp, T = {self.temperature:g} s)"
         return s
 
+    def check(self) -> "Objective":
+        """Raise a one-line ``ValueError`` for an unknown metric or a negative weight or
+        temperature; return self."""
+        if self.metric not in _metrics.METRICS:
+            raise ValueError(f"metric: expected one of {_metrics.METRICS}, got {self.metric!r}")
+        if not (self.temperature >= 0 and self.cspace_weight >= 0):
+            raise ValueError("objective: cspace_weight and temperature must be >= 0, "
+                             f"got {self.cspace_weight!r}, {self.temperature!r}")
+        return self
+
     def pair_cost(self, prob):
         """``f(q_from, q_to, p_from, p_to) -> (*b)`` with the problem's speed limits."""
-        metric, w, temp = self.metric, self.cspace_weight, self.temperature
-        if metric not in _metrics.METRICS:
-            raise ValueError(f"metric: expected one of {_metrics.METRICS}, got {metric!r}")
-        if not (temp >= 0 and w >= 0):
-            raise ValueError(f"objective: cspace_weight and temperature must be >= 0, got {w!r}, {temp!r}")
+        metric, w, temp = self.check()
         smooth = temp > 0
 
         def f(q_from, q_to, p_from, p_to):
@@ -119,7 +125,7 @@ class Objective(NamedTuple):
     def arrays(self, dtype, shape=()) -> "ObjectiveArrays":
         """This objective as :class:`ObjectiveArrays` of ``shape`` (NumPy; ``dtype`` the
         problems' float dtype), the form the rubber band's batched kernels take."""
-        self.pair_cost(None)  # its checks: a bad metric or weight fails here, on the host
+        self.check()  # a bad metric or weight fails here, on the host
         return ObjectiveArrays(np.full(shape, _metrics.METRICS.index(self.metric), np.int32),
                                np.full(shape, self.cspace_weight, dtype), np.full(shape, self.temperature, dtype),
                                smooth=self.temperature > 0)

@@ -43,6 +43,10 @@ _AXIS = np.array([0, 0, 1, 1, 2, 2])
 WINDOW_ATOL = 1e-5
 
 
+# Where Stage 2 starts: the window's "middle" (the paper) or the entry point's "current" angles
+STARTS = ("middle", "current")
+
+
 class OrientationSettings(NamedTuple):
     """Static hyper-parameters of Stage 2."""
 

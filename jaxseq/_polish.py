@@ -57,7 +57,8 @@ from ._phases import compilations, compile_excess
 
 
 class PolishSettings(NamedTuple):
-    """Static hyper-parameters of the gradient polish."""
+    """Hyper-parameters of the gradient polish (host values; the kernels are compiled per
+    ``temperature`` and ``steps_per_check``, the learning rate is their argument)."""
 
     temperature: float = 0.005  # s: log-sum-exp temperature of the smooth time
     learning_rate: float = 0.003  # adam step in z units (k, angle / window width)
@@ -208,8 +209,10 @@ class _Carry(NamedTuple):
     best_q: jax.Array  # (R, n, 6)
 
 
-def _optimizer(settings: PolishSettings):
-    return optax.adam(settings.learning_rate)
+def _optimizer(learning_rate):
+    """Adam at ``learning_rate`` (z units; a traced scalar in :func:`_polish_chunk`, so that one
+    kernel serves every step size: the state's layout does not depend on it)."""
+    return optax.adam(learning_rate)
 
 
 def _tour(prob, eps, k, abc, q, p):
@@ -236,10 +239,10 @@ def _one_cost(robot, ik_config, smooth: Objective, exact: Objective, prob, eps, 
     return cost, (q_s, jax.lax.stop_gradient(exact_cost), valid)
 
 
-@functools.partial(_aot.jit, static_argnames=("robot", "ik_config", "smooth", "exact", "settings"))
-def _polish_chunk(robot, ik_config, smooth, exact, settings: PolishSettings, prob, eps, carry: _Carry):
-    """``settings.steps_per_check`` adam steps on every restart at once."""
-    opt = _optimizer(settings)
+@functools.partial(_aot.jit, static_argnames=("robot", "ik_config", "smooth", "exact", "steps"))
+def _polish_chunk(robot, ik_config, smooth, exact, steps: int, prob, eps, carry: _Carry, learning_rate):
+    """``steps`` adam steps of ``learning_rate`` (scalar array, z units) on every restart at once."""
+    opt = _optimizer(learning_rate)
     window = prob.tasks.window
 
     def total(z, q_warm):
@@ -262,7 +265,7 @@ def _polish_chunk(robot, ik_config, smooth, exact, settings: PolishSettings, pro
         q_next = jnp.where(valid[:, None, None], q, jnp.where(has_best, best_q, q))
         return _Carry(z, q_next, opt_state, best_cost, best_z, best_q), None
 
-    carry, _ = jax.lax.scan(step, carry, None, length=settings.steps_per_check)
+    carry, _ = jax.lax.scan(step, carry, None, length=steps)
     return carry
 
 
@@ -277,8 +280,8 @@ def _noise(settings: PolishSettings, n: int, n_real: int) -> np.ndarray:
     return noise
 
 
-@functools.partial(_aot.jit, static_argnames=("settings",))
-def _start_carry(settings: PolishSettings, window, k, abc, q0, noise) -> _Carry:
+@_aot.jit
+def _start_carry(window, k, abc, q0, noise) -> _Carry:
     """The first carry: restart 0 the input ``z`` of ``k (n,)``, ``abc (n, 3)``, restarts
     1.. perturbed by ``noise (R, n, 4)`` and projected, every one warm-started at ``q0
     (n, 6)``, the optax state initialised.  One kernel: as eager jnp ops these were a
@@ -287,7 +290,7 @@ def _start_carry(settings: PolishSettings, window, k, abc, q0, noise) -> _Carry:
     z = project(window, z0[None] + noise.astype(z0.dtype))
     q = jnp.broadcast_to(q0, (noise.shape[0],) + q0.shape)
     with jax.numpy_dtype_promotion("standard"):
-        opt_state = _optimizer(settings).init(z)
+        opt_state = _optimizer(1.0).init(z)  # the state's layout is the same for every step size
     return _Carry(z, q, opt_state, jnp.full((noise.shape[0],), jnp.inf, k.dtype), z, q)
 
 
@@ -337,16 +340,17 @@ def polish(robot, prob: ProblemArrays, eps: EntryPoints, objective: Objective, i
     prob, eps = pad_to_bucket(prob, eps)
     window = prob.tasks.window
     cost_in = float(tour_objective(exact, prob, eps))
-    # only these fields shape the compiled kernels: one compilation serves every other setting
-    chunk_key = PolishSettings(settings.temperature, settings.learning_rate, settings.steps_per_check)
-    carry = _start_carry(chunk_key, window, eps.k, eps.abc, eps.q,
-                         _noise(settings, int(eps.k.shape[0]), n).astype(eps.k.dtype))
+    # of the settings only the temperature (in `smooth`) and steps_per_check shape the compiled
+    # kernels: the learning rate is an argument, and the rest is the host loop's
+    lr = jnp.asarray(settings.learning_rate, eps.k.dtype)
+    carry = _start_carry(window, eps.k, eps.abc, eps.q, _noise(settings, int(eps.k.shape[0]), n).astype(eps.k.dtype))
     steps, best_prev = 0, np.inf
     chunk_s = []  # wall of every chunk: the first one's excess over the second is compilation
     n_compiled = compilations()
     while steps < settings.max_steps:
         tc = time.perf_counter()
-        carry = jax.block_until_ready(_polish_chunk(robot, ik_config, smooth, exact, chunk_key, prob, eps, carry))
+        carry = jax.block_until_ready(_polish_chunk(robot, ik_config, smooth, exact, settings.steps_per_check, prob,
+                                                    eps, carry, lr))
         chunk_s.append(time.perf_counter() - tc)
         if len(chunk_s) == 1:
             compiled = compilations() > n_compiled  # the first chunk compiled (or loaded) its kernel

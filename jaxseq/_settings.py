@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
-from ._orientation import OrientationSettings
+from ._orientation import STARTS, OrientationSettings
 from ._position import PositionSettings
 from ._validate import Checker, Fail, Spec, raise_value_error
 
@@ -58,7 +58,7 @@ OPTIMIZER_SPECS = {
     "stall_rtol": Spec("number", lo=0.0),
     "orientation_tol_deg": Spec("number", **_POS),
     "orientation_max_iters": Spec("integer", lo=1),
-    "orientation_start": Spec("string", choices=("middle", "current")),
+    "orientation_start": Spec("string", choices=STARTS),
     "cspace_weight": Spec("number", lo=0.0),
     "surrogate_temperature": Spec("number", lo=0.0),
     "grid_n_k": Spec("integer", lo=1),

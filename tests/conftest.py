@@ -11,8 +11,9 @@ jax.config.update("jax_numpy_dtype_promotion", "strict")
 # The files that take longest, longest first: pytest-xdist (pyproject.toml's addopts: 2
 # workers, one file at a time each) hands out files in collection order, so these start
 # at once and the many short files fill the other worker instead of trailing behind them.
-LONGEST_FIRST = ("test_batch_float32.py", "test_sweep.py", "test_cli.py", "test_rubber_band.py",
-                 "test_fidelity.py", "test_distributed.py", "test_pipelines.py", "test_api.py", "test_precompile.py")
+# The first two lead the default run on an empty cache, the next four the `-m slow` run.
+LONGEST_FIRST = ("test_cli.py", "test_sweep.py", "test_precompile.py", "test_fidelity.py", "test_distributed.py",
+                 "test_batch_float32.py", "test_polish.py", "test_pipelines.py", "test_rubber_band.py", "test_api.py")
 
 
 @pytest.fixture(scope="session")

@@ -21,9 +21,14 @@ rows, and four rows with the check off are what ``test_fidelity.py``'s float32 b
 import json
 
 import numpy as np
+import pytest
 
 from float32_process import run_float32
 from random_instances import random_instance, write_instance
+
+# float32 batches of one and four rows, with the check off and on: eight kernels no test of the
+# default run compiles
+pytestmark = pytest.mark.slow
 
 N_ITER = 5  # more than one sweep over the 4-task cell: a decision at every task, and a wrap-around
 ALONE_RTOL = 1e-4  # the issue's bound on a cell against its run alone

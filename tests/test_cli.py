@@ -30,6 +30,11 @@ dir = "{tmp_path / 'out'}"
     return cfg
 
 
+# the feasibility pass's grid IK in chunks of test_pipelines.py's size (the default is 2048): one
+# compiled chunk for the suite's error paths and its grid DP
+SMALL_CHUNK = "[optimizer]\ngrid_ik_chunk = 256"
+
+
 def test_run_writes_results_and_table(tmp_path, capsys):
     cfg = _config(tmp_path)
     out = tmp_path / "run"
@@ -132,7 +137,7 @@ def test_unreachable_task_is_a_one_line_error(tmp_path, capsys):
     data = random_instance(12)
     for p in data["tasks"][2]["points"]:
         p[0] += 5.0  # 5 m further away: beyond the arm's reach
-    cfg = _config(tmp_path, instance=data)
+    cfg = _config(tmp_path, SMALL_CHUNK, instance=data)
     assert cli.main(["run", str(cfg), "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "'t2'" in err[0] and "no feasible configuration anywhere in its window" in err[0]
@@ -153,7 +158,7 @@ def test_task_where_everything_collides_is_a_one_line_error(tmp_path, capsys):
     data["environment"] = _box_around(t2.mean(axis=0) + 0.41 * normal, 0.15)
     # t2's window is its middle only (other orientations would miss the box)
     data["tasks"][2]["window_deg"] = {"a": [90, 90], "b": [0, 0], "c": [5, 5]}
-    cfg = _config(tmp_path, instance=data)
+    cfg = _config(tmp_path, SMALL_CHUNK, instance=data)
     assert cli.main(["run", str(cfg), "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "'t2'" in err[0] and "every in-range IK solution collides" in err[0], err

@@ -69,6 +69,7 @@ def runs(robot, tmp_path_factory):
     return path, one, outs
 
 
+@pytest.mark.slow  # two real processes, each compiling its own sharded kernels
 def test_two_processes_same_rows(runs):
     """Every cell's row equals the single-process sweep's (axes, task count, initial and
     final metrics, iterations, status: all but the times); process 0 alone wrote the
@@ -92,6 +93,7 @@ def test_two_processes_same_rows(runs):
         np.testing.assert_array_equal(ck["starts"][c.index]["eps0"].k, ref_ck["starts"][c.index]["eps0"].k)
 
 
+@pytest.mark.slow  # two real processes, each compiling its own sharded kernels
 def test_other_process_count_refused(runs, robot):
     """A checkpoint of 2 processes, resumed by one: one line, nothing written."""
     path, _, _ = runs
@@ -104,6 +106,7 @@ def test_other_process_count_refused(runs, robot):
     assert {p.name: p.stat().st_mtime_ns for p in out.iterdir()} == before
 
 
+@pytest.mark.slow  # two real processes, each compiling its own sharded kernels
 def test_killed_process_ends_the_other(runs, tmp_path):
     """SIGKILL process 1 once process 0 compiles the batch (long stop rule, starts taken
     from the finished sweep's checkpoint): process 0 exits within KILL_BOUND_S with exit

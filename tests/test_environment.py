@@ -214,6 +214,7 @@ def test_self_flag_and_no_environment(robot, cell, random_cell):
     np.testing.assert_array_equal((bare[:200] >= MARGIN)[decided], (ref_bare >= MARGIN)[decided])
 
 
+@pytest.mark.slow  # Stage 3 vmapped apart from the rubber band's kernels: a plain jax.jit, traced on every run
 def test_stage3_never_picks_a_colliding_branch(robot, cell):
     """At a vent_left node point one wrist-flip branch hits the clamp: with both
     neighbours AT that branch it is the cheapest; Stage 3 must pick the free one."""

@@ -6,7 +6,8 @@ pipeline: ``jaxseq.optimize`` and the sequential ``jaxseq.reference`` start from
 initial solution and run the same settings; the JAX final may be at most 5 % worse than the
 reference's on any instance and not worse at the median.  One task count and one point count,
 so every instance shares the compiled Stage-1 step; one sweep each keeps the CI share small
-(``scripts/bench_fidelity.py`` runs the full table).
+(``scripts/bench_fidelity.py`` runs the full table).  The default run checks four instances with
+the check off; the slow run (``-m slow``, CI) the other eight and all twelve with the check on.
 
 The suite runs in float64 (conftest.py); the product runs float32, so the float32 test runs
 ``optimize`` and ``run_batch`` in a subprocess with x64 off.
@@ -28,6 +29,9 @@ from float32_process import run_float32
 
 N_TASKS = 6
 N_INSTANCES = 12
+# The default run checks the first QUICK instances with the check off, the slow run (CI) the
+# other ones and all twelve with the check on: the bounds hold on each part
+QUICK = 4
 N_ITER = N_TASKS  # one sweep
 RATIO_MAX, RATIO_MEDIAN = 1.05, 1.0  # the issue's bounds: every instance, the median
 COST_RTOL = 1e-12  # float64: the cost of record may only move by rounding
@@ -39,11 +43,11 @@ def _rba():
                              max_iterations=N_ITER)
 
 
-def _ratios(robot, tmp_path, collision: bool):
+def _ratios(robot, tmp_path, collision: bool, seeds):
     rba, settings = _rba(), OptimizerSettings.for_pipeline("paper")
     coll = CollisionSettings(enabled=collision)
     out = []
-    for seed in range(N_INSTANCES):
+    for seed in seeds:
         data = fidelity_instance(seed, N_TASKS, robot=robot)
         problem = jaxseq.load_problem(write_instance(tmp_path / f"f{seed}.json", data))
         res = jaxseq.optimize(problem, robot=robot, rba=rba, settings=settings, collision=coll)
@@ -59,9 +63,13 @@ def _ratios(robot, tmp_path, collision: bool):
     return out
 
 
-@pytest.mark.parametrize("collision", [False, True])
-def test_jax_as_good_as_reference(robot, tmp_path, collision):
-    ratios = _ratios(robot, tmp_path, collision)
+@pytest.mark.parametrize("collision, seeds", [
+    pytest.param(False, range(QUICK), id="check-off-first"),
+    pytest.param(False, range(QUICK, N_INSTANCES), id="check-off-rest", marks=pytest.mark.slow),
+    pytest.param(True, range(N_INSTANCES), id="check-on", marks=pytest.mark.slow),
+])
+def test_jax_as_good_as_reference(robot, tmp_path, collision, seeds):
+    ratios = _ratios(robot, tmp_path, collision, seeds)
     assert max(ratios) <= RATIO_MAX, ratios
     assert statistics.median(ratios) <= RATIO_MEDIAN, ratios
 
@@ -106,6 +114,7 @@ json.dump(out, sys.stdout)
 """
 
 
+@pytest.mark.slow  # a float32 process, its kernels (one row and a batch) of its own
 def test_float32_optimize_and_batch_agree_with_reference(tmp_path):
     """float32, as shipped: monotone cost of record, valid entry points, the reference's
     quality within the same bounds, and ``run_batch`` ending where ``optimize`` ends."""

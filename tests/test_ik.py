@@ -287,6 +287,7 @@ print(json.dumps(dict(q=eq(batched.q, alone.q), valid=eq(batched.valid, alone.va
 """
 
 
+@pytest.mark.slow  # a float32 process of its own
 def test_early_stop_pose_ends_as_alone():
     """``early_stop``: one loop over the batch with a per-pose count; each pose's steps and
     result are the ones it gets alone (the per-pose ``vmap`` of the one-pose loop).  In

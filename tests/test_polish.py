@@ -24,7 +24,7 @@ OBJ = Objective("time", 0.01)
 FD_STEP = 1e-6  # m / rad of the central difference: truncation ~1e-12, rounding ~1e-10
 FD_RTOL = 1e-5  # relative agreement of dq/dt with the central difference (DLS converges to ~1e-12)
 GOAL_TOL = 1e-12  # plain-jnp goals vs the fused kernel: same formulas, float64 rounding only
-FEW = PolishSettings(max_steps=50, restarts=3, learning_rate=0.01)  # chunk shared with test_pipelines
+FEW = PolishSettings(max_steps=50, restarts=3, learning_rate=0.01)  # chunk shared with test_pipelines (any learning rate)
 
 
 @pytest.fixture(scope="module")
@@ -142,13 +142,15 @@ def _first_tasks(prob, eps, m: int):
 
 def test_polish_compiles_once_per_task_bucket(robot, cases):
     """Instances of 4 and 3 tasks share the polish's kernels (both run on the bucket of 8 tasks,
-    padded tasks weigh zero); the result has the instance's own rows, valid, never worse."""
+    padded tasks weigh zero), and so do learning rates (an argument of the kernel); the result
+    has the instance's own rows, valid, never worse."""
     from jaxseq import _polish
 
     polish(robot, *cases[1], OBJ, IK, FEW)
     n_kernels = _polish._polish_chunk._cache_size()
     prob, eps = _first_tasks(*cases[1], 3)
     out, info = polish(robot, prob, eps, OBJ, IK, FEW, return_info=True)
+    polish(robot, prob, eps, OBJ, IK, FEW._replace(learning_rate=0.002, max_steps=FEW.steps_per_check))
     assert _polish._polish_chunk._cache_size() == n_kernels
     assert out.k.shape == (3,) and info.cost_out <= info.cost_in
     np.testing.assert_allclose(float(jaxseq._entry_points.tour_cost(prob, out, OBJ.pair_cost(prob))),

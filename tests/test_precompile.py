@@ -109,6 +109,7 @@ def test_no_helper_where_none_is_needed(robot, rubber_band, tmp_path, monkeypatc
         assert Helper.start(robot, problem, rubber_band, coll) is None
 
 
+@pytest.mark.slow  # a helper process compiling the rubber band afresh
 def test_helper_compiles_what_the_run_then_loads(robot, rubber_band, tmp_path, empty_store, monkeypatch):
     """On a store without the kernels the helper compiles and stores every one of them, each
     once; the run's compile step then loads them and compiles nothing itself.  A helper closed
@@ -151,6 +152,7 @@ def test_helper_compiles_what_the_run_then_loads(robot, rubber_band, tmp_path, e
     assert not list(empty_store.glob(".tmp_*"))
 
 
+@pytest.mark.slow  # a helper process compiling the rubber band afresh
 def test_a_helper_ends_with_its_run(robot, rubber_band, tmp_path):
     """A run that dies without closing its helper (killed, out of memory) ends it all the same,
     at work as it is: the helper reads the end of its stdin."""
@@ -195,6 +197,7 @@ def _alive(pid: int) -> bool:
         return f.read().split(")")[-1].split()[0] != "Z"
 
 
+@pytest.mark.slow  # a helper process compiling the rubber band afresh
 def test_optimize_with_precompile(robot, rubber_band, tmp_path, monkeypatch):
     """``optimize(precompile=True)`` (what ``jaxseq run`` does) with a helper at work (made to
     start although the suite's store holds the kernels: it loads them), ended by the run's

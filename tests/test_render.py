@@ -65,6 +65,7 @@ def test_old_joint_convention_refused(run_dir, capsys):
     assert sorted(p.name for p in run_dir.iterdir()) == ["summary.json"]  # nothing written
 
 
+@pytest.mark.slow  # a rendering subprocess
 def test_render_tiny_images(run_dir):
     """In a subprocess without MUJOCO_GL: MuJoCo picks its GL backend when first imported,
     so this checks that the `jaxseq` package chooses EGL before that happens."""

@@ -7,6 +7,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import jaxseq
 from jaxseq._buckets import PIECE_BUCKETS, TASK_BUCKETS, bucket, on_task_rows
@@ -152,6 +153,7 @@ print(_aot.stats()["stored"], _aot.stats()["loaded"])
 """
 
 
+@pytest.mark.slow  # a fresh process / two forced host devices
 def test_stored_linear_solve_runs_in_a_fresh_process(tmp_path):
     """A stored executable with a LAPACK call, loaded by a process that never lowered one
     (the polish kernel's SIGSEGV): the first process stores it, the second loads and runs it."""
@@ -177,6 +179,7 @@ print(json.dumps(dict(y=np.asarray(y).tolist(), y_devices=len(y.sharding.device_
 """
 
 
+@pytest.mark.slow  # a fresh process / two forced host devices
 def test_sharded_executable_is_stored_and_guarded(tmp_path):
     """A call on arguments spread over a 2-device mesh is stored by one process and loaded by
     the next (which neither traces nor compiles it), runs sharded in both, and a later call of

@@ -161,6 +161,7 @@ def test_interrupt_and_resume(robot, done, tmp_path, monkeypatch):
     assert seen == [] and [r["final_time"] for r in third.rows] == [r["final_time"] for r in done.rows]
 
 
+@pytest.mark.slow  # kernels of shapes no other test compiles, or a process of its own
 def test_gathered_calls_same_finals(robot, done, sweep_dir, tmp_path, monkeypatch):
     """Calls that gather the running problems into a smaller bucket end every cell where
     calls over all 8 rows (the fixture: one bucket) end it.
@@ -227,6 +228,7 @@ print(json.dumps(dict(finals=[[r["final_time"], r["final_cspace"], r["iterations
 """
 
 
+@pytest.mark.slow  # kernels of shapes no other test compiles, or a process of its own
 def test_two_host_devices_same_finals(done, sweep_dir, tmp_path):
     """The seed-0 cells (2 per device) on 2 forced host devices end where they end on one,
     and the batch's arrays are sharded over both devices (not merely equal finals).
@@ -331,6 +333,7 @@ def test_cli_sweep_prints_table(done, sweep_dir, capsys):
     assert "% of init" in text and "unit" in text and len([l for l in text.splitlines() if l.strip().startswith(("0 ", "7 "))]) == 2
 
 
+@pytest.mark.slow  # kernels of shapes no other test compiles, or a process of its own
 def test_sigkill_during_a_batch_leaves_a_consistent_resumable_folder(robot, done, tmp_path):
     """SIGKILL `jaxseq sweep` (a real process, resuming from the fixture's starts so it only
     compiles and runs the batch) soon after its batch begins: the folder holds a loadable
