@@ -227,7 +227,7 @@ def _unreachable(tmp_path):
     data = random_instance(12)
     for p in data["tasks"][2]["points"]:
         p[0] += 5.0
-    return _config(tmp_path, instance=data)
+    return _config(tmp_path, SMALL_CHUNK, instance=data)  # the run that does start shares the small chunk
 
 
 def _sweep_file(tmp_path, cfg):

@@ -13,6 +13,10 @@ TOL_F64 = 1e-9  # float64: only rounding of a 6-link product separates the kerne
 TOL_F32 = 1e-5  # float32: ~10 ulp of metre-scale coordinates
 TOL_FD = 1e-6  # central differences with h=1e-6 in float64: O(h^2) + O(eps/h)
 N_RANDOM = 64
+# The mjx backend (MuJoCo's own pipeline, the reference the chain kernel replaced) in float64
+# stays in the quick tier; its float32 FK and its Jacobian, each a kernel no other test
+# compiles, are checked by the slow tier (`python -m pytest -m slow`, and CI)
+MJX_SLOW = pytest.param("mjx", marks=pytest.mark.slow)
 
 
 def _random_q(robot, n, seed=0):
@@ -61,7 +65,7 @@ def test_fk_matches_mujoco_c_f64(robot, backend):
     np.testing.assert_allclose(R, R_ref, atol=TOL_F64)
 
 
-@pytest.mark.parametrize("backend", ["chain", "mjx"])
+@pytest.mark.parametrize("backend", ["chain", MJX_SLOW])
 def test_fk_matches_mujoco_c_f32(robot, backend):
     q = _random_q(robot, N_RANDOM, seed=1)
     p_ref, R_ref, _ = _mj_reference(robot, q)
@@ -81,7 +85,7 @@ def test_fk_batch_shapes(robot):
     np.testing.assert_allclose(p0, p[1, 2], atol=TOL_F64)
 
 
-@pytest.mark.parametrize("backend", ["chain", "mjx"])
+@pytest.mark.parametrize("backend", ["chain", MJX_SLOW])
 def test_jacobian_matches_mj_jacsite(robot, backend):
     q = _random_q(robot, N_RANDOM, seed=2)
     p_ref, R_ref, J_ref = _mj_reference(robot, q)

@@ -29,14 +29,16 @@ FEW = PolishSettings(max_steps=50, restarts=3, learning_rate=0.01)  # chunk shar
 
 @pytest.fixture(scope="module")
 def cases(robot, tmp_path_factory):
-    """Three random 4-task instances with their paper initial solutions."""
+    """Three random 4-task instances with their paper initial solutions, collision-checked as a
+    run checks them (no boxes: the robot against itself and the floor).  So the polish here
+    compiles what test_pipelines' jaxseq run compiles (the same task bucket, checks and chunks)."""
     out = []
     d = tmp_path_factory.mktemp("polish")
     rba = jaxseq.RubberBand(objective=OBJ, ik=IK)
     for seed in (21, 22, 23):
         inst = random_instance(seed, n_tasks=4)
         problem = jaxseq.load_problem(write_instance(d / f"p{seed}.json", inst))
-        _, prob, eps = initial_solution(robot, problem, rba)[:3]
+        _, prob, eps = initial_solution(robot, problem, rba, collision=jaxseq.CollisionSettings(), ik_chunk=256)[:3]
         out.append((prob, eps))
     return out
 
@@ -203,6 +205,7 @@ def _box_in_the_way(robot, q_start, q_moved, margin):
         yield {"name": "post", "pos": [float(x) for x in centre], "half_size": [half] * 3, "euler_deg": [0, 0, 0]}, t
 
 
+@pytest.mark.slow  # a one-box polish kernel, this test's alone
 def test_polish_never_moves_into_a_collision(robot, cases, tmp_path):
     """With the problem's collision check the polish keeps every joint vector clear.  A box
     is put beside a robot capsule where the polish without the check moved it: its start

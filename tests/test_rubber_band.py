@@ -125,6 +125,7 @@ def test_other_metrics(robot, rba, tmp_path, metric, first_result):
     assert np.all(np.diff(cost) <= COST_RTOL * cost[0])
 
 
+@pytest.mark.slow  # the surrogate's kernels (a static flag) are this test's alone
 def test_surrogate_search_never_raises_the_exact_objective(robot, rba, tmp_path, first_result):
     """With the log-sum-exp surrogate (a large T, so it disagrees with the max often) the
     rubber band keeps a step only if the exact objective does not rise either."""
