@@ -251,7 +251,12 @@ class NotStored(Exception):
     """Under :func:`stored_only`: a kernel call whose executable the store lacks."""
 
 
+class Busy(Exception):
+    """Under :func:`skip_busy`: a kernel call whose executable another process is compiling."""
+
+
 _STORED_ONLY = contextvars.ContextVar("jaxseq_aot_stored_only", default=False)
+_SKIP_BUSY = contextvars.ContextVar("jaxseq_aot_skip_busy", default=False)
 
 # Held while an entry is written: a thread that ends the process at once (os._exit, the
 # precompile helper's) takes it first, so that no partial temporary file is left in the store.
@@ -269,6 +274,20 @@ def stored_only():
         yield
     finally:
         _STORED_ONLY.reset(token)
+
+
+@contextlib.contextmanager
+def skip_busy():
+    """Kernel calls inside the block raise :class:`Busy`, instead of waiting, for a key that
+    neither this process nor the store holds and that another process is compiling (its
+    :func:`_compile_lock` held): a caller with several kernels to compile does the others first
+    and comes back for these (:func:`jaxseq._batch.compile_batch`), so that a run and its
+    precompile helper compile on both cores instead of one waiting for the other."""
+    token = _SKIP_BUSY.set(True)
+    try:
+        yield
+    finally:
+        _SKIP_BUSY.reset(token)
 
 
 _ALL: list = []  # every AotJit, for reset()
@@ -404,6 +423,8 @@ class AotJit:
         loaded = self._load(path, pos, kw, devices)
         if loaded is not None:
             return loaded
+        if _SKIP_BUSY.get() and _compiling_elsewhere(path):
+            raise Busy(f"{self._name}: another process is compiling it")
         with _compile_lock(path) as mine:
             if not mine:  # another process compiled this key meanwhile: its entry, if it stored one
                 loaded = self._load(path, pos, kw, devices)
@@ -507,6 +528,28 @@ def _compile_lock(path: pathlib.Path):
             yield not path.is_file()  # stored by the holder just before this process got the lock
         finally:
             fcntl.flock(fd, fcntl.LOCK_UN)
+    finally:
+        os.close(fd)
+
+
+def _compiling_elsewhere(path: pathlib.Path) -> bool:
+    """Whether another process holds the compile lock of ``path``'s key and has not stored
+    its entry yet (:func:`_compile_lock`'s lock, tried once and released at once; False
+    without ``fcntl``, a writable store or locks)."""
+    try:
+        import fcntl
+
+        fd = os.open(path.with_suffix(".lock"), os.O_RDWR | os.O_CREAT, 0o644)
+    except (ImportError, OSError):
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return False
+    except BlockingIOError:
+        return not path.is_file()
+    except OSError:
+        return False
     finally:
         os.close(fd)
 

@@ -22,7 +22,8 @@ outside the ranges: the nearest axis value is named), or *collision* (in-range s
 one colliding: the pair nearest to contact of the least-colliding one, by MuJoCo's distances,
 :func:`jaxseq._scene.closest_pair`).
 
-:func:`check_home` validates the instance's ``home`` like an entry point (ranges, collision).
+:func:`check_home` validates the instance's ``home`` like a written entry point (ranges; collision by
+MuJoCo's distances).
 """
 
 from __future__ import annotations
@@ -229,9 +230,12 @@ def middle_reason(robot, problem: Problem, collision, feas: Feasibility, task: i
                           feas.middle_q[task, s:s + 1], feas.middle_valid[task, s:s + 1])
 
 
-def check_home(robot, problem: Problem, collision=None, coll_arrays: Optional[CollisionArrays] = None) -> None:
+def check_home(robot, problem: Problem, collision=None) -> None:
     """Refuse, in one line naming it, a ``home`` outside the joint ranges or (collision check
-    on: ``collision`` enabled) one that collides, like every entry point."""
+    on: ``collision`` enabled) one that collides.  The collision verdict is MuJoCo's C
+    distances, the rule written results are validated by: for one configuration that costs
+    microseconds, where the jitted check would compile a kernel of its own (seconds, on
+    every run with an empty cache)."""
     if problem.home is None:
         return
     home = np.asarray(problem.home, np.float64)
@@ -243,13 +247,9 @@ def check_home(robot, problem: Problem, collision=None, coll_arrays: Optional[Co
             f"its range [{math.degrees(robot.q_lower[j]):g}, {math.degrees(robot.q_upper[j]):g}] deg")
     if collision is None or not collision.enabled:
         return
-    if coll_arrays is None:
-        from ._arrays import collision_arrays
+    from ._scene import closest_pair
 
-        coll_arrays = collision_arrays(problem, collision, problem.tasks.coeffs.dtype)
-    if not bool(free_of_collision(robot, jnp.asarray(home[None], problem.tasks.coeffs.dtype), coll_arrays)[0]):
-        from ._scene import closest_pair
-
-        dist, g1, g2 = closest_pair(robot, problem.environment, home, collision.self_check)
+    dist, g1, g2 = closest_pair(robot, problem.environment, home, collision.self_check)
+    if dist < collision.margin_m:
         raise ProblemError(f"{problem.path}: home collides: {g1} vs {g2} at {dist:.3f} m "
                            f"(margin {collision.margin_m:g} m)")

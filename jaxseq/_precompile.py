@@ -6,10 +6,11 @@ large part of its first minute tracing and compiling the rubber band's batched k
 (and the jaxseq pipeline's grid DP).  Those kernels' shapes depend on the instance's sizes
 only, never on the start, so :func:`template` makes stand-in arrays of them at once, and a
 helper process (:class:`Helper`) compiles and stores the kernels while the run computes its
-start.  The run then loads each kernel, or waits for the one the helper is compiling (the
-store's compile lock, :func:`jaxseq._aot._compile_lock`), or, when it gets to a kernel before
-the helper, compiles it itself while the helper waits: a kernel the store can hold is compiled
-once (one the store cannot hold would be compiled by both; the rubber band has none on the CPU),
+start.  The run then loads each kernel the helper has stored, compiles those the helper has
+not begun while the helper compiles its current one (both skip a kernel whose compile lock,
+:func:`jaxseq._aot._compile_lock`, the other holds: :func:`jaxseq._aot.skip_busy`), and last
+waits for that one: a kernel the store can hold is compiled once (one the store cannot hold
+would be compiled by both; the rubber band has none on the CPU), the two cores compile at once,
 and the executables are the ones the run would have compiled.
 
 A process, not a thread: tracing holds Python's lock (about half of this work on the CPU), and

@@ -144,6 +144,30 @@ def test_unreachable_task_is_a_one_line_error(tmp_path, capsys):
     assert err[0].endswith("out of reach: no arm pose reaches any of these goals")
 
 
+def test_compare_gives_the_paper_run_its_method_keys_and_the_ik_chunk(tmp_path, monkeypatch):
+    """--compare: the paper run takes the config's keys of its own method and grid_ik_chunk
+    (its window search shares the grid's compiled IK), not the jaxseq pipeline's keys."""
+    import types
+
+    from jaxseq import OptimizerSettings, Status
+
+    cfg = _config(tmp_path, "[optimizer]\ngrid_ik_chunk = 256\ndk0 = 0.05\ngrid_n_k = 4\npolish = false")
+    seen = []
+
+    def first_run_only(cfg, robot, problem, settings, out, phases, engine="jax"):
+        seen.append((out.name, settings))
+        return types.SimpleNamespace(status=Status.INTERRUPTED)  # ends --compare after this run
+
+    monkeypatch.setattr(cli, "_run_one", first_run_only)
+    assert cli.main(["run", str(cfg), "--out", str(tmp_path / "cmp"), "--quiet", "--compare"]) == 130
+    [(name, paper)] = seen
+    assert name == "paper" and paper.pipeline == "paper"
+    assert paper.grid_ik_chunk == 256 and paper.dk0 == 0.05
+    default = OptimizerSettings.for_pipeline("paper")  # the jaxseq pipeline's keys are not the paper's
+    assert default.grid_n_k != 4 and default.dk0 != 0.05 and default.grid_ik_chunk != 256
+    assert paper.grid_n_k == default.grid_n_k and paper.polish == default.polish
+
+
 def _box_around(point, half=0.35):
     return {"boxes": [{"name": "cage", "pos": [float(x) for x in point], "half_size": [half] * 3}]}
 

@@ -26,7 +26,7 @@ from random_instances import low_near_instance, write_instance
 IK = IKConfig(include_2pi=True)
 COLL = CollisionSettings()
 CHUNK = 256  # poses per window-grid IK call (tests/test_pipelines.py's grid_ik_chunk)
-N_K = 16
+N_K = 64  # k samples per contour: the run's default (samples_per_contour), so its kernels are a run's
 CLEAR_TOL = 1e-5  # m: the kernel's verdict read by MuJoCo's distances (jaxseq.app._report.CLEARANCE_TOL)
 FIXED_MIDDLE = {"a": [90, 90], "b": [0, 0], "c": [5, 5]}  # a zero-width window: its middle only
 

@@ -264,6 +264,17 @@ def test_compile_log_has_a_line_per_fresh_compilation(tmp_path, monkeypatch):
     assert all(d["lower_s"] >= 0 and d["compile_s"] >= 0 for d in lines)
 
 
+_HOLD = ("import fcntl, os, sys, time; fd = os.open(sys.argv[1], os.O_RDWR | os.O_CREAT); "
+         "fcntl.flock(fd, fcntl.LOCK_EX); print('held', flush=True); time.sleep(60)")
+
+
+def _hold_lock(entry):
+    """Another process holding the compile lock of the store entry ``entry`` (kill it to release)."""
+    p = subprocess.Popen([sys.executable, "-c", _HOLD, str(entry.with_suffix(".lock"))], stdout=subprocess.PIPE, text=True)
+    assert p.stdout.readline().strip() == "held"
+    return p
+
+
 def test_a_second_process_waits_for_the_compilation_under_way(tmp_path, monkeypatch):
     """jaxseq._aot's compile lock (a ``flock`` of ``<key>.lock``): while another process holds it a
     caller waits, and gets False (load, do not compile) once that process's entry is there; a
@@ -275,12 +286,8 @@ def test_a_second_process_waits_for_the_compilation_under_way(tmp_path, monkeypa
     from jaxseq import _aot
 
     entry = tmp_path / "k.bin"
-    hold = ("import fcntl, os, sys, time; fd = os.open(sys.argv[1], os.O_RDWR | os.O_CREAT); "
-            "fcntl.flock(fd, fcntl.LOCK_EX); print('held', flush=True); time.sleep(60)")
-    other = subprocess.Popen([sys.executable, "-c", hold, str(entry.with_suffix(".lock"))], stdout=subprocess.PIPE,
-                             text=True)
+    other = _hold_lock(entry)
     try:
-        assert other.stdout.readline().strip() == "held"
         threading.Timer(0.5, lambda: entry.write_bytes(b"entry")).start()
         t0 = time.monotonic()
         with _aot._compile_lock(entry) as mine:
@@ -306,6 +313,45 @@ def test_a_second_process_waits_for_the_compilation_under_way(tmp_path, monkeypa
     entry.write_bytes(b"entry")
     with _aot._compile_lock(entry) as mine:
         assert mine is False
+
+
+def test_skip_busy_defers_a_key_another_process_compiles(tmp_path, monkeypatch):
+    """``_aot.skip_busy()``: a call whose key another process is compiling (its lock held, no
+    entry yet) raises Busy at once and compiles nothing; once that process's entry is there
+    the call loads it, and with the lock free it compiles: how compile_batch lets a run and its
+    precompile helper compile different kernels at the same time."""
+    import json
+
+    from jaxseq import _aot
+
+    log = tmp_path / "compiles.jsonl"
+    monkeypatch.setenv("JAXSEQ_AOT_LOG", str(log))
+    monkeypatch.setattr(_aot, "_STORE", [tmp_path / "store"])
+    f = _aot.jit(lambda x: x * 2 - 1)
+    x = jnp.arange(3.0)
+    entry = _aot.store_dir() / f"{f._key(f._sig.bind(x))}.bin"
+    entry.parent.mkdir(parents=True)
+    other = _hold_lock(entry)
+    try:
+        t0 = time.monotonic()
+        with _aot.skip_busy(), pytest.raises(_aot.Busy):
+            f(x)
+        assert time.monotonic() - t0 < 1.0 and not log.exists() and not entry.exists()
+    finally:
+        other.kill()
+        other.wait()
+    with _aot.skip_busy():  # the lock free: compiled (and stored) here
+        np.testing.assert_array_equal(f(x), np.arange(3.0) * 2 - 1)
+    assert entry.is_file() and len(log.read_text().splitlines()) == 1
+    f._memo.clear()
+    other = _hold_lock(entry)
+    try:  # held again, but the entry is there: loaded, not Busy
+        with _aot.skip_busy():
+            np.testing.assert_array_equal(f(x), np.arange(3.0) * 2 - 1)
+    finally:
+        other.kill()
+        other.wait()
+    assert [json.loads(s)["avals"] for s in log.read_text().splitlines()] == [["float64[3]"]]
 
 
 def test_a_host_value_and_a_default_device_array_key_alike():

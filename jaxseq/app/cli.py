@@ -131,8 +131,11 @@ def _write(res, robot, out, title, phases, extra=None, include_2pi=None):
     _note_removed(out, removed)
 
 
-# [optimizer] keys of the paper's method itself; --compare gives the paper run only these
-_PAPER_KEYS = ("samples_per_contour", "dk0", "dk_min", "stall_rtol", "orientation_tol_deg", "orientation_max_iters")
+# [optimizer] keys --compare gives the paper run: its method's own, and grid_ik_chunk, a
+# compile-size knob (not a method setting) whose IK kernel the paper start's window search
+# shares with the grid, so that both runs of one --compare compile one chunk size
+_PAPER_KEYS = ("samples_per_contour", "dk0", "dk_min", "stall_rtol", "orientation_tol_deg", "orientation_max_iters",
+               "grid_ik_chunk")
 
 
 def _load(args, config):
