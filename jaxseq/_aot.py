@@ -290,6 +290,29 @@ def skip_busy():
         _SKIP_BUSY.reset(token)
 
 
+def call_all(calls, skip: bool = True) -> list:
+    """The results of ``calls`` (thunks of kernel calls), each called once: under
+    :func:`skip_busy` first, then those that raised :class:`Busy`, which now wait for the other
+    process's entry (or compile).  ``skip=False``: one after the other, in order, as a
+    multi-process batch must launch its kernels (the same order in every process)."""
+    if not skip:
+        return [call() for call in calls]
+    out, busy = {}, []
+    with skip_busy():
+        for n, call in enumerate(calls):
+            try:
+                out[n] = call()
+            except Busy:
+                busy.append(n)
+    token = _SKIP_BUSY.set(False)  # the second pass waits, even inside an outer skip_busy
+    try:
+        for n in busy:
+            out[n] = calls[n]()
+    finally:
+        _SKIP_BUSY.reset(token)
+    return [out[n] for n in range(len(calls))]
+
+
 _ALL: list = []  # every AotJit, for reset()
 _NO_KEY = object()  # memo value of calls that go to the plain jax.jit
 
@@ -419,13 +442,12 @@ class AotJit:
         ``path``, else a fresh compilation, stored only once its serialized form has been
         loaded back and has run this call (so a stored entry is always a whole one).  While
         another process compiles the same key, this one waits for that entry instead of
-        compiling it too (:func:`_compile_lock`; the empty ``<key>.lock`` files stay in the store)."""
+        compiling it too, or under :func:`skip_busy` raises :class:`Busy` (:func:`_compile_lock`;
+        the empty ``<key>.lock`` files stay in the store)."""
         loaded = self._load(path, pos, kw, devices)
         if loaded is not None:
             return loaded
-        if _SKIP_BUSY.get() and _compiling_elsewhere(path):
-            raise Busy(f"{self._name}: another process is compiling it")
-        with _compile_lock(path) as mine:
+        with _compile_lock(path, skip=_SKIP_BUSY.get()) as mine:
             if not mine:  # another process compiled this key meanwhile: its entry, if it stored one
                 loaded = self._load(path, pos, kw, devices)
                 if loaded is not None:
@@ -495,13 +517,14 @@ _LOCK_POLL_S = 0.1
 
 
 @contextlib.contextmanager
-def _compile_lock(path: pathlib.Path):
+def _compile_lock(path: pathlib.Path, skip: bool = False):
     """Yields True while this process holds the lock of ``path``'s key (an exclusive ``flock`` of
     ``<key>.lock``: the kernel releases it when its process ends, however it ends), so it compiles
     and stores the key; False when the entry is there (another process stored it while this one
     waited: load it) or no lock could be had in :data:`LOCK_WAIT_S` (compile on its own).
-    Without ``fcntl`` or a writable store: True at once, no lock.  A kernel whose executable
-    cannot be stored is compiled by each waiter after the holder, one after the other."""
+    ``skip``: raise :class:`Busy` instead of waiting when another process holds it and its entry
+    is not there.  Without ``fcntl`` or a writable store: True at once, no lock.  A kernel whose
+    executable cannot be stored is compiled by each waiter after the holder, one after the other."""
     try:
         import fcntl
 
@@ -520,6 +543,8 @@ def _compile_lock(path: pathlib.Path):
                 if path.is_file() or time.monotonic() - t0 > LOCK_WAIT_S:
                     yield False
                     return
+                if skip:
+                    raise Busy(f"{path.stem[:16]}: another process is compiling it")
                 time.sleep(_LOCK_POLL_S)
             except OSError:  # a file system without locks
                 yield True
@@ -528,28 +553,6 @@ def _compile_lock(path: pathlib.Path):
             yield not path.is_file()  # stored by the holder just before this process got the lock
         finally:
             fcntl.flock(fd, fcntl.LOCK_UN)
-    finally:
-        os.close(fd)
-
-
-def _compiling_elsewhere(path: pathlib.Path) -> bool:
-    """Whether another process holds the compile lock of ``path``'s key and has not stored
-    its entry yet (:func:`_compile_lock`'s lock, tried once and released at once; False
-    without ``fcntl``, a writable store or locks)."""
-    try:
-        import fcntl
-
-        fd = os.open(path.with_suffix(".lock"), os.O_RDWR | os.O_CREAT, 0o644)
-    except (ImportError, OSError):
-        return False
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        fcntl.flock(fd, fcntl.LOCK_UN)
-        return False
-    except BlockingIOError:
-        return not path.is_file()
-    except OSError:
-        return False
     finally:
         os.close(fd)
 

@@ -502,15 +502,9 @@ def compile_batch(robot, rba: RubberBand, probs: Sequence[ProblemArrays], eps0: 
             calls += [functools.partial(drv.start_kernel, drv.settings, drv.prob, eps_b, none, i, dk, ks, state),
                       functools.partial(drv.advance_kernel, drv.settings, drv.prob, eps_b, none, i, ks, state)]
         # a kernel another process is compiling (the precompile helper) last: this process
-        # compiles the others meanwhile, then loads it once it is stored
-        out, busy = [], []
-        with _aot.skip_busy():
-            for call in calls:
-                try:
-                    out.append(call())
-                except _aot.Busy:
-                    busy.append(call)
-        out += [call() for call in busy]
+        # compiles the others meanwhile, then loads it once it is stored (a multi-process batch
+        # keeps its order: its processes launch their sharded kernels in step)
+        out = _aot.call_all(calls, skip=not drv.multi_process)
         eps = _accept_masked(eps_b, i, Probes(ks, orientation_result(state)), drv.put(np.zeros(P, np.int32)), mask)
         return jax.block_until_ready((out, batched_costs(drv.settings.objective, drv.prob, _select(mask, eps, eps_b))))
 

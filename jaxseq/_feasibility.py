@@ -232,10 +232,11 @@ def middle_reason(robot, problem: Problem, collision, feas: Feasibility, task: i
 
 def check_home(robot, problem: Problem, collision=None) -> None:
     """Refuse, in one line naming it, a ``home`` outside the joint ranges or (collision check
-    on: ``collision`` enabled) one that collides.  The collision verdict is MuJoCo's C
-    distances, the rule written results are validated by: for one configuration that costs
-    microseconds, where the jitted check would compile a kernel of its own (seconds, on
-    every run with an empty cache)."""
+    on: ``collision`` enabled) one closer than the margin to the cell or to itself.  The
+    distances are MuJoCo's C ones on the real geometry (the reference written results are
+    validated by; the run's kernel judges entry points more conservatively, a mesh by its
+    stand-in box): for one configuration that costs microseconds, where the jitted check would
+    compile a kernel of its own (seconds, on every run with an empty cache)."""
     if problem.home is None:
         return
     home = np.asarray(problem.home, np.float64)

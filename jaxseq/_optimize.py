@@ -82,7 +82,7 @@ def optimize(problem: Problem, config=None, *, robot=None, rba: Optional[RubberB
             # shared by instances of other sizes (jaxseq._buckets); padded tasks weigh zero
             prob_b, eps0_b = pad_to_bucket(prob, eps0)
             # a single run is a batch of one (RubberBand.run): its kernels compiled outside the timed
-            # loop; a kernel the helper is compiling is waited for and loaded (jaxseq._aot's lock)
+            # loop; a kernel the helper is compiling is left for last, then loaded (jaxseq._aot.call_all)
             if iterate:
                 compile_time = compile_rubber_band(robot, rba, prob_b, eps0_b)
     finally:

@@ -29,8 +29,8 @@ from float32_process import run_float32
 
 N_TASKS = 6
 N_INSTANCES = 12
-# The default run checks the first QUICK instances with the check off, the slow run (CI) the
-# other ones and all twelve with the check on: the bounds hold on each part
+# The default run checks the first QUICK instances with the check off; the slow run (CI) all
+# twelve, with the check off and on, so the median bound is the twelve's, as the issue set it
 QUICK = 4
 N_ITER = N_TASKS  # one sweep
 RATIO_MAX, RATIO_MEDIAN = 1.05, 1.0  # the issue's bounds: every instance, the median
@@ -65,7 +65,7 @@ def _ratios(robot, tmp_path, collision: bool, seeds):
 
 @pytest.mark.parametrize("collision, seeds", [
     pytest.param(False, range(QUICK), id="check-off-first"),
-    pytest.param(False, range(QUICK, N_INSTANCES), id="check-off-rest", marks=pytest.mark.slow),
+    pytest.param(False, range(N_INSTANCES), id="check-off-all", marks=pytest.mark.slow),
     pytest.param(True, range(N_INSTANCES), id="check-on", marks=pytest.mark.slow),
 ])
 def test_jax_as_good_as_reference(robot, tmp_path, collision, seeds):

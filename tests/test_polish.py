@@ -207,10 +207,11 @@ def _box_in_the_way(robot, q_start, q_moved, margin):
 
 @pytest.mark.slow  # a one-box polish kernel, this test's alone
 def test_polish_never_moves_into_a_collision(robot, cases, tmp_path):
-    """With the problem's collision check the polish keeps every joint vector clear.  A box
-    is put beside a robot capsule where the polish without the check moved it: its start
-    is clear of the box (and of itself and the base), its unchecked result is not (MuJoCo C
-    distances); with the check, its result is clear by the margin (MuJoCo C)."""
+    """With the box in the problem's collision check the polish keeps every joint vector clear
+    of it.  A box is put beside a robot capsule where the polish that knew no box (the cases
+    check only the robot against itself and the floor) moved it: its start is clear of the box
+    (and of itself and the base), its result is not (MuJoCo C distances); with the box in the
+    check, its result is clear by the margin (MuJoCo C)."""
     from jaxseq import CollisionSettings
     from jaxseq import collision_arrays
     from jaxseq._scene import min_clearances
@@ -233,7 +234,7 @@ def test_polish_never_moves_into_a_collision(robot, cases, tmp_path):
                 break
         if found:
             break
-    assert found, "no box both clear of the start and in the unchecked polish's way"
+    assert found, "no box both clear of the start and in the way of the polish without it"
     prob, eps, problem = found
     prob_c = prob._replace(collision=collision_arrays(problem, CollisionSettings(), prob.tool_length.dtype))
     out, info = polish(robot, prob_c, eps, OBJ, IK, FEW, return_info=True)

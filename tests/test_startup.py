@@ -354,6 +354,42 @@ def test_skip_busy_defers_a_key_another_process_compiles(tmp_path, monkeypatch):
     assert [json.loads(s)["avals"] for s in log.read_text().splitlines()] == [["float64[3]"]]
 
 
+def test_call_all_compiles_a_busy_kernel_last(tmp_path, monkeypatch):
+    """``_aot.call_all``: a kernel whose lock another process holds is called after the others
+    (here the holder never stores it: after LOCK_WAIT_S this process compiles it), the results
+    in the calls' order; with ``skip=False`` (a multi-process batch) strictly in order."""
+    import json
+
+    from jaxseq import _aot
+
+    log = tmp_path / "compiles.jsonl"
+    monkeypatch.setenv("JAXSEQ_AOT_LOG", str(log))
+    monkeypatch.setattr(_aot, "_STORE", [tmp_path / "store"])
+    monkeypatch.setattr(_aot, "LOCK_WAIT_S", 0.3)
+
+    def plus_one(x):
+        return x + 1
+
+    def times_five(x):
+        return x * 5
+
+    f, g = _aot.jit(plus_one), _aot.jit(times_five)
+    for x, skip, order in ((jnp.arange(2.0), True, ["times_five", "plus_one"]),
+                           (jnp.arange(3.0), False, ["plus_one", "times_five"])):
+        entry = _aot.store_dir() / f"{f._key(f._sig.bind(x))}.bin"
+        entry.parent.mkdir(parents=True, exist_ok=True)
+        log.unlink(missing_ok=True)
+        other = _hold_lock(entry)
+        try:
+            out = _aot.call_all([lambda: f(x), lambda: g(x)], skip=skip)
+        finally:
+            other.kill()
+            other.wait()
+        np.testing.assert_array_equal(out[0], x + 1)
+        np.testing.assert_array_equal(out[1], x * 5)
+        assert [json.loads(s)["name"].rsplit(".", 1)[-1] for s in log.read_text().splitlines()] == order
+
+
 def test_a_host_value_and_a_default_device_array_key_alike():
     """The stored key of an argument: a host value and an array on the default device key alike
     (one executable serves both), another dtype or shape does not."""
