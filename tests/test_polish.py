@@ -16,6 +16,7 @@ from jaxseq._configuration import probe_goal
 from jaxseq._objective import Objective, smooth_move_time
 from jaxseq._metrics import move_time
 from jaxseq import initial_solution
+from jaxseq._buckets import pad_to_bucket
 from jaxseq._polish import PolishSettings, follow_ik, from_z, goals, polish, project, reached, to_z
 from random_instances import random_instance, write_instance
 
@@ -159,6 +160,18 @@ def test_polish_compiles_once_per_task_bucket(robot, cases):
                                info.cost_out, rtol=1e-12)
     p, R = probe_goal(prob, jnp.arange(3, dtype=jnp.int32), out.k, out.abc)
     assert bool(jnp.all(reached(robot, IK, out.q, p, R)))
+    # the learning rate is the kernel's argument, and it acts: one chunk of adam from the same
+    # carry moves z further at a larger rate
+    prob_b, eps_b = pad_to_bucket(*cases[1])
+    carry = _polish._start_carry(prob_b.tasks.window, eps_b.k, eps_b.abc, eps_b.q,
+                                 _polish._noise(FEW, int(eps_b.k.shape[0]), 4).astype(eps_b.k.dtype))
+    moved = []
+    for lr in (0.002, 0.02):
+        c = _polish._polish_chunk(robot, IK, OBJ.smooth(FEW.temperature), OBJ.exact(), FEW.steps_per_check, prob_b,
+                                  eps_b, carry, jnp.asarray(lr, eps_b.k.dtype))
+        moved.append(float(jnp.abs(c.z - carry.z).max()))
+    assert _polish._polish_chunk._cache_size() == n_kernels
+    assert 0 < moved[0] < moved[1], moved
 
 
 def test_bad_settings_are_one_line_errors():
