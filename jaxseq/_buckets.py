@@ -140,6 +140,4 @@ def on_task_bucket(prob: "ProblemArrays", eps: "EntryPoints"):
     weigh zero (``prob.n_tasks``): their shapes are then the bucket's, whatever the
     instance's task count."""
     n = eps.q.shape[0]
-    if bucket(n) == n:
-        return prob, eps
-    return pad_problem(prob, eps, bucket(n), prob.tasks.coeffs.shape[1])
+    return (prob, eps) if bucket(n) == n else pad_to_bucket(prob, eps)

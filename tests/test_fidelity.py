@@ -7,7 +7,7 @@ initial solution and run the same settings; the JAX final may be at most 5 % wor
 reference's on any instance and not worse at the median.  One task count and one point count,
 so every instance shares the compiled Stage-1 step; one sweep each keeps the CI share small
 (``scripts/bench_fidelity.py`` runs the full table).  The default run checks four instances with
-the check off; the slow run (``-m slow``, CI) the other eight and all twelve with the check on.
+the check off; the slow run (``-m slow``, CI) all twelve, with the check off and on.
 
 The suite runs in float64 (conftest.py); the product runs float32, so the float32 test runs
 ``optimize`` and ``run_batch`` in a subprocess with x64 off.

@@ -1,5 +1,6 @@
 """Time to first result: static things hash by value, shapes come in buckets, the import is light."""
 
+import contextlib
 import subprocess
 import sys
 import time
@@ -268,11 +269,25 @@ _HOLD = ("import fcntl, os, sys, time; fd = os.open(sys.argv[1], os.O_RDWR | os.
          "fcntl.flock(fd, fcntl.LOCK_EX); print('held', flush=True); time.sleep(60)")
 
 
-def _hold_lock(entry):
-    """Another process holding the compile lock of the store entry ``entry`` (kill it to release)."""
+@contextlib.contextmanager
+def _lock_held(entry):
+    """Another process holds the compile lock of the store entry ``entry`` inside the block;
+    it is killed at the end, which releases the lock."""
+    entry.parent.mkdir(parents=True, exist_ok=True)
     p = subprocess.Popen([sys.executable, "-c", _HOLD, str(entry.with_suffix(".lock"))], stdout=subprocess.PIPE, text=True)
-    assert p.stdout.readline().strip() == "held"
-    return p
+    try:
+        assert p.stdout.readline().strip() == "held"
+        yield
+    finally:
+        p.kill()
+        p.wait()
+
+
+def _entry(f, *args):
+    """The store entry of the AotJit ``f`` called on ``args``."""
+    from jaxseq import _aot
+
+    return _aot.store_dir() / f"{f._key(f._sig.bind(*args))}.bin"
 
 
 def test_a_second_process_waits_for_the_compilation_under_way(tmp_path, monkeypatch):
@@ -286,8 +301,7 @@ def test_a_second_process_waits_for_the_compilation_under_way(tmp_path, monkeypa
     from jaxseq import _aot
 
     entry = tmp_path / "k.bin"
-    other = _hold_lock(entry)
-    try:
+    with _lock_held(entry):
         threading.Timer(0.5, lambda: entry.write_bytes(b"entry")).start()
         t0 = time.monotonic()
         with _aot._compile_lock(entry) as mine:
@@ -298,9 +312,6 @@ def test_a_second_process_waits_for_the_compilation_under_way(tmp_path, monkeypa
         with _aot._compile_lock(entry) as mine:
             assert mine is False and not entry.exists() and time.monotonic() - t0 >= 0.3
         monkeypatch.undo()
-    finally:
-        other.kill()
-        other.wait()
     with _aot._compile_lock(entry) as mine:  # its process gone, the lock is free
         assert mine is True
     try:
@@ -329,28 +340,18 @@ def test_skip_busy_defers_a_key_another_process_compiles(tmp_path, monkeypatch):
     monkeypatch.setattr(_aot, "_STORE", [tmp_path / "store"])
     f = _aot.jit(lambda x: x * 2 - 1)
     x = jnp.arange(3.0)
-    entry = _aot.store_dir() / f"{f._key(f._sig.bind(x))}.bin"
-    entry.parent.mkdir(parents=True)
-    other = _hold_lock(entry)
-    try:
+    entry = _entry(f, x)
+    with _lock_held(entry):
         t0 = time.monotonic()
         with _aot.skip_busy(), pytest.raises(_aot.Busy):
             f(x)
         assert time.monotonic() - t0 < 1.0 and not log.exists() and not entry.exists()
-    finally:
-        other.kill()
-        other.wait()
     with _aot.skip_busy():  # the lock free: compiled (and stored) here
         np.testing.assert_array_equal(f(x), np.arange(3.0) * 2 - 1)
     assert entry.is_file() and len(log.read_text().splitlines()) == 1
     f._memo.clear()
-    other = _hold_lock(entry)
-    try:  # held again, but the entry is there: loaded, not Busy
-        with _aot.skip_busy():
-            np.testing.assert_array_equal(f(x), np.arange(3.0) * 2 - 1)
-    finally:
-        other.kill()
-        other.wait()
+    with _lock_held(entry), _aot.skip_busy():  # held again, but the entry is there: loaded, not Busy
+        np.testing.assert_array_equal(f(x), np.arange(3.0) * 2 - 1)
     assert [json.loads(s)["avals"] for s in log.read_text().splitlines()] == [["float64[3]"]]
 
 
@@ -376,15 +377,9 @@ def test_call_all_compiles_a_busy_kernel_last(tmp_path, monkeypatch):
     f, g = _aot.jit(plus_one), _aot.jit(times_five)
     for x, skip, order in ((jnp.arange(2.0), True, ["times_five", "plus_one"]),
                            (jnp.arange(3.0), False, ["plus_one", "times_five"])):
-        entry = _aot.store_dir() / f"{f._key(f._sig.bind(x))}.bin"
-        entry.parent.mkdir(parents=True, exist_ok=True)
         log.unlink(missing_ok=True)
-        other = _hold_lock(entry)
-        try:
+        with _lock_held(_entry(f, x)):
             out = _aot.call_all([lambda: f(x), lambda: g(x)], skip=skip)
-        finally:
-            other.kill()
-            other.wait()
         np.testing.assert_array_equal(out[0], x + 1)
         np.testing.assert_array_equal(out[1], x * 5)
         assert [json.loads(s)["name"].rsplit(".", 1)[-1] for s in log.read_text().splitlines()] == order
