@@ -41,10 +41,12 @@ environment instead is TRACED (:class:`EnvArrays` in :class:`CollisionArrays`, a
 problems with different cells stack along a leading axis and share one compilation;
 :func:`robot_clearance` combines both (robot capsules stay static from the model).
 
-Everything is scalar arithmetic on lists of ``(B,)`` arrays on top of
-:func:`jaxseq._kinematics._chain_frames`, so the static pairs of :func:`robot_clearance`
-are ONE fused element-wise loop (:func:`jaxseq._kinematics.fused_outputs`); it is
-traceable under ``jit`` and ``vmap``; the model is static data closed over by the caller.
+Everything is element-wise arithmetic on top of :func:`jaxseq._kinematics._chain_frames`:
+the capsule ends are ONE fused loop (:func:`jaxseq._kinematics.fused_outputs`), the static
+pairs of :func:`robot_clearance` another, on lists of ``(B,)`` arrays; the self pairs are
+one expression over a ``(S, B)`` pair axis (:func:`_self_distances`), so a kernel traces
+and compiles one segment-segment distance, not 24.  It is traceable under ``jit`` and
+``vmap``; the model is static data closed over by the caller.
 """
 
 from __future__ import annotations
@@ -391,28 +393,42 @@ def _capsule_end_terms(model: CollisionModel, chain: Chain, cols):
     return out
 
 
-def _capsule_ends(model: CollisionModel, chain: Chain, cols):
-    """Stage 1, one fused FK loop.  A separate stage because XLA will not fuse a divide
+def _capsule_ends(model: CollisionModel, chain: Chain, cols) -> jax.Array:
+    """``(C, 6, B)``: :func:`_capsule_end_terms` of ``cols`` (six ``(B,)`` arrays).  Stage 1, one fused FK loop.  A separate stage because XLA will not fuse a divide
     or sqrt into several consumers: in one expression each of the ~70 divide/sqrt
     fusions of the pair distances recomputed the whole FK chain (327 cosines, 5 us/config)."""
     e = fused_outputs(lambda c: _capsule_end_terms(model, chain, c), cols)
-    return [e[6 * i : 6 * i + 6] for i in range(len(model.capsules))]
+    return e.reshape(len(model.capsules), 6, e.shape[-1])  # (C, 6, B)
+
+
+def _self_distances(model: CollisionModel, ends: jax.Array) -> jax.Array:
+    """``(S, B)`` m: the surface distance of every self pair, in ``model.pairs`` order, from
+    ``ends (C, 6, B)`` (:func:`_capsule_ends`).
+
+    One element-wise expression over a pair axis: unrolled pair by pair, the 24 self pairs
+    of the KR 30 were ~1,900 of the ~10,000 equations of a rubber-band kernel, traced,
+    lowered and compiled again in every kernel that checks collisions.  The capsule ends
+    come materialised from the FK stage, so splitting this into several fusions recomputes
+    nothing."""
+    idx = np.array([(p.capsule, p.other) for p in model.pairs if p.kind == "self"], np.int64).reshape(-1, 2)
+    radii = np.array([model.capsules[i].radius + model.capsules[j].radius for i, j in idx], ends.dtype)[:, None]
+    one, two = ends[idx[:, 0]], ends[idx[:, 1]]  # (S, 6, B)
+    rows = lambda e: [e[:, t] for t in range(6)]
+    (a1, d1), (a2, d2) = ((r[:3], r[3:]) for r in (rows(one), rows(two)))
+    return _segment_segment(a1, d1, a2, d2) - radii
 
 
 def _pair_terms(model: CollisionModel, ends):
-    """``(analytic, sdf)``: one distance term per capsule/sphere pair, and for every
-    box/cylinder pair the capsule segment in the geom frame (six terms ``a, b - a``).
-    ``ends[i]``: six terms of capsule ``i`` from :func:`_capsule_ends`."""
+    """``(analytic, sdf)`` of the static pairs (self pairs: :func:`_self_distances`): one
+    distance term per capsule/sphere pair, and for every box/cylinder pair the capsule segment
+    in the geom frame (six terms ``a, b - a``).  ``ends[i]``: six terms of capsule ``i``."""
     ends = [(list(e[:3]), list(e[3:])) for e in ends]
     analytic, sdf = [], []
     for pair in model.pairs:
+        if pair.kind == "self":
+            continue
         c = model.capsules[pair.capsule]
         a, dvec = ends[pair.capsule]
-        if pair.kind == "self":
-            o = model.capsules[pair.other]
-            a2, d2 = ends[pair.other]
-            analytic.append(_segment_segment(a, dvec, a2, d2) - (c.radius + o.radius))
-            continue
         s = model.statics[pair.other]
         if s.kind == "sphere":
             dist = _point_segment(s.p_world_geom.tolist(), a, dvec) - float(s.size[0])
@@ -464,13 +480,20 @@ def _sdf_distances(model: CollisionModel, seg: jax.Array):
     return out
 
 
+def _self_index(model: CollisionModel):
+    """Indices (into ``model.pairs``) of the self pairs: the rows of :func:`_self_distances`."""
+    return [i for i, p in enumerate(model.pairs) if p.kind == "self"]
+
+
 def _analytic_index(model: CollisionModel):
+    """Indices of the capsule/sphere static pairs: the terms ``analytic`` of :func:`_pair_terms`."""
     sdf = {i for members in _sdf_pairs(model).values() for i, _, _, _ in members}
-    return [i for i in range(len(model.pairs)) if i not in sdf]
+    return [i for i, p in enumerate(model.pairs) if p.kind == "static" and i not in sdf]
 
 
-def _join(ends):
-    return [row for e in ends for row in e]
+def _join(ends: jax.Array):
+    """``ends (C, 6, B)`` as ``6 C`` rows of ``(B,)``, the operands of :func:`fused_outputs`."""
+    return list(ends.reshape(-1, ends.shape[-1]))
 
 
 def _split(cols):
@@ -562,16 +585,13 @@ def robot_collision_model(robot) -> CollisionModel:
     return collision_model(robot.mj_model, robot.chain)
 
 
-def _self_static_terms(model: CollisionModel, ends):
-    """``[min over self pairs, min over analytic static pairs, *sdf segment terms]``."""
+def _static_terms(model: CollisionModel, ends):
+    """``[min over analytic static pairs, *sdf segment terms]`` (:func:`_pair_terms`)."""
     analytic, sdf = _pair_terms(model, ends)
-    m_self = m_static = float("inf")
-    for i, t in zip(_analytic_index(model), analytic):
-        if model.pairs[i].kind == "self":
-            m_self = jnp.minimum(m_self, t)
-        else:
-            m_static = jnp.minimum(m_static, t)
-    return [jnp.broadcast_to(m_self, ends[0][0].shape), jnp.broadcast_to(m_static, ends[0][0].shape), *sdf]
+    m_static = float("inf")
+    for t in analytic:
+        m_static = jnp.minimum(m_static, t)
+    return [jnp.broadcast_to(m_static, ends[0][0].shape), *sdf]
 
 
 def _env_clearance(model: CollisionModel, ends, env: EnvArrays):
@@ -580,7 +600,7 @@ def _env_clearance(model: CollisionModel, ends, env: EnvArrays):
     Broadcast ``(C, G, B)`` element-wise per geom kind: each capsule segment into each
     geom's frame, then the exact box distance, or for cylinders the golden-section sdf
     search of the module docstring with ``ENV_GOLDEN_STEPS`` steps."""
-    col = lambda t: jnp.stack([e[t] for e in ends])[:, None, :]  # (C, 1, B)
+    col = lambda t: ends[:, t, None, :]  # (C, 1, B)
     a, dvec = [col(t) for t in range(3)], [col(3 + t) for t in range(3)]
     radii = jnp.asarray([c.radius for c in model.capsules], env.box_p.dtype)[:, None, None]
 
@@ -607,11 +627,12 @@ def robot_clearance(model: CollisionModel, chain: Chain, q: jax.Array, coll: Col
     capsule against the traced environment ``coll.env``.  ``model`` static, ``coll`` traced."""
     batch, cols = _flat(q)
     ends = _capsule_ends(model, chain, cols)
-    out = fused_outputs(lambda e: _self_static_terms(model, _split(e)), _join(ends))
-    m_self, m = out[0], out[1]
-    for _, d in _sdf_distances(model, out[2:]):
+    out = fused_outputs(lambda e: _static_terms(model, _split(e)), _join(ends))
+    m = out[0]
+    for _, d in _sdf_distances(model, out[1:]):
         m = jnp.minimum(m, d)
-    m = jnp.minimum(m, jnp.where(coll.self_check, m_self, jnp.inf))
+    if _self_index(model):
+        m = jnp.minimum(m, jnp.where(coll.self_check, jnp.min(_self_distances(model, ends), axis=0), jnp.inf))
     m = jnp.minimum(m, _env_clearance(model, ends, coll.env))
     return m.reshape(batch)
 

@@ -492,15 +492,18 @@ def _exact_from_starts(pair_cost, feats, valid, start_order, start_lb, best_cost
     """Exact tours from layer-0 nodes ``start_order`` (sorted by their lower bound
     ``start_lb``), in batches, stopping when no remaining start can beat the best.
     ``feats (n, K, D)`` and ``valid (n, K)`` on the host; returns the choices of the n layers."""
-    n = valid.shape[0]
+    n, K = valid.shape
     feats, valid, real = _pad_layers(feats, valid)
     order = np.asarray(start_order, np.int32)
-    for lo in range(0, order.size, _START_CHUNK):
+    # every chunk has the starts of the layer width's power of two (at least 8, at most
+    # _START_CHUNK), not of the number of starts left: so the compiled shape depends on the
+    # graph's width bucket alone, and instances whose layer 0 has other numbers of valid
+    # nodes share it.  A padded start repeats the chunk's first: the same tour, no other result
+    size = min(_START_CHUNK, max(8, 1 << (K - 1).bit_length()))
+    for lo in range(0, order.size, size):
         if start_lb is not None and start_lb[lo] >= best_cost:
             break
-        chunk = order[lo : lo + _START_CHUNK]
-        # pad a short chunk to a power of two starts, at least 8 (few distinct compilations)
-        size = min(_START_CHUNK, max(8, 1 << (chunk.size - 1).bit_length()))
+        chunk = order[lo : lo + size]
         chunk = np.concatenate([chunk, np.full(size - chunk.size, chunk[0], np.int32)])
         cost, choice = _jit_starts(pair_cost, device_array(chunk), feats, valid, real)
         cost = float(cost)

@@ -35,6 +35,28 @@ def pytest_configure(config):
     # no helper process per `jaxseq run` (jaxseq._precompile): the suite's two workers keep both
     # cores busy, so a helper would only add its import; tests/test_precompile.py turns it on
     os.environ.setdefault("JAXSEQ_PRECOMPILE", "0")
+    if os.environ.get("JAXSEQ_TEST_COMPILE_LOG"):
+        _log_compilations(os.environ["JAXSEQ_TEST_COMPILE_LOG"])
+
+
+def _log_compilations(path: str) -> None:
+    """``JAXSEQ_TEST_COMPILE_LOG=<file>``: one JSON line per compilation step of this process
+    (jax's ``/jax/core/compile/*`` events: tracing, lowering, XLA), with the function and the
+    test; every compilation, where ``JAXSEQ_AOT_LOG`` logs the stored kernels' only: plain
+    ``jax.jit`` of a test, an eager operation's first call per shape (docs/benchmarks.md,
+    "The quick tier at four minutes")."""
+    import json
+
+    from jax import monitoring
+
+    def listener(event, duration, **kw):
+        if event.startswith("/jax/core/compile/"):
+            line = json.dumps({"event": event.rsplit("/", 1)[-1], "fun": kw.get("fun_name"), "s": round(duration, 4),
+                               "test": os.environ.get("PYTEST_CURRENT_TEST", "").split(" ")[0], "pid": os.getpid()})
+            with open(path, "a") as fh:  # one short write per line: the workers' lines stay whole
+                fh.write(line + "\n")
+
+    monitoring.register_event_duration_secs_listener(listener)
 
 
 def pytest_collection_modifyitems(items):

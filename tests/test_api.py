@@ -5,9 +5,12 @@ import json
 import pathlib
 import re
 
+import pytest
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow  # test A's shapes (63-point contours, 5 boxes): kernels no other quick test compiles
 def test_api_example_runs_and_writes_the_run_folder(tmp_path, monkeypatch):
     text = (ROOT / "docs" / "api.md").read_text()
     code = re.search(r"```python\n(.*?)```", text, re.S).group(1)
@@ -29,6 +32,7 @@ def test_api_example_runs_and_writes_the_run_folder(tmp_path, monkeypatch):
     assert all(t >= 0 for _, t in res.phases)
 
 
+@pytest.mark.slow  # test A's shapes, as the example above
 def test_readme_python_example_runs(tmp_path, monkeypatch):
     """The README's "Python in five lines" runs as written (output folder replaced by a temporary
     one): test A with its config's 30 iterations, the same compiled shapes as the example above."""

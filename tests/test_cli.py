@@ -428,6 +428,7 @@ sys.exit(rc)
 """
 
 
+@pytest.mark.slow  # two real float32 processes: kernels only the slow tier's float32 tests share
 def test_cli_progress_cache_and_ctrl_c_in_real_processes(tmp_path, request):
     """Two real `jaxseq run` processes without --quiet, JAXSEQ_CACHE_DIR set:
 

@@ -7,8 +7,8 @@ import pytest
 
 import jaxseq
 from jaxseq._collision import (CollisionArrays, CollisionError, _analytic_index, _capsule_ends, _flat, _join,
-                               _pair_terms, _sdf_distances, _split, collision_model, env_arrays, fused_outputs,
-                               robot_clearance, robot_collision_free)
+                               _pair_terms, _sdf_distances, _self_distances, _self_index, _split, collision_model,
+                               env_arrays, fused_outputs, robot_clearance, robot_collision_free)
 
 N_CONFIGS = 1000
 DISTMAX = 1.0  # m; mj_geomDistance returns distmax for pairs farther than this
@@ -37,6 +37,8 @@ def pair_clearances(model, chain, q):
     ends = _capsule_ends(model, chain, cols)
     out = fused_outputs(lambda e: (lambda a, s: a + s)(*_pair_terms(model, _split(e))), _join(ends))
     rows = [None] * len(model.pairs)
+    for i, d in zip(_self_index(model), _self_distances(model, ends)):
+        rows[i] = d
     for i, d in zip(_analytic_index(model), out[:n_analytic]):
         rows[i] = d
     for i, d in _sdf_distances(model, out[n_analytic:]):

@@ -7,12 +7,13 @@ initial solution and run the same settings; the JAX final may be at most 5 % wor
 reference's on any instance and not worse at the median.  One task count and one point count,
 so every instance shares the compiled Stage-1 step; one sweep each keeps the CI share small
 (``scripts/bench_fidelity.py`` runs the full table).  The default run checks four instances with
-the check off; the slow run (``-m slow``, CI) all twelve, with the check off and on.
+the collision check on; the slow run (``-m slow``, CI) all twelve, with the check on and off.
 
 The suite runs in float64 (conftest.py); the product runs float32, so the float32 test runs
 ``optimize`` and ``run_batch`` in a subprocess with x64 off.
 """
 
+import dataclasses
 import json
 import statistics
 
@@ -29,8 +30,9 @@ from float32_process import run_float32
 
 N_TASKS = 6
 N_INSTANCES = 12
-# The default run checks the first QUICK instances with the check off; the slow run (CI) all
-# twelve, with the check off and on, so the median bound is the twelve's, as the issue set it
+# The default run checks the first QUICK instances with the check on, as a run does (its kernels
+# are test_cli.py's: the same task bucket, point count and empty environment); the slow run (CI)
+# all twelve, with the check on and off, so the median bound is the twelve's, as the issue set it
 QUICK = 4
 N_ITER = N_TASKS  # one sweep
 RATIO_MAX, RATIO_MEDIAN = 1.05, 1.0  # the issue's bounds: every instance, the median
@@ -44,7 +46,8 @@ def _rba():
 
 
 def _ratios(robot, tmp_path, collision: bool, seeds):
-    rba, settings = _rba(), OptimizerSettings.for_pipeline("paper")
+    # the feasibility pass's grid IK in test_cli.py's chunk: its compiled kernel, not one of its own
+    rba, settings = _rba(), dataclasses.replace(OptimizerSettings.for_pipeline("paper"), grid_ik_chunk=256)
     coll = CollisionSettings(enabled=collision)
     out = []
     for seed in seeds:
@@ -64,9 +67,9 @@ def _ratios(robot, tmp_path, collision: bool, seeds):
 
 
 @pytest.mark.parametrize("collision, seeds", [
-    pytest.param(False, range(QUICK), id="check-off-first"),
+    pytest.param(True, range(QUICK), id="check-on-first"),
+    pytest.param(True, range(N_INSTANCES), id="check-on-all", marks=pytest.mark.slow),
     pytest.param(False, range(N_INSTANCES), id="check-off-all", marks=pytest.mark.slow),
-    pytest.param(True, range(N_INSTANCES), id="check-on", marks=pytest.mark.slow),
 ])
 def test_jax_as_good_as_reference(robot, tmp_path, collision, seeds):
     ratios = _ratios(robot, tmp_path, collision, seeds)

@@ -115,7 +115,8 @@ def test_exact_optimum_on_tiny_grid(robot, case):
     pad = CHUNK - 2 * n
     p = np.concatenate([goal[:, :3, 3], np.repeat(goal[:1, :3, 3], pad, 0)])
     R = np.concatenate([goal[:, :3, :3], np.repeat(goal[:1, :3, :3], pad, 0)])
-    _, _, q, valid = (np.asarray(x)[: 2 * n] for x in _solve_chunk(robot, IK, p, R))
+    # called as the grid DP calls it (collision None given): the same stored kernel, not one of its own
+    _, _, q, valid = (np.asarray(x)[: 2 * n] for x in _solve_chunk(robot, IK, p, R, None))
     layers = [q.reshape(n, -1, 6)[t][valid.reshape(n, -1)[t]] for t in range(n)]
     v, am = robot.v_max, robot.a_max
     C = [_time_cost(layers[t][:, None], layers[(t + 1) % n][None, :], v, am) for t in range(n)]

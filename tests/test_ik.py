@@ -91,9 +91,19 @@ def cases():
     }
 
 
+def _solve_in_rows(robot, P, R, config):
+    """``ik_solve`` of ``P (N, 3)``, ``R (N, 3, 3)`` as rows of 64 poses (padded with the first),
+    the ``(tasks, 64)`` shape of a run's middle-goal IK: test_problem.py's instance of 16 tasks
+    compiles the same kernel.  IK is per pose: the rows change no value."""
+    n, pad = len(P), -len(P) % 64
+    rows = lambda x: np.concatenate([x, np.repeat(x[:1], pad, 0)]).reshape(-1, 64, *x.shape[1:])
+    out = ik_solve(robot, rows(P), rows(R), config)
+    return jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:])[:n], out)
+
+
 @pytest.fixture(scope="module")
 def base(robot, cases):
-    return jax.block_until_ready(ik_solve(robot, cases["P"], cases["R"], IKConfig()))
+    return jax.block_until_ready(_solve_in_rows(robot, cases["P"], cases["R"], IKConfig()))
 
 
 @pytest.fixture(scope="module")
@@ -214,7 +224,7 @@ def test_special_poses_no_nan_and_found(cases, base):
 
 
 def test_deterministic_and_keyed(robot, cases, base):
-    again = ik_solve(robot, cases["P"], cases["R"], IKConfig())
+    again = _solve_in_rows(robot, cases["P"], cases["R"], IKConfig())
     for a, b in zip(again, base):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     P, R = cases["P"][:64], cases["R"][:64]

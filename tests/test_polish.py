@@ -118,8 +118,10 @@ def test_smooth_time_bounds_exact_time(robot):
 
 @pytest.mark.parametrize("settings", [FEW, FEW._replace(learning_rate=5.0, seed=3)], ids=["adam", "huge-step"])
 def test_polish_never_worse_and_valid(robot, cases, settings):
+    improved = []
     for prob, eps in (cases if settings is FEW else cases[:1]):
         out, info = polish(robot, prob, eps, OBJ, IK, settings, return_info=True)
+        improved.append(info.improved)
         assert info.cost_out <= info.cost_in
         exact = float(jaxseq._entry_points.tour_cost(prob, out, OBJ.pair_cost(prob)))
         np.testing.assert_allclose(exact, info.cost_out, rtol=1e-12)
@@ -133,8 +135,7 @@ def test_polish_never_worse_and_valid(robot, cases, settings):
             assert out is eps
     # from the paper's initial solution, a well-tuned polish finds something better
     if settings is FEW:
-        assert any(polish(robot, prob, eps, OBJ, IK, settings, return_info=True)[1].improved
-                   for prob, eps in cases[:1])
+        assert improved[0]
 
 
 def _first_tasks(prob, eps, m: int):

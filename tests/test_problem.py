@@ -301,13 +301,16 @@ def test_missing_file_and_bad_json(tmp_path):
 def test_unreachable_task_named(tmp_path, robot, reach):
     """A contour 6 m away (beyond the 2.7 m reach), with its window middle only: the one
     feasibility check names it and why.  Uses `reach` only to run after the shipped check,
-    which compiled the same middle-goal IK."""
+    which compiled the same middle-goal IK.  A run's settings (collision check on, the +-2 pi
+    variants, tests/test_cli.py's grid-IK chunk), so the window grid's kernel is the CLI tests'."""
+    from jaxseq import CollisionSettings, IKConfig
+
     d = _mutated(_set_task(1, "points", _circle(x=6.0, y=0.1)))
     d["tasks"][1]["window_deg"] = {"a": [90, 90], "b": [0, 0], "c": [5, 5]}
     path = _write(tmp_path, d)
     prob = load_problem(path)
     with pytest.raises(ProblemError) as err:
-        task_feasibility(robot, prob, n_k=N_K, ik_chunk=N_K)  # 64 goals: one small chunk
+        task_feasibility(robot, prob, IKConfig(include_2pi=True), CollisionSettings(), n_k=N_K, ik_chunk=256)
     msg = str(err.value)
     assert "\n" not in msg and msg.startswith(f"{path}: ")
     assert "tasks[1] ('c2'): no feasible configuration anywhere in its window" in msg

@@ -250,7 +250,8 @@ def test_clearance_rule_agrees_with_the_jax_rule(robot):
     (jaxseq._configuration / _collision) on random joint vectors in the test-A cell."""
     from jaxseq import CollisionSettings
     from jaxseq import collision_arrays
-    from jaxseq._collision import robot_collision_free, robot_collision_model
+    from jaxseq._collision import robot_collision_model
+    from jaxseq._feasibility import free_of_collision
 
     cfg = jaxseq.load_config(pathlib.Path(__file__).resolve().parents[1] / "configs" / "test_a.toml")
     problem = cfg.load_problem()
@@ -260,7 +261,8 @@ def test_clearance_rule_agrees_with_the_jax_rule(robot):
     for self_check in (True, False):
         settings = CollisionSettings(enabled=True, margin_m=0.01, self_check=self_check)
         coll = collision_arrays(problem, settings, np.float64)
-        jax_ok = np.asarray(robot_collision_free(robot, q, coll))
+        # the jitted kernel the runs call (eager, its ~2,000 operations dispatched one by one took 20 s)
+        jax_ok = np.asarray(free_of_collision(robot, q, coll))
         rule = ref.ClearanceRule(robot, problem.environment, settings.margin_m, self_check)
         ref_ok = np.array([rule(qi) for qi in q])
         exact = rule.clearance(q)  # every pair: the values, for the boundary band
