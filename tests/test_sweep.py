@@ -117,11 +117,16 @@ def test_padding_adds_exact_zero(done, robot):
     rba = done.sweep.rubber_band("time")
     _, prob, eps = initial_solution(robot, cell.problem(), rba)[:3]
     big_prob, big_eps = pad_problem(prob, eps, 6, int(prob.tasks.coeffs.shape[1]) + 3)
+    # jitted, as the kernels run them (eagerly, their few hundred operations compiled one by one: 5 s)
+    import jax
+
+    cost = jax.jit(tour_cost, static_argnums=2)
+    nbrs = jax.jit(neighbours, static_argnums=3)
     for m in ("tspace", "cspace", "time"):
         pair = jaxseq.Objective(m).pair_cost(prob)
-        np.testing.assert_allclose(tour_cost(big_prob, big_eps, pair), tour_cost(prob, eps, pair), rtol=0, atol=PAD_ATOL)
+        np.testing.assert_allclose(cost(big_prob, big_eps, pair), cost(prob, eps, pair), rtol=0, atol=PAD_ATOL)
         for i in range(3):
-            a, b = neighbours(prob, eps, i, pair), neighbours(big_prob, big_eps, i, pair)
+            a, b = nbrs(prob, eps, i, pair), nbrs(big_prob, big_eps, i, pair)
             for x, y in zip(a, b):
                 np.testing.assert_allclose(x, y, rtol=0, atol=PAD_ATOL)
 
