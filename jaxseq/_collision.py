@@ -394,9 +394,11 @@ def _capsule_end_terms(model: CollisionModel, chain: Chain, cols):
 
 
 def _capsule_ends(model: CollisionModel, chain: Chain, cols) -> jax.Array:
-    """``(C, 6, B)``: :func:`_capsule_end_terms` of ``cols`` (six ``(B,)`` arrays).  Stage 1, one fused FK loop.  A separate stage because XLA will not fuse a divide
-    or sqrt into several consumers: in one expression each of the ~70 divide/sqrt
-    fusions of the pair distances recomputed the whole FK chain (327 cosines, 5 us/config)."""
+    """``(C, 6, B)``: :func:`_capsule_end_terms` of ``cols`` (six ``(B,)`` arrays).
+
+    Stage 1, one fused FK loop.  A separate stage because XLA will not fuse a divide or sqrt
+    into several consumers: in one expression each of the ~70 divide/sqrt fusions of the pair
+    distances recomputed the whole FK chain (327 cosines, 5 us/config)."""
     e = fused_outputs(lambda c: _capsule_end_terms(model, chain, c), cols)
     return e.reshape(len(model.capsules), 6, e.shape[-1])  # (C, 6, B)
 
