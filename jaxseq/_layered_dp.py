@@ -488,18 +488,24 @@ def _pad_layers(feats: np.ndarray, valid: np.ndarray):
     return device_array(np.asarray(feats)[last]), device_array(valid[last]), device_array(real)
 
 
+def _start_chunk(n_starts: int) -> int:
+    """Starts per :func:`_jit_starts` call for ``n_starts`` starts: their power of two, at least 8
+    and at most ``_START_CHUNK`` (few distinct compilations).  A padded start repeats its chunk's
+    first: the same tour, no other result."""
+    return min(_START_CHUNK, max(8, 1 << (max(n_starts, 1) - 1).bit_length()))
+
+
 def _exact_from_starts(pair_cost, feats, valid, start_order, start_lb, best_cost, best_choice):
     """Exact tours from layer-0 nodes ``start_order`` (sorted by their lower bound
     ``start_lb``), in batches, stopping when no remaining start can beat the best.
     ``feats (n, K, D)`` and ``valid (n, K)`` on the host; returns the choices of the n layers."""
-    n, K = valid.shape
+    n = valid.shape[0]
     feats, valid, real = _pad_layers(feats, valid)
     order = np.asarray(start_order, np.int32)
-    # every chunk has the starts of the layer width's power of two (at least 8, at most
-    # _START_CHUNK), not of the number of starts left: so the compiled shape depends on the
-    # graph's width bucket alone, and instances whose layer 0 has other numbers of valid
-    # nodes share it.  A padded start repeats the chunk's first: the same tour, no other result
-    size = min(_START_CHUNK, max(8, 1 << (K - 1).bit_length()))
+    # one chunk size for the whole call (the last chunk padded to it too): a call compiles one
+    # shape, never a second for its remainder.  It follows the number of starts, not the layer
+    # width: the starts come from the smallest layer, and a padded start costs a full row
+    size = _start_chunk(order.size)
     for lo in range(0, order.size, size):
         if start_lb is not None and start_lb[lo] >= best_cost:
             break
@@ -529,7 +535,8 @@ def warm_prune_kernels(pair_cost: PairCost, n: int, K: int, D: int, dtype, prune
     jax.block_until_ready(_jit_lower_bounds(pair_cost, feats, valid, F, F_close, real))
     for k in pruned_sizes:
         feats, valid, real = graph(geometric_bucket(k, _PAD_BUCKET))
-        jax.block_until_ready(_jit_starts(pair_cost, device_array(np.zeros(_START_CHUNK, np.int32)), feats, valid, real))
+        starts = np.zeros(_start_chunk(k), np.int32)  # a pruned layer of k nodes: up to k starts
+        jax.block_until_ready(_jit_starts(pair_cost, device_array(starts), feats, valid, real))
 
 
 def _rotation(counts: np.ndarray) -> np.ndarray:
