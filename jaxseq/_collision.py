@@ -412,12 +412,14 @@ def _self_distances(model: CollisionModel, ends: jax.Array) -> jax.Array:
     lowered and compiled again in every kernel that checks collisions.  The capsule ends
     come materialised from the FK stage, so splitting this into several fusions recomputes
     nothing."""
-    idx = np.array([(p.capsule, p.other) for p in model.pairs if p.kind == "self"], np.int64).reshape(-1, 2)
-    radii = np.array([model.capsules[i].radius + model.capsules[j].radius for i, j in idx], ends.dtype)[:, None]
-    one, two = ends[idx[:, 0]], ends[idx[:, 1]]  # (S, 6, B)
-    rows = lambda e: [e[:, t] for t in range(6)]
-    (a1, d1), (a2, d2) = ((r[:3], r[3:]) for r in (rows(one), rows(two)))
-    return _segment_segment(a1, d1, a2, d2) - radii
+    pairs = [model.pairs[i] for i in _self_index(model)]
+    first = np.array([p.capsule for p in pairs], np.int64)
+    second = np.array([p.other for p in pairs], np.int64)
+    radii = np.array([model.capsules[p.capsule].radius + model.capsules[p.other].radius for p in pairs],
+                     ends.dtype)[:, None]
+    one, two = ends[first], ends[second]  # (S, 6, B): a, b - a of each pair's capsules
+    rows = lambda e, lo: [e[:, lo + t] for t in range(3)]
+    return _segment_segment(rows(one, 0), rows(one, 3), rows(two, 0), rows(two, 3)) - radii
 
 
 def _pair_terms(model: CollisionModel, ends):

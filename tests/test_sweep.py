@@ -14,6 +14,7 @@ import subprocess
 import sys
 import time
 
+import jax
 import numpy as np
 import pytest
 
@@ -118,8 +119,6 @@ def test_padding_adds_exact_zero(done, robot):
     _, prob, eps = initial_solution(robot, cell.problem(), rba)[:3]
     big_prob, big_eps = pad_problem(prob, eps, 6, int(prob.tasks.coeffs.shape[1]) + 3)
     # jitted, as the kernels run them (eagerly, their few hundred operations compiled one by one: 5 s)
-    import jax
-
     cost = jax.jit(tour_cost, static_argnums=2)
     nbrs = jax.jit(neighbours, static_argnums=3)
     for m in ("tspace", "cspace", "time"):
