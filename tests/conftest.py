@@ -10,10 +10,16 @@ jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 # The files that take longest, longest first: pytest-xdist (pyproject.toml's addopts: 2
 # workers, one file at a time each) hands out files in collection order, so these start
-# at once and the many short files fill the other worker instead of trailing behind them.
-# The first two lead the default run on an empty cache, the next four the `-m slow` run.
-LONGEST_FIRST = ("test_cli.py", "test_sweep.py", "test_precompile.py", "test_fidelity.py", "test_distributed.py",
-                 "test_batch_float32.py", "test_polish.py", "test_pipelines.py", "test_rubber_band.py", "test_api.py")
+# early and the many short files fill the other worker instead of trailing behind them.
+# The first four lead the default run on an empty cache, the next four the `-m slow` run.
+# Files that need the same kernels are kept from starting together, where one worker waited
+# for the other's compilation with a core idle: test_layered_dp.py (none of the pipelines'
+# kernels) starts beside test_cli.py and test_sweep.py after it (it needs test_cli.py's first
+# kernels, the initial solution's), and test_pipelines.py comes well before test_polish.py
+# (whose polish runs the kernels of test_pipelines.py's jaxseq run).
+LONGEST_FIRST = ("test_cli.py", "test_layered_dp.py", "test_sweep.py", "test_pipelines.py", "test_precompile.py",
+                 "test_fidelity.py", "test_distributed.py", "test_batch_float32.py", "test_polish.py",
+                 "test_rubber_band.py", "test_api.py")
 
 
 @pytest.fixture(scope="session")

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from jaxseq.app import cli
-from random_instances import random_instance, write_instance
+from random_instances import FAR_BOX, random_instance, write_instance
 
 
 def _config(tmp_path, extra="", iterations=4, instance=None):
@@ -134,11 +134,7 @@ def test_missing_config_is_a_one_line_error(tmp_path, capsys):
 
 
 def test_unreachable_task_is_a_one_line_error(tmp_path, capsys):
-    data = random_instance(12)
-    for p in data["tasks"][2]["points"]:
-        p[0] += 5.0  # 5 m further away: beyond the arm's reach
-    cfg = _config(tmp_path, SMALL_CHUNK, instance=data)
-    assert cli.main(["run", str(cfg), "--quiet"]) == 2
+    assert cli.main(["run", str(_unreachable(tmp_path)), "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "'t2'" in err[0] and "no feasible configuration anywhere in its window" in err[0]
     assert err[0].endswith("out of reach: no arm pose reaches any of these goals")
@@ -246,12 +242,17 @@ def _one_error_line(capsys) -> str:
 
 
 def _unreachable(tmp_path):
-    """A config whose optimisation would fail with "out of reach" as soon as it started: an
-    output error reported instead proves the output folder was checked before any compute."""
+    """A config whose optimisation fails with "out of reach" as soon as it starts (its task t2
+    5 m further away): an output error reported instead proves the output folder was checked
+    before any compute.  t2's window is its middle only and the scene one far box, so the run
+    that does start runs the window grid's kernels of the everything-collides test (its
+    middle-only task, its one box; random_instances.FAR_BOX), with the small chunk."""
     data = random_instance(12)
     for p in data["tasks"][2]["points"]:
         p[0] += 5.0
-    return _config(tmp_path, SMALL_CHUNK, instance=data)  # the run that does start shares the small chunk
+    data["tasks"][2]["window_deg"] = {"a": [90, 90], "b": [0, 0], "c": [5, 5]}
+    data["environment"] = FAR_BOX
+    return _config(tmp_path, SMALL_CHUNK, instance=data)
 
 
 def _sweep_file(tmp_path, cfg):
@@ -317,19 +318,25 @@ def test_second_run_into_a_locked_folder_is_refused(tmp_path, capsys, compare):
 
 
 NOBODY = """
-import os, sys
+import contextlib, io, json, os, sys
 import jaxseq, jaxseq.app.cli, jaxseq._optimize, jaxseq.app._sweep, jaxseq.app._export, jaxseq.app._render, jaxseq.app._outdir
 os.setgid(65534)
 os.setuid(65534)
-sys.exit(jaxseq.app.cli.main(sys.argv[1:]))
+out = []
+for argv in json.loads(sys.argv[1]):  # each command as its own main(), its stderr apart
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        rc = jaxseq.app.cli.main(argv)
+    out.append([rc, err.getvalue()])
+print(json.dumps(out))
 """
 
 
 @pytest.mark.skipif(os.geteuid() != 0, reason="drops to uid 65534 (nobody), which needs root")
-@pytest.mark.parametrize("command", ["run", "sweep"])
-def test_folder_without_write_permission_is_one_line(command):
-    """As a user without write permission on the output's parent: exit 2, one line, before
-    any compute (the instance is unreachable, as in the tests above)."""
+def test_folder_without_write_permission_is_one_line():
+    """As a user without write permission on the output's parent, `run` and `sweep`: exit 2,
+    one line, before any compute (the instance is unreachable, as in the tests above).  Both
+    commands in one process of that user (one import of the package, not two)."""
     import shutil
     import subprocess
     import sys
@@ -339,15 +346,19 @@ def test_folder_without_write_permission_is_one_line(command):
     try:
         d.chmod(0o755)
         cfg = _unreachable(d)
-        target = _sweep_file(d, cfg) if command == "sweep" else cfg
         (d / "locked").mkdir(mode=0o755)  # owned by root: nobody may not write into it
-        out = d / "locked" / "run"
+        commands = {"run": cfg, "sweep": _sweep_file(d, cfg)}
+        argvs = [[c, str(target), "--out", str(d / "locked" / c), "--quiet"] for c, target in commands.items()]
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path), JAXSEQ_CACHE_DIR="")
-        p = subprocess.run([sys.executable, "-c", NOBODY, command, str(target), "--out", str(out), "--quiet"],
-                           capture_output=True, text=True, env=env, timeout=300)
-        err = p.stderr.strip().splitlines()
-        assert p.returncode == 2 and len(err) == 1, p.stderr
-        assert str(out) in err[0] and "cannot write into" in err[0] and "ermission denied" in err[0], err
+        p = subprocess.run([sys.executable, "-c", NOBODY, json.dumps(argvs)], capture_output=True, text=True, env=env,
+                           timeout=300)
+        assert p.returncode == 0, p.stderr
+        results = json.loads(p.stdout.strip().splitlines()[-1])
+        for c, (rc, stderr) in zip(commands, results):
+            err = stderr.strip().splitlines()
+            out = d / "locked" / c
+            assert rc == 2 and len(err) == 1, (c, stderr)
+            assert str(out) in err[0] and "cannot write into" in err[0] and "ermission denied" in err[0], (c, err)
     finally:
         shutil.rmtree(d)
 

@@ -11,6 +11,7 @@ IK and the window-grid IK compile once for the file.
 import copy
 import re
 
+import jax
 import numpy as np
 import pytest
 
@@ -39,9 +40,12 @@ def _feas(robot, prob):
     return task_feasibility(robot, prob, IK, COLL, n_k=N_K, ik_chunk=CHUNK)
 
 
+_entry_goal = jax.jit(entry_goal)  # one kernel for every goal asked below: eagerly, each operation compiles
+
+
 def _feasible_by_oracle(robot, prob, t, k, abc):
     """(closed-form in-range solutions, MuJoCo clearances) of task t's goal at k, abc (rad)."""
-    p, R = entry_goal(prob.tasks, t, k, abc[0], abc[1], abc[2], prob.tool_length)
+    p, R = _entry_goal(prob.tasks, t, k, abc[0], abc[1], abc[2], prob.tool_length)
     q = closed_form_ik.solve(np.asarray(p, np.float64), np.asarray(R, np.float64))
     return q, (min_clearances(robot, prob.environment, q, COLL.self_check) if len(q) else np.zeros(0))
 

@@ -17,6 +17,10 @@ from jaxseq._objective import Objective
 from jaxseq import initial_solution
 from random_instances import random_instance, write_instance
 
+# the paper's goal formula and the node frames as one kernel each: eagerly, each of their
+# operations compiles on its own
+_node_frames, _get_goal = jax.jit(node_frames), jax.jit(jaxseq.get_goal)
+
 CHUNK = 256  # IK poses per call in every test: one compilation for the module
 WEIGHT = 0.01  # C-space tie-breaker of the objective under test
 OBJ = Objective("time", WEIGHT)
@@ -83,10 +87,10 @@ def test_entry_points_valid(robot, case, small):
     q = np.asarray(eps.q)
     assert np.all((q >= lo) & (q <= hi))
     # the goal of the chosen (k, abc), from the paper's formula (reference), is what q reaches
-    M_p, M_R = node_frames(prob.tasks, jnp.arange(4), eps.k)
+    M_p, M_R = _node_frames(prob.tasks, jnp.arange(4), eps.k)
     M = np.zeros((4, 4, 4))
     M[:, :3, :3], M[:, :3, 3], M[:, 3, 3] = np.asarray(M_R), np.asarray(M_p), 1.0
-    goal = np.asarray(jaxseq.get_goal(M, *np.degrees(abc).T, float(prob.tool_length)))
+    goal = np.asarray(_get_goal(M, *np.degrees(abc).T, float(prob.tool_length)))
     p, R = jaxseq.fk(robot, eps.q)
     np.testing.assert_allclose(np.asarray(p), goal[:, :3, 3], atol=FK_TOL)
     np.testing.assert_allclose(np.asarray(eps.p), goal[:, :3, 3], atol=FK_TOL)
@@ -107,11 +111,11 @@ def test_exact_optimum_on_tiny_grid(robot, case):
     n = 4
     k = np.mod(np.asarray(eps_paper.k)[:, None] + np.array([0.0, 0.5]), 1.0)  # (n, 2)
     mid = np.asarray(0.5 * (prob.tasks.window[..., 0] + prob.tasks.window[..., 1]))
-    M_p, M_R = node_frames(prob.tasks, jnp.repeat(jnp.arange(n), 2), jnp.asarray(k.reshape(-1)))
+    M_p, M_R = _node_frames(prob.tasks, jnp.repeat(jnp.arange(n), 2), jnp.asarray(k.reshape(-1)))
     M = np.zeros((2 * n, 4, 4))
     M[:, :3, :3], M[:, :3, 3], M[:, 3, 3] = np.asarray(M_R), np.asarray(M_p), 1.0
     a, b, c = np.degrees(np.repeat(mid, 2, axis=0)).T
-    goal = np.asarray(jaxseq.get_goal(M, a, b, c, float(prob.tool_length)))
+    goal = np.asarray(_get_goal(M, a, b, c, float(prob.tool_length)))
     pad = CHUNK - 2 * n
     p = np.concatenate([goal[:, :3, 3], np.repeat(goal[:1, :3, 3], pad, 0)])
     R = np.concatenate([goal[:, :3, :3], np.repeat(goal[:1, :3, :3], pad, 0)])

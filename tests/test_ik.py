@@ -316,11 +316,12 @@ def test_solve_under_vmap_matches_batched(robot, cases, base):
 
 
 def test_refine_keeps_invalid_slots_invalid_and_finite(robot, cases, base):
-    q0 = np.asarray(base.q[:4]).copy()
+    n = 16  # the poses of test_refine_under_vmap_matches_batched's batched call: its kernel
+    q0 = np.asarray(base.q[:n]).copy()
     q0[:, 0] = np.nan  # garbage in a slot flagged invalid
-    v0 = np.asarray(base.valid[:4]).copy()
+    v0 = np.asarray(base.valid[:n]).copy()
     v0[:, 0] = False
-    out = ik_refine(robot, cases["P"][:4], cases["R"][:4], q0, v0, IKConfig())
+    out = ik_refine(robot, cases["P"][:n], cases["R"][:n], q0, v0, IKConfig())
     assert not np.any(np.asarray(out.valid)[:, 0])
     assert np.all(np.isfinite(np.asarray(out.q)))
 

@@ -4,6 +4,7 @@ float64 throughout (conftest).  Instances of 4 tasks share one shape, so the pol
 compiles once for the module.
 """
 
+import functools
 import types
 
 import jax
@@ -44,6 +45,15 @@ def cases(robot, tmp_path_factory):
     return out
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def _exact_cost_and_reached(robot, prob, eps):
+    """The tour's exact objective (s) and whether every joint vector reaches its entry point's
+    goal (:func:`reached`); jitted: run eagerly, their operations compiled one by one."""
+    exact = jaxseq._entry_points.tour_cost(prob, eps, OBJ.pair_cost(prob))
+    p, R = probe_goal(prob, jnp.arange(eps.k.shape[0], dtype=jnp.int32), eps.k, eps.abc)
+    return exact, jnp.all(reached(robot, IK, eps.q, p, R))
+
+
 def _rotation(axis, angle):
     """Rotations ``(n, 3, 3)`` by ``angle`` (rad, traced) about unit ``axis (n, 3)``: Rodrigues."""
     z = jnp.zeros_like(axis[:, 0])
@@ -75,8 +85,8 @@ def test_implicit_ik_derivative_matches_finite_differences(robot):
 
 def test_goals_match_fused_kernel(cases):
     prob, eps = cases[0]
-    p, R = goals(prob, eps.k, eps.abc)
-    p_ref, R_ref = probe_goal(prob, jnp.arange(4, dtype=jnp.int32), eps.k, eps.abc)
+    p, R = jax.jit(goals)(prob, eps.k, eps.abc)  # jitted, as the polish runs them (eagerly each op compiles)
+    p_ref, R_ref = jax.jit(probe_goal)(prob, jnp.arange(4, dtype=jnp.int32), eps.k, eps.abc)
     np.testing.assert_allclose(np.asarray(p), np.asarray(p_ref), atol=GOAL_TOL)
     np.testing.assert_allclose(np.asarray(R), np.asarray(R_ref), atol=GOAL_TOL)
 
@@ -99,20 +109,25 @@ def test_projection_keeps_windows(cases):
 
 def test_smooth_time_bounds_exact_time(robot):
     q = jnp.asarray(np.random.default_rng(2).normal(0, 1, (50, 2, 6)))
-    exact = move_time(q[:, 0], q[:, 1], robot.v_max, robot.a_max)
     T = 0.01
-    smooth = smooth_move_time(q[:, 0], q[:, 1], robot.v_max, robot.a_max, T)
-    assert np.all(np.asarray(smooth) >= np.asarray(exact))
-    assert np.all(np.asarray(smooth) <= np.asarray(exact) + T * np.log(6) + 1e-12)
-    # the objective's surrogate is that plus the tie-breaker; .exact() switches it off
+    # the objective's surrogate is the smooth time plus the tie-breaker; .exact() switches it off
     obj = Objective("time", 0.01, T)
     limits = types.SimpleNamespace(v_max=robot.v_max, a_max=robot.a_max)  # all pair_cost reads
     zero = jnp.zeros((50, 3))
-    c = obj.pair_cost(limits)(q[:, 0], q[:, 1], zero, zero)
+
+    @jax.jit  # one kernel: eagerly each operation compiles on its own
+    def times(q):
+        return (move_time(q[:, 0], q[:, 1], robot.v_max, robot.a_max),
+                smooth_move_time(q[:, 0], q[:, 1], robot.v_max, robot.a_max, T),
+                obj.pair_cost(limits)(q[:, 0], q[:, 1], zero, zero),
+                obj.exact().pair_cost(limits)(q[:, 0], q[:, 1], zero, zero))
+
+    exact, smooth, c, c_exact = (np.asarray(x) for x in times(q))
+    assert np.all(smooth >= exact)
+    assert np.all(smooth <= exact + T * np.log(6) + 1e-12)
     dq = np.asarray(q[:, 1] - q[:, 0])
     # the smooth C-space norm sits within _NORM_EPS = 1e-9 rad of the exact one
-    np.testing.assert_allclose(np.asarray(c), np.asarray(smooth) + 0.01 * np.linalg.norm(dq, axis=-1), atol=1e-10)
-    c_exact = obj.exact().pair_cost(limits)(q[:, 0], q[:, 1], zero, zero)
+    np.testing.assert_allclose(c, smooth + 0.01 * np.linalg.norm(dq, axis=-1), atol=1e-10)
     np.testing.assert_allclose(np.asarray(c_exact), np.asarray(exact) + 0.01 * np.linalg.norm(dq, axis=-1), rtol=1e-12)
 
 
@@ -123,10 +138,9 @@ def test_polish_never_worse_and_valid(robot, cases, settings):
         out, info = polish(robot, prob, eps, OBJ, IK, settings, return_info=True)
         improved.append(info.improved)
         assert info.cost_out <= info.cost_in
-        exact = float(jaxseq._entry_points.tour_cost(prob, out, OBJ.pair_cost(prob)))
-        np.testing.assert_allclose(exact, info.cost_out, rtol=1e-12)
-        p, R = probe_goal(prob, jnp.arange(4, dtype=jnp.int32), out.k, out.abc)
-        assert bool(jnp.all(reached(robot, IK, out.q, p, R)))
+        exact, all_reached = _exact_cost_and_reached(robot, prob, out)
+        np.testing.assert_allclose(float(exact), info.cost_out, rtol=1e-12)
+        assert bool(all_reached)
         w = np.asarray(prob.tasks.window)
         abc = np.asarray(out.abc)
         assert np.all((abc >= w[:, :, 0]) & (abc <= w[:, :, 1]))  # exactly: no rounding past a bound
@@ -157,10 +171,9 @@ def test_polish_compiles_once_per_task_bucket(robot, cases):
     polish(robot, prob, eps, OBJ, IK, FEW._replace(learning_rate=0.002, max_steps=FEW.steps_per_check))
     assert _polish._polish_chunk._cache_size() == n_kernels
     assert out.k.shape == (3,) and info.cost_out <= info.cost_in
-    np.testing.assert_allclose(float(jaxseq._entry_points.tour_cost(prob, out, OBJ.pair_cost(prob))),
-                               info.cost_out, rtol=1e-12)
-    p, R = probe_goal(prob, jnp.arange(3, dtype=jnp.int32), out.k, out.abc)
-    assert bool(jnp.all(reached(robot, IK, out.q, p, R)))
+    exact, all_reached = _exact_cost_and_reached(robot, prob, out)
+    np.testing.assert_allclose(float(exact), info.cost_out, rtol=1e-12)
+    assert bool(all_reached)
     # the learning rate is the kernel's argument, and it acts: one chunk of adam from the same
     # carry moves z further at a larger rate
     prob_b, eps_b = pad_to_bucket(*cases[1])
