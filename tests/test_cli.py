@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from jaxseq.app import cli
-from random_instances import FAR_BOX, random_instance, write_instance
+from random_instances import random_instance, write_instance
 
 
 def _config(tmp_path, extra="", iterations=4, instance=None):
@@ -244,14 +244,13 @@ def _one_error_line(capsys) -> str:
 def _unreachable(tmp_path):
     """A config whose optimisation fails with "out of reach" as soon as it starts (its task t2
     5 m further away): an output error reported instead proves the output folder was checked
-    before any compute.  t2's window is its middle only and the scene one far box, so the run
-    that does start runs the window grid's kernels of the everything-collides test (its
-    middle-only task, its one box; random_instances.FAR_BOX), with the small chunk."""
+    before any compute.  The run that does start shares the small chunk, and t2's window is its
+    middle only: 64 goals to find out of reach, not 3,072, in the grid shape of the
+    everything-collides test."""
     data = random_instance(12)
     for p in data["tasks"][2]["points"]:
         p[0] += 5.0
     data["tasks"][2]["window_deg"] = {"a": [90, 90], "b": [0, 0], "c": [5, 5]}
-    data["environment"] = FAR_BOX
     return _config(tmp_path, SMALL_CHUNK, instance=data)
 
 

@@ -13,7 +13,6 @@ import pytest
 from jaxseq._feasibility import task_feasibility
 from jaxseq._feasibility import middle_goals
 from jaxseq._problem import ProblemError, load_problem
-from random_instances import FAR_BOX
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 INSTANCES = ROOT / "configs" / "instances"
@@ -303,12 +302,11 @@ def test_unreachable_task_named(tmp_path, robot, reach):
     """A contour 6 m away (beyond the 2.7 m reach), with its window middle only: the one
     feasibility check names it and why.  Uses `reach` only to run after the shipped check,
     which compiled the same middle-goal IK.  A run's settings (collision check on, the +-2 pi
-    variants, tests/test_cli.py's grid-IK chunk, a far box), so the window grid's kernel is the CLI tests'."""
+    variants, tests/test_cli.py's grid-IK chunk), so the window grid's kernel is the CLI tests'."""
     from jaxseq import CollisionSettings, IKConfig
 
     d = _mutated(_set_task(1, "points", _circle(x=6.0, y=0.1)))
     d["tasks"][1]["window_deg"] = {"a": [90, 90], "b": [0, 0], "c": [5, 5]}
-    d["environment"] = FAR_BOX
     path = _write(tmp_path, d)
     prob = load_problem(path)
     with pytest.raises(ProblemError) as err:
