@@ -223,10 +223,14 @@ def test_special_poses_no_nan_and_found(cases, base):
     assert np.all(np.any(valid[n_sing:] & (d < MATCH_TOL), axis=1))
 
 
-def test_deterministic_and_keyed(robot, cases, base):
+def test_deterministic(robot, cases, base):
     again = _solve_in_rows(robot, cases["P"], cases["R"], IKConfig())
     for a, b in zip(again, base):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+@pytest.mark.slow  # a keyed solve (random seed circles) is a kernel of its own, which no run compiles
+def test_keyed(robot, cases):
     P, R = cases["P"][:64], cases["R"][:64]
     k = jax.random.key(3)
     s1, s2 = ik_solve(robot, P, R, IKConfig(), key=k), ik_solve(robot, P, R, IKConfig(), key=k)
@@ -308,6 +312,7 @@ def test_early_stop_pose_ends_as_alone():
     assert out["q"] and out["valid"] and out["n_valid"] > 16 and out["stopped_early"], out
 
 
+@pytest.mark.slow  # ik_solve traced under vmap: a kernel no other test compiles (4 s of XLA); the quick tier vmaps ik_refine
 def test_solve_under_vmap_matches_batched(robot, cases, base):
     P, R = cases["P"][:4], cases["R"][:4]
     mapped = jax.vmap(lambda p, r: ik_solve(robot, p, r))(P, R)

@@ -13,9 +13,10 @@ TOL_F64 = 1e-9  # float64: only rounding of a 6-link product separates the kerne
 TOL_F32 = 1e-5  # float32: ~10 ulp of metre-scale coordinates
 TOL_FD = 1e-6  # central differences with h=1e-6 in float64: O(h^2) + O(eps/h)
 N_RANDOM = 64
-# The mjx backend (MuJoCo's own pipeline, the reference the chain kernel replaced) in float64
-# stays in the quick tier; its float32 FK and its Jacobian, each a kernel no other test
-# compiles, are checked by the slow tier (`python -m pytest -m slow`, and CI)
+# The mjx backend (MuJoCo's own pipeline, the reference the chain kernel replaced): its FK in
+# float64 and float32 and its Jacobian, each a kernel no other test compiles (its float64 FK
+# alone 8-10 s of XLA), are checked by the slow tier (`python -m pytest -m slow`, and CI).  The
+# quick tier checks the chain, what every kernel runs, against MuJoCo's C kinematics directly.
 MJX_SLOW = pytest.param("mjx", marks=pytest.mark.slow)
 
 
@@ -55,7 +56,7 @@ def test_limits_and_speeds(robot):
     np.testing.assert_allclose(robot.a_max, robot.v_max / 0.1)
 
 
-@pytest.mark.parametrize("backend", ["chain", "mjx"])
+@pytest.mark.parametrize("backend", ["chain", MJX_SLOW])
 def test_fk_matches_mujoco_c_f64(robot, backend):
     q = _random_q(robot, N_RANDOM)
     p_ref, R_ref, _ = _mj_reference(robot, q)

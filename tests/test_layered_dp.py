@@ -3,7 +3,6 @@
 import itertools
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -32,13 +31,15 @@ def euclid(x_from, x_to):
 
 def max_abs(x_from, x_to):
     # asymmetric on purpose (a surcharge on moving up the first feature), so the DP's
-    # edge orientation is checked too
+    # edge orientation is checked too; and 1 for staying put, so that a padding layer that
+    # copied its predecessor and were stepped through would change the optimum
+    # (test_layer_count_bucket_shares_kernels_and_keeps_the_optimum, on these tests' kernels)
     out = None
     for d in range(x_to.shape[-1]):
         t = abs(x_to[..., d] - x_from[..., d]) * (1.0 + 0.5 * d)
         out = t if out is None else _max(out, t)
     up = x_to[..., 0] - x_from[..., 0]
-    return out + 0.15 * (up + abs(up))
+    return 1.0 + out + 0.15 * (up + abs(up))
 
 
 def brute_force(feats, valid, cost, home=None):
@@ -135,19 +136,13 @@ def test_prune_on_larger_graph_matches_all_starts(monkeypatch):
     assert abs(tour_cost(feats, b.choice, euclid) - float(a.cost)) < COST_TOL
 
 
-
-def squared_plus_one(x_from, x_to):
-    """No triangle inequality and a cost of 1 for staying put: a padding layer that copied
-    its predecessor and were stepped through would change the optimum."""
-    return 1.0 + sum((x_to[..., d] - x_from[..., d]) ** 2 for d in range(x_to.shape[-1]))
-
-
 @pytest.mark.parametrize("method", ["all_starts", "prune"])
 @pytest.mark.parametrize("home", [False, True])
 def test_layer_count_bucket_shares_kernels_and_keeps_the_optimum(method, home):
     """The layer count is padded to its task bucket with pass-through layers (5 and 7
     layers both run on 8): one compilation serves both, and the optimum is the unpadded
-    graph's under a cost for which stepping through a copied layer would not be."""
+    graph's under a cost for which stepping through a copied layer would not be (``max_abs``:
+    1 for staying put), on the brute-force tests' kernels."""
     rng = np.random.default_rng(11)
     # the kernel each method always calls (prune may stop after its forward bound)
     kernel = dp._jit_open if home else dp._jit_starts if method == "all_starts" else dp._jit_forward_bound
@@ -155,10 +150,10 @@ def test_layer_count_bucket_shares_kernels_and_keeps_the_optimum(method, home):
     for n in (5, 7):
         feats, valid = random_graph(rng, n, 3)
         h = rng.uniform(-1.0, 1.0, 3) if home else None
-        ref, _ = brute_force(feats, valid, squared_plus_one, h)
-        res = cyclic_layered_dp(feats, valid, squared_plus_one, home=h, method=method)
+        ref, _ = brute_force(feats, valid, max_abs, h)
+        res = cyclic_layered_dp(feats, valid, max_abs, home=h, method=method)
         assert res.choice.shape == (n,) and abs(float(res.cost) - ref) < COST_TOL
-        assert abs(tour_cost(feats, res.choice, squared_plus_one, h) - ref) < COST_TOL
+        assert abs(tour_cost(feats, res.choice, max_abs, h) - ref) < COST_TOL
         sizes.append(kernel._cache_size())
     assert sizes[0] >= 1 and sizes[1] == sizes[0]  # called, and compiled once for both
 
@@ -185,16 +180,14 @@ def test_empty_layer_is_named_and_reported():
     assert not np.isfinite(float(res.cost))
 
 
-def nan_cost(x_from, x_to):
-    return euclid(x_from, x_to) * jnp.nan
-
-
 @pytest.mark.parametrize("method", ["all_starts", "prune"])
 def test_no_finite_tour_raises(method):
-    feats = np.zeros((3, PAD, 3))
+    # NaN features make every edge cost NaN; with the brute-force tests' cost and graph
+    # shape, so the DP's kernels are theirs
+    feats = np.full((3, PAD, 3), np.nan)
     valid = np.ones((3, PAD), bool)
     with pytest.raises(ValueError, match="infinite or NaN"):
-        cyclic_layered_dp(feats, valid, nan_cost, method=method)
+        cyclic_layered_dp(feats, valid, euclid, method=method)
 
 
 @pytest.mark.parametrize(
@@ -274,10 +267,12 @@ def test_warm_prune_kernels_compile_what_a_prune_run_needs(monkeypatch):
     so that a later prune on a real graph of those shapes, which needs both bound passes,
     compiles neither (its exact stage's pruned size follows the graph's values)."""
     rng = np.random.default_rng(0)
-    n, K = 6, 40  # distinct from the other tests' shapes, so the warm call compiles
+    n, K = 6, 48  # test_prune_on_larger_graph_matches_all_starts's graph: its bound kernels' shapes
     feats = rng.uniform(-1.0, 1.0, (n, K, 2))
     valid = rng.uniform(size=(n, K)) < 0.8
     kernels = (dp._jit_forward_bound, dp._jit_lower_bounds, dp._jit_starts)
+    for k in kernels:  # this process's compilations forgotten: the warm call must bring each back
+        k.clear_cache()  # (from the persistent cache when another test compiled that shape)
     before = [k._cache_size() for k in kernels]
     dp.warm_prune_kernels(euclid, n, K, 2, feats.dtype, pruned_sizes=(20,))
     warmed = [k._cache_size() for k in kernels]

@@ -118,14 +118,15 @@ def test_padding_adds_exact_zero(done, robot):
     rba = done.sweep.rubber_band("time")
     _, prob, eps = initial_solution(robot, cell.problem(), rba)[:3]
     big_prob, big_eps = pad_problem(prob, eps, 6, int(prob.tasks.coeffs.shape[1]) + 3)
-    # jitted, as the kernels run them (eagerly, their few hundred operations compiled one by one: 5 s)
-    cost = jax.jit(tour_cost, static_argnums=2)
-    nbrs = jax.jit(neighbours, static_argnums=3)
+    # jitted, with the objective traced, as the batched kernels take it (ObjectiveArrays): one
+    # compilation per shape for the three metrics (eagerly, their few hundred operations compile one by one)
+    cost = jax.jit(lambda obj, prob, eps: tour_cost(prob, eps, obj.pair_cost(prob)))
+    nbrs = jax.jit(lambda obj, prob, eps, i: neighbours(prob, eps, i, obj.pair_cost(prob)))
     for m in ("tspace", "cspace", "time"):
-        pair = jaxseq.Objective(m).pair_cost(prob)
-        np.testing.assert_allclose(cost(big_prob, big_eps, pair), cost(prob, eps, pair), rtol=0, atol=PAD_ATOL)
+        obj = jaxseq.Objective(m).arrays(eps.k.dtype)
+        np.testing.assert_allclose(cost(obj, big_prob, big_eps), cost(obj, prob, eps), rtol=0, atol=PAD_ATOL)
         for i in range(3):
-            a, b = nbrs(prob, eps, i, pair), nbrs(big_prob, big_eps, i, pair)
+            a, b = nbrs(obj, prob, eps, i), nbrs(obj, big_prob, big_eps, i)
             for x, y in zip(a, b):
                 np.testing.assert_allclose(x, y, rtol=0, atol=PAD_ATOL)
 
