@@ -27,6 +27,9 @@ FD_STEP = 1e-6  # m / rad of the central difference: truncation ~1e-12, rounding
 FD_RTOL = 1e-5  # relative agreement of dq/dt with the central difference (DLS converges to ~1e-12)
 GOAL_TOL = 1e-12  # plain-jnp goals vs the fused kernel: same formulas, float64 rounding only
 FEW = PolishSettings(max_steps=50, restarts=3, learning_rate=0.01)  # chunk shared with test_pipelines (any learning rate)
+# random instances whose paper start's exact DP runs 16 starts at a time, as test_global's instance
+# does under this objective (seeds 22 and 23 ran 8: a DP kernel no other test compiles)
+SEEDS = (21, 27, 28)
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +40,7 @@ def cases(robot, tmp_path_factory):
     out = []
     d = tmp_path_factory.mktemp("polish")
     rba = jaxseq.RubberBand(objective=OBJ, ik=IK)
-    for seed in (21, 22, 23):
+    for seed in SEEDS:
         inst = random_instance(seed, n_tasks=4)
         problem = jaxseq.load_problem(write_instance(d / f"p{seed}.json", inst))
         _, prob, eps = initial_solution(robot, problem, rba, collision=jaxseq.CollisionSettings(), ik_chunk=256)[:3]
@@ -245,7 +248,7 @@ def test_polish_never_moves_into_a_collision(robot, cases, tmp_path):
 
     margin = CollisionSettings().margin_m
     found = None
-    for seed, (prob, eps) in zip((21, 22, 23), cases):
+    for seed, (prob, eps) in zip(SEEDS, cases):
         moved, info = polish(robot, prob, eps, OBJ, IK, FEW, return_info=True)
         if not info.improved:
             continue
