@@ -57,33 +57,44 @@ def _exact_cost_and_reached(robot, prob, eps):
     return exact, jnp.all(reached(robot, IK, eps.q, p, R))
 
 
-def _rotation(axis, angle):
-    """Rotations ``(n, 3, 3)`` by ``angle`` (rad, traced) about unit ``axis (n, 3)``: Rodrigues."""
-    z = jnp.zeros_like(axis[:, 0])
-    K = jnp.stack([jnp.stack([z, -axis[:, 2], axis[:, 1]], -1), jnp.stack([axis[:, 2], z, -axis[:, 0]], -1),
-                   jnp.stack([-axis[:, 1], axis[:, 0], z], -1)], -2)
-    return jnp.eye(3) + jnp.sin(angle) * K + (1.0 - jnp.cos(angle)) * (K @ K)
+def _skew(u):
+    """``[u]x (n, 3, 3)`` of ``u (n, 3)``: ``[u]x x = u x x``."""
+    z = np.zeros(len(u))
+    return np.stack([np.stack([z, -u[:, 2], u[:, 1]], -1), np.stack([u[:, 2], z, -u[:, 0]], -1),
+                     np.stack([-u[:, 1], u[:, 0], z], -1)], -2)
+
+
+def _rotation(axis, angle: float):
+    """Rotations ``(n, 3, 3)`` by ``angle`` rad about unit ``axis (n, 3)``: Rodrigues, in NumPy."""
+    K = _skew(axis)
+    return np.eye(3) + np.sin(angle) * K + (1.0 - np.cos(angle)) * (K @ K)
 
 
 def test_implicit_ik_derivative_matches_finite_differences(robot):
+    """Along the pose path ``t -> (p0 + t v, Rot(u, t) R0)``, whose tangent at 0 is ``(v, [u]x R0)``:
+    the forward derivative of :func:`follow_ik` is the central difference of its values, and
+    reverse mode (what the polish uses) is the transpose of the same linear map.  The path is
+    built in NumPy and only ``follow_ik`` runs in JAX: its kernels and its derivative rule's few
+    operations, not the path's, compile."""
     rng = np.random.default_rng(0)
     q0 = jnp.asarray(rng.uniform(-0.6, 0.6, (5, 6)) + np.array([0.0, -1.2, 1.4, 0.0, 0.8, 0.0]))
-    p0, R0 = jaxseq.fk(robot, q0)
-    v = jnp.asarray(rng.normal(size=(5, 3)))
-    w = jnp.asarray(rng.normal(size=(5, 3)))
+    p0, R0 = (np.asarray(x) for x in jaxseq.fk(robot, q0))
+    v = rng.normal(size=(5, 3))
+    w = rng.normal(size=(5, 3))
+    u = w / np.linalg.norm(w, axis=-1, keepdims=True)
+    follow = lambda p, R: follow_ik(robot, IK, p, R, q0)
 
-    def q_of(t):
-        p = p0 + t * v
-        R = _rotation(w / jnp.linalg.norm(w, axis=-1, keepdims=True), t) @ R0
-        return follow_ik(robot, IK, p, R, q0)
+    def q_at(t: float):
+        return np.asarray(follow(jnp.asarray(p0 + t * v), jnp.asarray(_rotation(u, t) @ R0)))
 
-    _, dq = jax.jvp(q_of, (jnp.asarray(0.0),), (jnp.asarray(1.0),))
-    fd = (q_of(jnp.asarray(FD_STEP)) - q_of(jnp.asarray(-FD_STEP))) / (2 * FD_STEP)
-    np.testing.assert_allclose(np.asarray(dq), np.asarray(fd), rtol=FD_RTOL, atol=FD_RTOL * float(jnp.abs(fd).max()))
-    # reverse mode (what the polish uses) is the transpose of the same linear map
-    ct = jnp.asarray(rng.normal(size=(5, 6)))
-    g = jax.grad(lambda t: jnp.sum(ct * q_of(t)))(jnp.asarray(0.0))
-    np.testing.assert_allclose(float(g), float(jnp.sum(ct * fd)), rtol=FD_RTOL)
+    fd = (q_at(FD_STEP) - q_at(-FD_STEP)) / (2 * FD_STEP)
+    primals, tangents = (jnp.asarray(p0), jnp.asarray(R0)), (jnp.asarray(v), jnp.asarray(_skew(u) @ R0))
+    _, dq = jax.jvp(follow, primals, tangents)
+    np.testing.assert_allclose(np.asarray(dq), fd, rtol=FD_RTOL, atol=FD_RTOL * float(np.abs(fd).max()))
+    ct = rng.normal(size=(5, 6))
+    _, pullback = jax.vjp(follow, *primals)
+    g = sum(float(np.sum(np.asarray(gx) * np.asarray(tx))) for gx, tx in zip(pullback(jnp.asarray(ct)), tangents))
+    np.testing.assert_allclose(g, float(np.sum(ct * fd)), rtol=FD_RTOL)
 
 
 def test_goals_match_fused_kernel(cases):
