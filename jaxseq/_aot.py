@@ -32,8 +32,8 @@ and an executable that calls any other host library (a custom call outside
 inside another trace, with arguments spread over devices other than by a mesh, or whose
 executable cannot be serialized go to the plain ``jax.jit``; results are the same
 executable's either way.  A kernel may carry its own XLA options on the CPU (``cpu_options``,
-part of its key): the rubber band's batched kernels and ``ik_solve`` compile with the elemental
-emitters (:data:`ELEMENTAL_EMITTERS`).
+part of its key): the rubber band's batched kernels, ``ik_solve`` and the exact DP's per-start
+kernel compile with the elemental emitters (:data:`ELEMENTAL_EMITTERS`).
 """
 
 from __future__ import annotations
@@ -72,8 +72,8 @@ def stats() -> dict:
 # XLA:CPU options of a kernel that compiles with the elemental emitters instead of the MLIR
 # fusion emitters (this jaxlib's default): ``jit(..., cpu_options=ELEMENTAL_EMITTERS)``.  The
 # rubber band's batched kernels and the IK compiled in 0.6-0.75x the time with them and ran as fast,
-# but the grid DP's row kernel ran 4x slower, so it is each kernel's choice, measured
-# (docs/benchmarks.md, "The elemental emitters").
+# the exact DP's per-start kernel in 0.67x and ran ~20 % slower, but the grid DP's row kernel ran 4x
+# slower, so it is each kernel's choice, measured (docs/benchmarks.md, "The elemental emitters").
 ELEMENTAL_EMITTERS = (("xla_cpu_use_fusion_emitters", False),)
 
 

@@ -452,7 +452,12 @@ def _jit_lower_bounds(pair_cost, feats, valid, F, F_close, real):
     return _relaxed_lower_bounds(pair_cost, feats, valid, F, F_close, real)
 
 
-@functools.partial(_aot.jit, static_argnums=0)
+# The exact per-start DP compiles with the elemental emitters (jaxseq._aot.ELEMENTAL_EMITTERS): in
+# two thirds of the time, the same bits, its warm call ~20 % slower (10 -> 12 ms for 64 starts on 8
+# layers of 256 nodes); it is compiled for every start chunk, node bucket and objective a run
+# meets, and runs a few times per DP (docs/benchmarks.md, "The quick tier with fewer one-test
+# kernels").  The row kernel of the bound passes keeps the default: it ran 4x slower with them.
+@functools.partial(_aot.jit, static_argnums=0, cpu_options=_aot.ELEMENTAL_EMITTERS)
 def _jit_starts(pair_cost, starts, feats, valid, real):
     cost, Vs = _cycles_from_starts(pair_cost, starts, feats, valid, real)
     best = jnp.argmin(cost)
