@@ -31,8 +31,8 @@ def euclid(x_from, x_to):
 
 def max_abs(x_from, x_to):
     # asymmetric on purpose (a surcharge on moving up the first feature), so the DP's
-    # edge orientation is checked too; and 1 for staying put, so that a padding layer that
-    # copied its predecessor and were stepped through would change the optimum
+    # edge orientation is checked too; and 1 for staying put, so that stepping through a
+    # padding layer that copies its predecessor would change the optimum
     # (test_layer_count_bucket_shares_kernels_and_keeps_the_optimum, on these tests' kernels)
     out = None
     for d in range(x_to.shape[-1]):
