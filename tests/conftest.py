@@ -2,11 +2,7 @@
 
 import os
 
-import jax
 import pytest
-
-jax.config.update("jax_enable_x64", True)
-jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 # The files that take longest, longest first: pytest-xdist (pyproject.toml's addopts: 2
 # workers, one file at a time each) hands out files in collection order, so these start
@@ -30,19 +26,33 @@ def robot():
 
 
 def pytest_configure(config):
-    """Every compiled kernel goes to the persistent cache (``JAXSEQ_CACHE_DIR``, default
-    ``~/.cache/jaxseq/xla``), as in the ``jaxseq`` command: a second run of the suite loads
-    its executables instead of compiling them, and within a run a process (an xdist worker,
-    a float32 subprocess) loads what another one compiled.  ``JAXSEQ_CACHE_DIR=""`` turns
-    it off."""
-    from jaxseq.app._cache import setup_compile_cache
-
-    setup_compile_cache()
+    """x64 and strict promotion on; every compiled kernel goes to the persistent cache
+    (``JAXSEQ_CACHE_DIR``, default ``~/.cache/jaxseq/xla``), as in the ``jaxseq`` command: a
+    second run of the suite loads its executables instead of compiling them, and within a run
+    a process (an xdist worker, a float32 subprocess) loads what another one compiled.
+    ``JAXSEQ_CACHE_DIR=""`` turns it off."""
     # no helper process per `jaxseq run` (jaxseq._precompile): the suite's two workers keep both
     # cores busy, so a helper would only add its import; tests/test_precompile.py turns it on
     os.environ.setdefault("JAXSEQ_PRECOMPILE", "0")
+    if _xdist_controller(config):
+        return  # it runs no test: without jax's import (~2 s) it starts its workers sooner
+    import jax
+
+    from jaxseq.app._cache import setup_compile_cache
+
+    jax.config.update("jax_enable_x64", True)
+    jax.config.update("jax_numpy_dtype_promotion", "strict")
+    setup_compile_cache()
     if os.environ.get("JAXSEQ_TEST_COMPILE_LOG"):
         _log_compilations(os.environ["JAXSEQ_TEST_COMPILE_LOG"])
+
+
+def _xdist_controller(config) -> bool:
+    """This process hands the tests to pytest-xdist's workers (the condition xdist's own
+    ``pytest_configure`` distributes on, which runs after this conftest's)."""
+    opt = config.getoption
+    distributed = opt("dist", "no") != "no" and bool(opt("tx", None)) and not opt("collectonly")
+    return distributed and not hasattr(config, "workerinput")
 
 
 def _log_compilations(path: str) -> None:

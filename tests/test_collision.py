@@ -104,11 +104,6 @@ def _case(robot, seed):
 
 
 @pytest.fixture(scope="module")
-def bare(robot):
-    return _case(robot, seed=0)
-
-
-@pytest.fixture(scope="module")
 def scene_robot(robot, tmp_path_factory):
     xml = robot.path.read_text().replace("</worldbody>", SCENE + "</worldbody>")
     path = tmp_path_factory.mktemp("scene") / "scene.xml"
@@ -119,6 +114,23 @@ def scene_robot(robot, tmp_path_factory):
 @pytest.fixture(scope="module")
 def scene(scene_robot):
     return _case(scene_robot, seed=1)
+
+
+def _pair_names(m, cm):
+    return [(m.geom(a).name, m.geom(b).name) for a, b in cm.pair_geoms()]
+
+
+@pytest.fixture(scope="module")
+def bare(robot, scene_robot, scene):
+    """The shipped model's pairs (self pairs and the base's), read from the scene's columns:
+    the scene adds world geoms and their pairs only, each pair's distance is the same
+    arithmetic, so the bare robot needs no clearance kernel of its own compiled."""
+    cm = collision_model(robot.mj_model, robot.chain)
+    scene_cm, q, ours, ref = scene
+    column = {names: j for j, names in enumerate(_pair_names(scene_robot.mj_model, scene_cm))}
+    cols = [column[names] for names in _pair_names(robot.mj_model, cm)]
+    assert [p.kind for p in cm.pairs] == [scene_cm.pairs[j].kind for j in cols]
+    return cm, q, ours[:, cols], ref[:, cols]
 
 
 def _check_pairs(cm, ours, ref):

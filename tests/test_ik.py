@@ -377,6 +377,7 @@ def test_float32_discovery(cases, tmp_path):
     assert found / total >= F32_COVERAGE, found / total
 
 
+@pytest.mark.slow  # the warm set's solve (outside=True) and its tracking refine alone: kernels no other test compiles
 def test_outside_keeps_in_limit_branches_and_tracks_the_others(robot, cases, base):
     """``outside=True`` (Stage 3's warm set): the in-limit branches are those of the strict
     solve, the others reach the pose too, inside the tracking box; a refine from them keeps

@@ -70,6 +70,7 @@ def _rotation(axis, angle: float):
     return np.eye(3) + np.sin(angle) * K + (1.0 - np.cos(angle)) * (K @ K)
 
 
+@pytest.mark.slow  # follow_ik alone, its derivative rule eagerly: kernels no other test compiles
 def test_implicit_ik_derivative_matches_finite_differences(robot):
     """Along the pose path ``t -> (p0 + t v, Rot(u, t) R0)``, whose tangent at 0 is ``(v, [u]x R0)``:
     the forward derivative of :func:`follow_ik` is the central difference of its values, and
