@@ -128,6 +128,7 @@ def bare(robot, scene_robot, scene):
     cm = collision_model(robot.mj_model, robot.chain)
     scene_cm, q, ours, ref = scene
     column = {names: j for j, names in enumerate(_pair_names(scene_robot.mj_model, scene_cm))}
+    assert len(column) == len(scene_cm.pairs)  # every pair named apart
     cols = [column[names] for names in _pair_names(robot.mj_model, cm)]
     assert [p.kind for p in cm.pairs] == [scene_cm.pairs[j].kind for j in cols]
     return cm, q, ours[:, cols], ref[:, cols]
