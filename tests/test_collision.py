@@ -185,7 +185,7 @@ def test_pair_rule(robot):
         else:
             assert c.link >= 1  # link 1 stands on the base
     # the wrist's built-in overlap (forearm vs flange capsule) is excluded
-    names = {(robot.mj_model.geom(a).name, robot.mj_model.geom(b).name) for a, b in cm.pair_geoms()}
+    names = set(_pair_names(robot.mj_model, cm))
     assert ("link_4_0", "link_6_0") not in names and ("link_2_0", "link_4_0") in names
 
 
